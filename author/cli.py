@@ -1,0 +1,54 @@
+"""The `shiftfeel` command line: one module per subcommand, each with `add_parser` and `run`.
+
+Subcommand modules keep their imports light at module level (no JAX) so `shiftfeel --help` is fast.
+The `rig` command is the edge runtime's own entry point: it is loaded here by name only, so the
+author side never calls runtime code (they meet over Zenoh and the profile file format).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+from collections.abc import Sequence
+
+from profiles.errors import UserError
+
+COMMANDS: dict[str, str] = {
+    "simulate": "author.commands.simulate",
+    "params": "author.commands.params",
+    "validate": "author.commands.validate",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="shiftfeel", description="Design, fit and render manual gear shift feels.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module in COMMANDS.items():
+        importlib.import_module(module).add_parser(sub, name)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    module = importlib.import_module(COMMANDS[args.command])
+    try:
+        return int(module.run(args) or 0)
+    except UserError as e:
+        if args.debug:
+            traceback.print_exc()
+        for line in str(e).splitlines() or [type(e).__name__]:
+            print(f"error: {line}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

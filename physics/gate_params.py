@@ -1,0 +1,47 @@
+"""Parameters of the H-gate (the select axis), shared by both model kinds, SI units at the knob.
+
+The gate places shift planes side by side along the select axis y; the neutral lane runs along
+y at shift travel x = 0. Plane 0 is the leftmost. The layout names the gears of each plane as
+(backward, forward) pairs; `gate.layout` picks one of `GATE_LAYOUTS`.
+"""
+
+from __future__ import annotations
+
+from .params import ParamSet, ParamSpec
+
+MM = ("mm", 1e3)
+
+# Each layout: planes left to right, each plane (gear at -x, gear at +x); "" = no gear on that side.
+GATE_LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
+    "5+R": (("1", "2"), ("3", "4"), ("5", "R")),
+    "5+R-left": (("R", ""), ("1", "2"), ("3", "4"), ("5", "")),
+    "6+R": (("1", "2"), ("3", "4"), ("5", "6"), ("R", "")),
+    "6+R-left": (("R", ""), ("1", "2"), ("3", "4"), ("5", "6")),
+}
+LAYOUT_NAMES = tuple(GATE_LAYOUTS)
+MAX_PLANES = 4
+
+
+def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:
+    return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
+
+
+GATE_PARAMS = ParamSet(
+    "gate",
+    (
+        _p("gate.layout", "1", 0.0, 0.0, float(len(LAYOUT_NAMES) - 1), "planes and gears of the gate", choices=LAYOUT_NAMES,
+           fittable=False),
+        _p("gate.home_plane", "1", 1.0, 0.0, float(MAX_PLANES - 1), "plane the neutral-lane spring returns to (0 = leftmost)",
+           integer=True, fittable=False),
+        _p("gate.plane_pitch", "m", 0.022, 0.01, 0.05, "select travel between neighbouring planes, at the knob", display=MM),
+        _p("gate.shift_travel", "m", 0.055, 0.02, 0.1, "knob travel from neutral to a gear (per plane the same)", display=MM),
+        _p("gate.lane_stiffness", "N/m", 900.0, 0.0, 1.0e4, "neutral-lane spring towards the home plane", display=("N/mm", 1e-3)),
+        _p("gate.lane_preload", "N", 6.0, 0.0, 50.0, "preload of the neutral-lane spring (force to start leaving the home plane)"),
+        _p("gate.plane_detent_force", "N", 4.0, 0.0, 30.0, "peak force of the detent that marks each plane in the neutral lane"),
+        _p("gate.reverse_lockout_force", "N", 25.0, 0.0, 100.0, "extra select force needed to enter the reverse plane"),
+        _p("gate.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of gate walls and the interlock (rendered through local impedance)",
+           display=("N/mm", 1e-3)),
+        _p("gate.slot_width", "m", 0.004, 0.001, 0.015, "free select play inside a plane's slot, at the knob", display=MM),
+        _p("gate.select_damping", "N s/m", 3.0, 0.0, 100.0, "viscous damping of the select axis"),
+    ),
+)
