@@ -22,7 +22,7 @@ _OUTER_X = (-0.070, -0.055, -0.045, -0.035, -0.006, -0.003, 0.0, 0.003, 0.006, 0
 _OUTER_F = (3.0, 3.0, -6.0, 0.0, 0.0, 4.0, 0.0, -4.0, 0.0, 0.0, 6.0, -3.0, -3.0)
 # Pre-synchronization strut force over sleeve travel towards the gear (resists the sleeve, presses the ring).
 _PRESYNC_X = (0.0, 0.0010, 0.0016, 0.0024, 0.0028, 0.0032, 0.0120)
-_PRESYNC_F = (0.0, 0.0, 80.0, 80.0, 20.0, 10.0, 10.0)
+_PRESYNC_F = (0.0, 0.0, 60.0, 60.0, 15.0, 8.0, 8.0)
 
 
 def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:

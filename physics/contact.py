@@ -1,0 +1,102 @@
+"""Smooth building blocks of the shift model: penalty contacts, dead zones, friction, tables.
+
+Contacts are penalty springs with a smoothed onset (`pos`), so gradients flow, while the force once in
+contact is the plain spring-damper force: the contact impulse stays that of the stiff contact.
+Everything here is elementwise and cheap (square roots and one tanh; no exp/log), because it runs
+10 000 times per simulated second.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+# Smoothing widths. Lengths in m, speeds in m/s or rad/s.
+EPS_LENGTH = 1.0e-7
+EPS_SPEED = 2.0e-3
+
+
+def pos(z, eps=EPS_LENGTH):
+    """Smooth max(z, 0): exact far from 0, C-infinity across it, error at most eps/2."""
+    return 0.5 * (z + jnp.sqrt(z * z + eps * eps))
+
+
+def step_weight(z, eps=EPS_LENGTH):
+    """Smooth Heaviside, the derivative of `pos`: 0 below, 1 above."""
+    return 0.5 * (1.0 + z / jnp.sqrt(z * z + eps * eps))
+
+
+def dead_zone(d, half_width, eps=EPS_LENGTH):
+    """Smooth backlash: 0 inside |d| < half_width, d -/+ half_width outside."""
+    return pos(d - half_width, eps) - pos(-d - half_width, eps)
+
+
+def dead_zone_weight(d, half_width, eps=EPS_LENGTH):
+    """Contact weight of `dead_zone` (its derivative): 1 outside the gap, 0 inside."""
+    return step_weight(d - half_width, eps) + step_weight(-d - half_width, eps)
+
+
+def coulomb(force, velocity, v_eps=EPS_SPEED):
+    """Regularised Coulomb friction opposing `velocity` (explicitly stable while F h / (m v_eps) < 2)."""
+    return force * jnp.tanh(velocity / v_eps)
+
+
+def table(knots_x, knots_f, x):
+    """Piecewise-linear table f(x), held constant outside the knots. Shapes: (n,), (n,), () -> ().
+
+    Written as a sum of clipped ramps so that it vectorises and differentiates in knots_f cheaply.
+    """
+    dx = knots_x[1:] - knots_x[:-1]
+    slopes = (knots_f[1:] - knots_f[:-1]) / dx
+    ramps = jnp.clip(x, knots_x[:-1], knots_x[1:]) - knots_x[:-1]
+    return knots_f[0] + jnp.sum(slopes * ramps)
+
+
+def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, flank_angle, mu, tip_land, tip_radius,
+                  stiffness, damping):
+    """Contact of a sleeve tooth tip with a row of chamfered teeth (blocker ring or dog teeth).
+
+    Geometry in the unrolled pitch circle: the sleeve tip is a point, the opposing teeth are roofs of
+    half-width `thickness` (sleeve plus opposing half-thicknesses) with flanks at `flank_angle` from the
+    shaft axis, a flat land of half-width `tip_land` and a tip radius `tip_radius`; below the roof they
+    have side faces parallel to the axis.
+
+    **Arguments:**
+
+    - `depth`, `depth_rate`: axial travel of the sleeve tip past the tooth tips (m, m/s; > 0 beyond).
+    - `offset`, `offset_rate`: tangential position of the sleeve tip from the centre of the nearest
+      tooth gap, in [-pitch/2, pitch/2] (m, m/s).
+    - `pitch`: tooth pitch at the pitch radius (m); `mu`: flank friction; `stiffness` (N/m),
+      `damping` (N s/m): normal contact law.
+
+    **Returns:** `(axial, tangential, normal)`: axial force on the sleeve (N, negative pushes it back),
+    tangential force on the sleeve along +offset (N; the teeth get the opposite), normal force (N).
+    """
+    side = jnp.sign(offset)  # which tooth is nearest: +1 the tooth beyond +offset
+    a = 0.5 * pitch - jnp.abs(offset)  # tangential distance of the tip from that tooth's centre
+    a_rate = -side * offset_rate
+    run = pos(a - tip_land, 1e-9)
+    root = jnp.sqrt(run * run + tip_radius * tip_radius + 1e-12)
+    cot = 1.0 / jnp.tan(flank_angle)
+    z = (root - tip_radius) * cot  # axial depth of the roof surface at a
+    slope = run / root * cot  # dz/da = cot(local flank angle)
+    norm = jnp.sqrt(1.0 + slope * slope)
+    s_loc, c_loc = 1.0 / norm, slope / norm  # sin, cos of the local flank angle
+    pen_flank = (depth - z) * s_loc
+    pen_side = thickness - a
+    on_side = (pen_side < pen_flank) & (depth > z)
+    pen = jnp.where(on_side, pen_side, pen_flank)
+    pen_rate = jnp.where(on_side, -a_rate, (depth_rate - slope * a_rate) * s_loc)
+    overlap = step_weight(pen_side, 1e-7)  # 0 once the tip is in the gap (a > thickness)
+    normal = jnp.maximum(stiffness * pos(pen) + damping * pen_rate * step_weight(pen), 0.0) * overlap
+    slide = jnp.tanh((depth_rate * c_loc + a_rate * s_loc) / EPS_SPEED)
+    axial_flank = -normal * (s_loc + mu * slide * c_loc)
+    tang_flank = normal * (c_loc - mu * slide * s_loc)
+    axial = jnp.where(on_side, -mu * normal * jnp.tanh(depth_rate / EPS_SPEED), axial_flank)
+    tangential = jnp.where(on_side, normal, tang_flank)
+    # The tangential force pushes the tip away from the tooth centre: towards the gap centre.
+    return axial, -side * tangential, normal
+
+
+def wrap(u, period):
+    """u modulo period, into [-period/2, period/2)."""
+    return u - period * jnp.floor(u / period + 0.5)

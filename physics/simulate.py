@@ -1,0 +1,209 @@
+"""Offline simulation of one shift: a manoeuvre drives the knob, a model answers, metrics accumulate.
+
+The same model step the rig renders with is integrated here with a fixed step in `lax.scan`
+(default 0.1 ms). Parameters, the operating point and the manoeuvre's numbers are JAX arguments: a new
+profile of the same kind, a new push force or a new tooth phase reuses the compiled function.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics as metrics_mod
+from .models import MODELS, ModelKind
+from .maneuvers import ForceManeuver, PositionManeuver, RobotManeuver
+
+GEAR_CODES = {"N": 0, "1": 1, "2": 2, "3": 3, "4": 4, "5": 5, "6": 6, "R": 7}
+KNOB_COLUMNS = ("time_s", "knob_position_m", "knob_velocity_m_s", "knob_force_N", "mechanism_force_N")
+
+
+@dataclass(frozen=True)
+class ShiftSetup:
+    """Numbers that start a shift A-B: the plane's gears, where the sleeve starts, the speeds.
+
+    The shift is simulated on one plane whose backward side (-x) carries the old gear and whose forward
+    side (+x) the new one; for gears of different planes this folds the select motion out (the H-gate
+    renderer does the select motion for real).
+    """
+
+    gear_from: str
+    gear_to: str
+    gear_a: int
+    gear_b: int
+    engaged_side: float
+    input_speed: float
+    vehicle_speed: float
+    plane_y: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.gear_from}-{self.gear_to}"
+
+
+def jnp_values(values: dict[str, np.ndarray]) -> dict[str, jax.Array]:
+    return {k: jnp.asarray(v, jnp.float64) for k, v in values.items()}
+
+
+@dataclass(frozen=True)
+class SimInput:
+    """Everything a run needs, as JAX pytrees: model parameters, gate, operating point, setup numbers."""
+
+    kind: str
+    params: dict
+    gate: dict
+    operating: dict
+    setup: ShiftSetup
+    dt: float
+
+
+def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray] | None = None) -> SimInput:
+    """Build the inputs of a run from a profile (and optionally a shift other than its own)."""
+    from profiles import parse_shift
+
+    from .gate_params import GATE_LAYOUTS, LAYOUT_NAMES
+
+    a, b = parse_shift(shift or profile.shift, "--shift")
+    params = dict(profile.parameters)
+    if overrides:
+        params.update(overrides)
+    operating = dict(profile.operating)
+    model = MODELS[profile.kind]
+    layout = GATE_LAYOUTS[LAYOUT_NAMES[int(profile.gate["gate.layout"])]]
+    plane_index = next(i for i, plane in enumerate(layout) if b in plane)
+    home = int(profile.gate["gate.home_plane"])
+    plane_y = (plane_index - home) * float(profile.gate["gate.plane_pitch"])
+    if a == "N":
+        partner = [g for g in layout[plane_index] if g and g != b]
+        gear_a = GEAR_CODES[partner[0]] if partner else 0
+        side, w_in = 0.0, float(operating["operating.neutral_input_speed"])
+        v_vehicle = float(operating["operating.vehicle_speed"])
+    else:
+        gear_a, side = GEAR_CODES[a], -1.0
+        w_in = float(operating["operating.shift_speed"])
+        v_vehicle = model.vehicle_speed_in_gear(params, GEAR_CODES[a], w_in)
+    operating["operating.vehicle_speed"] = np.float64(v_vehicle)
+    setup = ShiftSetup(a, b, gear_a, GEAR_CODES[b], side, w_in, v_vehicle, plane_y)
+    return SimInput(profile.kind, jnp_values(params), jnp_values(profile.gate), jnp_values(operating), setup,
+                    float(profile.limits["limits.model_step"]))
+
+
+def _setup_arrays(setup: ShiftSetup):
+    return jnp.array([setup.gear_a, setup.gear_b, setup.engaged_side, setup.input_speed, setup.vehicle_speed,
+                      setup.plane_y], jnp.float64)
+
+
+@partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position"))
+def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position):
+    model: ModelKind = MODELS[kind]
+    state0 = model.initial_state(params, gate, operating, setup_arr)
+    knob0 = model.knob_start(params, gate, setup_arr)
+    plane_y = setup_arr[5]
+    m_outer = model.outer_mass(params)
+    acc0 = metrics_mod.init(knob0)
+
+    def body(carry, i):
+        state, xk, vk, acc = carry
+        t = i * dt
+        if position:
+            xk, vk, ak = maneuver[0][i], maneuver[1][i], maneuver[2][i]
+        lever = jnp.stack([xk, plane_y, vk, 0.0])
+        state, hand, sig = model.step(params, gate, operating, state, lever, dt)
+        mech = hand[0]
+        if position:
+            knob_force = mech + m_outer * ak
+            xk_next, vk_next = xk, vk
+        else:
+            knob_force = maneuver.applied_force(t, xk, vk)
+            vk_next = vk + (knob_force - mech) / m_outer * dt
+            xk_next = xk + vk_next * dt
+        acc = metrics_mod.update(acc, t, dt, xk, knob_force, sig["phase"], sig["slip_speed_rad_s"],
+                                 sig["dog_axial_force_N"])
+        out = jnp.stack([xk, vk, knob_force, mech] + [sig[name] for name in model.signal_names]) if record else None
+        return (state, xk_next, vk_next, acc), out
+
+    init = (state0, knob0, jnp.zeros(()), acc0)
+    (state, _, _, acc), rows = jax.lax.scan(body, init, jnp.arange(n_steps), unroll=8)
+    return metrics_mod.finish(acc), rows, state
+
+
+@dataclass
+class Trace:
+    """A recorded run: columns by name (one row per model step) and the metrics."""
+
+    columns: dict[str, np.ndarray]
+    metrics: dict[str, float]
+    setup: ShiftSetup
+
+    def write_csv(self, path) -> None:
+        names = list(self.columns)
+        data = np.column_stack([self.columns[n] for n in names])
+        np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+
+
+def default_maneuver(sim: SimInput, kind: str = "robot", push_force_N: float = 80.0):
+    """The manoeuvre of a kind with defaults matched to the profile's travel."""
+    model = MODELS[sim.kind]
+    start = float(model.knob_start(sim.params, sim.gate, _setup_arrays(sim.setup)))
+    end = float(model.knob_end(sim.params, sim.gate))
+    if kind == "robot":
+        return RobotManeuver(start_m=start, target_m=end + 0.02)
+    if kind == "force":
+        return ForceManeuver(push_force_N=push_force_N)
+    raise ValueError(kind)
+
+
+def simulate(sim: SimInput, maneuver, duration_s: float = 1.0, record: bool = True) -> Trace:
+    """Run one shift. `maneuver`: a Force/Robot/PositionManeuver. Returns the trace (if recorded) and metrics."""
+    n_steps = int(round(duration_s / sim.dt))
+    position = isinstance(maneuver, PositionManeuver)
+    man = _position_arrays(maneuver, sim.dt, n_steps) if position else maneuver
+    if position:
+        n_steps = int(man[0].shape[0])
+    m, rows, _ = _run(sim.kind, sim.params, sim.gate, sim.operating, _setup_arrays(sim.setup), man, n_steps,
+                      sim.dt, record, position)
+    metrics = {k: float(v) for k, v in m.items()}
+    columns: dict[str, np.ndarray] = {}
+    if record:
+        rows = np.asarray(rows)
+        columns["time_s"] = sim.dt * np.arange(n_steps)
+        for j, name in enumerate(KNOB_COLUMNS[1:]):
+            columns[name] = rows[:, j]
+        for j, name in enumerate(MODELS[sim.kind].signal_names):
+            columns[name] = rows[:, len(KNOB_COLUMNS) - 1 + j]
+    return Trace(columns, metrics, sim.setup)
+
+
+def _position_arrays(maneuver: PositionManeuver, dt: float, n_max: int):
+    x = np.asarray(maneuver.positions_m, np.float64)
+    v = np.asarray(maneuver.velocities_m_s, np.float64)
+    a = np.gradient(v, dt) if v.size > 1 else np.zeros_like(v)
+    return jnp.asarray(x), jnp.asarray(v), jnp.asarray(a)
+
+
+@partial(jax.jit, static_argnames=("kind", "n_steps"))
+def _run_phases(kind, params, gate, operating, setup_arr, maneuver, phases, n_steps, dt):
+    def one(phase):
+        op = dict(operating)
+        op["operating.tooth_phase"] = phase
+        m, _, _ = _run(kind, params, gate, op, setup_arr, maneuver, n_steps, dt, False, False)
+        return m
+
+    return jax.vmap(one)(phases)
+
+
+def simulate_phases(sim: SimInput, maneuver, phases: np.ndarray, duration_s: float = 1.0) -> dict[str, np.ndarray]:
+    """Metrics of one shift over many initial tooth phases (vmapped). Returns metric -> (n_phases,)."""
+    n_steps = int(round(duration_s / sim.dt))
+    m = _run_phases(sim.kind, sim.params, sim.gate, sim.operating, _setup_arrays(sim.setup), maneuver,
+                    jnp.asarray(phases, jnp.float64), n_steps, sim.dt)
+    return {k: np.asarray(v) for k, v in m.items()}
+
+
+def phase_grid(n: int) -> np.ndarray:
+    """n tooth phases spread evenly over one pitch (seed 001 uses 15)."""
+    return (np.arange(n) + 0.5) / n
