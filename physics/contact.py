@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from . import jaxconfig  # noqa: F401  (float64)
+
 # Smoothing widths. Lengths in m, speeds in m/s or rad/s.
 EPS_LENGTH = 1.0e-7
 EPS_SPEED = 2.0e-3
+# Sliding speed over which tooth-flank friction builds up: explicit stability needs mu N h / (m eps) < 2 for the
+# largest contact force N on the lightest body (the ring); 0.05 m/s keeps that at 1e-4 s for N up to ~1 kN.
+EPS_FLANK_SPEED = 5.0e-2
 
 
 def pos(z, eps=EPS_LENGTH):
@@ -88,10 +93,10 @@ def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, flan
     pen_rate = jnp.where(on_side, -a_rate, (depth_rate - slope * a_rate) * s_loc)
     overlap = step_weight(pen_side, 1e-7)  # 0 once the tip is in the gap (a > thickness)
     normal = jnp.maximum(stiffness * pos(pen) + damping * pen_rate * step_weight(pen), 0.0) * overlap
-    slide = jnp.tanh((depth_rate * c_loc + a_rate * s_loc) / EPS_SPEED)
+    slide = jnp.tanh((depth_rate * c_loc + a_rate * s_loc) / EPS_FLANK_SPEED)
     axial_flank = -normal * (s_loc + mu * slide * c_loc)
     tang_flank = normal * (c_loc - mu * slide * s_loc)
-    axial = jnp.where(on_side, -mu * normal * jnp.tanh(depth_rate / EPS_SPEED), axial_flank)
+    axial = jnp.where(on_side, -mu * normal * jnp.tanh(depth_rate / EPS_FLANK_SPEED), axial_flank)
     tangential = jnp.where(on_side, normal, tang_flank)
     # The tangential force pushes the tip away from the tooth centre: towards the gap centre.
     return axial, -side * tangential, normal

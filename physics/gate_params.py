@@ -1,8 +1,11 @@
 """Parameters of the H-gate (the select axis), shared by both model kinds, SI units at the knob.
 
 The gate places shift planes side by side along the select axis y; the neutral lane runs along
-y at shift travel x = 0. Plane 0 is the leftmost. The layout names the gears of each plane as
-(backward, forward) pairs; `gate.layout` picks one of `GATE_LAYOUTS`.
+y at shift travel x = 0. Plane 0 is the leftmost; y = 0 is the home plane, so plane k sits at
+`y = (k - gate.home_plane) * gate.plane_pitch`. The layout names the gears of each plane as
+(backward, forward) pairs, i.e. the gear at -x and the gear at +x; `gate.layout` picks one of
+`GATE_LAYOUTS`. `physics.gate` turns the layouts into a constant table, so a new layout is one new
+entry here and new data for a compiled model, never a new shape.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 from .params import ParamSet, ParamSpec
 
 MM = ("mm", 1e3)
+N_PER_MM = ("N/mm", 1e-3)
 
 # Each layout: planes left to right, each plane (gear at -x, gear at +x); "" = no gear on that side.
 GATE_LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -34,14 +38,25 @@ GATE_PARAMS = ParamSet(
         _p("gate.home_plane", "1", 1.0, 0.0, float(MAX_PLANES - 1), "plane the neutral-lane spring returns to (0 = leftmost)",
            integer=True, fittable=False),
         _p("gate.plane_pitch", "m", 0.022, 0.01, 0.05, "select travel between neighbouring planes, at the knob", display=MM),
-        _p("gate.shift_travel", "m", 0.055, 0.02, 0.1, "knob travel from neutral to a gear (per plane the same)", display=MM),
-        _p("gate.lane_stiffness", "N/m", 900.0, 0.0, 1.0e4, "neutral-lane spring towards the home plane", display=("N/mm", 1e-3)),
+        _p("gate.shift_travel", "m", 0.055, 0.02, 0.1, "knob travel from neutral to a gear (scaled per plane by "
+           "gate.travel_scale)", display=MM),
+        _p("gate.lane_stiffness", "N/m", 900.0, 0.0, 1.0e4, "neutral-lane spring towards the home plane", display=N_PER_MM),
         _p("gate.lane_preload", "N", 6.0, 0.0, 50.0, "preload of the neutral-lane spring (force to start leaving the home plane)"),
         _p("gate.plane_detent_force", "N", 4.0, 0.0, 30.0, "peak force of the detent that marks each plane in the neutral lane"),
-        _p("gate.reverse_lockout_force", "N", 25.0, 0.0, 100.0, "extra select force needed to enter the reverse plane"),
+        _p("gate.reverse_lockout_force", "N", 25.0, 0.0, 100.0, "extra force needed to enter reverse: on the select axis "
+           "when reverse has a plane of its own, on the shift axis when it shares one"),
         _p("gate.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of gate walls and the interlock (rendered through local impedance)",
-           display=("N/mm", 1e-3)),
+           display=N_PER_MM),
         _p("gate.slot_width", "m", 0.004, 0.001, 0.015, "free select play inside a plane's slot, at the knob", display=MM),
         _p("gate.select_damping", "N s/m", 3.0, 0.0, 100.0, "viscous damping of the select axis"),
+        _p("gate.lane_width", "m", 0.006, 0.002, 0.02, "shift travel either side of the neutral lane before the knob is in a "
+           "plane's slot: where the interlock wall stands between planes and where a slot begins", display=MM),
+        _p("gate.plane_detent_width", "m", 0.008, 0.002, 0.025, "select travel from a plane to the crest of its detent and back "
+           "to zero force (keep below half the pitch so neighbouring detents do not overlap)", display=MM),
+        _p("gate.reverse_lockout_width", "m", 0.004, 0.001, 0.015, "travel over which the reverse lock-out force builds "
+           "before it gives way (over half that travel)", display=MM),
+        _p("gate.select_friction", "N", 1.0, 0.0, 20.0, "Coulomb friction of the select axis"),
+        _p("gate.travel_scale", "1", (1.0, 1.0, 1.0, 1.0), 0.6, 1.5, "knob travel of each plane (0 = leftmost) relative to "
+           "gate.shift_travel; a shift model's positions stretch with it (a reverse plane often throws further)"),
     ),
 )

@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import jaxconfig  # noqa: F401  (float64)
+
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from . import jaxconfig  # noqa: F401  (float64)
+
 NIBBLE_FORCE_N = 20.0
 CLASH_SLIP_RAD_S = 10.0
 START_TRAVEL_M = 0.002

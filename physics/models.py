@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from . import physical
+from . import (
+    jaxconfig,  # noqa: F401  (float64)
+    physical,
+)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from . import jaxconfig  # noqa: F401  (float64)
 from .contact import coulomb, dead_zone, dead_zone_weight, table, tooth_contact, wrap
 
 # State layout.
@@ -30,8 +31,9 @@ TH_RA, W_RA, TH_RB, W_RB = 2, 3, 4, 5
 TH_CS, W_CS = 6, 7
 TH_1, W_1, Q_12, W_2, Q_23, W_3 = 8, 9, 10, 11, 12, 13
 GEAR_A, GEAR_B = 14, 15  # gear codes of the plane's sides (data carried in the state: 0 none, 1..6, 7 R)
-PHASE_A, PHASE_B = 16, 17  # initial dog-tooth phase of each side's gear, fraction of a pitch
-STATE_SIZE = 18
+PHASES = 16  # 7 entries: dog-tooth phase of each gear (1..6, R) at zero shaft angles, fraction of a pitch
+STATE_SIZE = 23
+GOLDEN = 0.6180339887498949
 
 SIGNAL_NAMES = (
     "sleeve_position_m",
@@ -54,7 +56,7 @@ SIGNAL_NAMES = (
 )
 
 RING_LUG_HZ = 800.0  # index-stop (lug) contact frequency on the ring inertia
-RING_LUG_DAMPING_RATIO = 0.3
+RING_LUG_DAMPING_RATIO = 0.2
 CONE_SLIP_EPS = 0.05  # rad/s, regularisation of the cone friction sign
 
 
@@ -63,7 +65,7 @@ def gear_index(code):
     return jnp.clip(code.astype(jnp.int32) - 1, 0, 6)
 
 
-def _side(p, state, s, gear_code, phase, th_r, w_r, w_hub, th_out):
+def _side(p, state, s, gear_code, th_r, w_r, w_hub, th_out):
     """Forces of one synchronizer side s (+1 towards +x, -1 towards -x).
 
     Returns axial force on the sleeve along +x, torque on the ring, torque on the idler gear, torque on
@@ -71,6 +73,7 @@ def _side(p, state, s, gear_code, phase, th_r, w_r, w_hub, th_out):
     """
     present = (gear_code > 0.5).astype(jnp.float64)
     gi = gear_index(gear_code)
+    phase = state[PHASES + gi]
     ratio = p["gearbox.ratios"][gi]
     cones = p["sync.cones"][gi]
     i_cm = p["gearbox.constant_mesh_ratio"]
@@ -192,9 +195,9 @@ def derivatives(p, operating, state, lever):
     half_lash = 0.5 * p["linkage.backlash"]
     link = p["linkage.stiffness"] * dead_zone(d, half_lash) + p["linkage.damping"] * d_rate * dead_zone_weight(d, half_lash)
 
-    ax_a, tr_a, tg_a, th_a, ratio_a, sig_a = _side(p, state, -1.0, state[GEAR_A], state[PHASE_A], state[TH_RA],
+    ax_a, tr_a, tg_a, th_a, ratio_a, sig_a = _side(p, state, -1.0, state[GEAR_A], state[TH_RA],
                                                    state[W_RA], w_hub, th_out)
-    ax_b, tr_b, tg_b, th_b, ratio_b, sig_b = _side(p, state, 1.0, state[GEAR_B], state[PHASE_B], state[TH_RB],
+    ax_b, tr_b, tg_b, th_b, ratio_b, sig_b = _side(p, state, 1.0, state[GEAR_B], state[TH_RB],
                                                    state[W_RB], w_hub, th_out)
 
     travel = p["sync.engaged_travel"]
@@ -266,6 +269,15 @@ def integrate(state, acc, dt):
     return new.at[pos_idx].add(rates * dt)
 
 
+def state_derivative(p, operating, state, lever):
+    """Time derivative of the whole state (continuous form of `integrate`), for linearisation. Shape (STATE_SIZE,)."""
+    acc, _, _ = derivatives(p, operating, state, lever)
+    d = acc
+    for i, v in _VEL_OF_POS:
+        d = d.at[i].set(state[v])
+    return d.at[Q_12].set(state[W_1] - state[W_2]).at[Q_23].set(state[W_2] - state[W_3])
+
+
 def step(p, gate, operating, state, lever, dt):
     """One fixed step of the plane model. Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals)."""
     del gate  # the select axis is added by the H-gate wrapper
@@ -276,17 +288,23 @@ def step(p, gate, operating, state, lever, dt):
 def initial_state(p, operating, gear_a, gear_b, engaged_side, input_speed, vehicle_speed, phase_b):
     """State at the start of a shift on a plane with gears (A at -x, B at +x).
 
-    `engaged_side` -1: in gear A (sleeve at the end stop, its dog teeth aligned); 0: neutral.
-    `input_speed` (rad/s) when the clutch opens; `vehicle_speed` (m/s) sets the output side.
+    `engaged_side` -1: in gear A (sleeve at the end stop, gear A's dog teeth centred on the sleeve teeth);
+    0: neutral. `input_speed` (rad/s) when the clutch opens; `vehicle_speed` (m/s) sets the output side;
+    `phase_b`: gear B's dog-tooth phase (fraction of a pitch); the other gears get phases spread from it by
+    the golden ratio.
     """
     del operating
     w_wheel = vehicle_speed / p["driveline.wheel_radius"]
+    codes = jnp.arange(1.0, 8.0)
+    phases = phase_b + GOLDEN * (codes - gear_b)
+    phases = phases - jnp.floor(phases)
+    phases = jnp.where((codes == gear_a) & (engaged_side < 0.0), 0.0, phases)
     state = jnp.zeros(STATE_SIZE)
     state = state.at[X_S].set(engaged_side * p["sync.engaged_travel"])
     state = state.at[W_CS].set(input_speed / p["gearbox.constant_mesh_ratio"])
     state = state.at[W_1].set(w_wheel).at[W_2].set(w_wheel).at[W_3].set(w_wheel)
     state = state.at[GEAR_A].set(gear_a).at[GEAR_B].set(gear_b)
-    return state.at[PHASE_A].set(0.0).at[PHASE_B].set(phase_b)
+    return state.at[PHASES : PHASES + 7].set(phases)
 
 
 def hub_speed_at(p, vehicle_speed):

@@ -72,7 +72,7 @@ PHYSICAL_PARAMS = ParamSet(
         _p("sync.tip_size", "m", 0.0003, 0.0, 0.002, "flat land half-width (flat) or tip radius (rounded)", display=MM),
         _p("sync.index_travel", "rad", 0.049, 0.01, 0.1, "blocker ring rotation from centred to its index stop (a quarter pitch)",
            display=DEG),
-        _p("sync.ring_inertia", "kg m^2", 7.0e-5, 1.0e-5, 1.0e-3, "blocker ring inertia"),
+        _p("sync.ring_inertia", "kg m^2", 1.2e-4, 1.0e-5, 1.0e-3, "blocker ring inertia"),
         _p("sync.ring_damping", "N m s/rad", 2.0e-3, 0.0, 0.1, "viscous drag of the ring in oil"),
         _p("sync.contact_stiffness", "N/m", 1.0e6, 1.0e4, 1.0e7, "normal stiffness of a tooth contact (kept below the stability bound)"),
         _p("sync.contact_damping", "N s/m", 150.0, 0.0, 2000.0, "normal damping of a tooth contact"),

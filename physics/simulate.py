@@ -14,9 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import jaxconfig  # noqa: F401  (float64)
 from . import metrics as metrics_mod
-from .models import MODELS, ModelKind
 from .maneuvers import ForceManeuver, PositionManeuver, RobotManeuver
+from .models import MODELS, ModelKind
 
 GEAR_CODES = {"N": 0, "1": 1, "2": 2, "3": 3, "4": 4, "5": 5, "6": 6, "R": 7}
 KNOB_COLUMNS = ("time_s", "knob_position_m", "knob_velocity_m_s", "knob_force_N", "mechanism_force_N")
@@ -112,7 +113,7 @@ def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record
         if position:
             xk, vk, ak = maneuver[0][i], maneuver[1][i], maneuver[2][i]
         lever = jnp.stack([xk, plane_y, vk, 0.0])
-        state, hand, sig = model.step(params, gate, operating, state, lever, dt)
+        state_next, hand, sig = model.step(params, gate, operating, state, lever, dt)
         mech = hand[0]
         if position:
             knob_force = mech + m_outer * ak
@@ -123,8 +124,10 @@ def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record
             xk_next = xk + vk_next * dt
         acc = metrics_mod.update(acc, t, dt, xk, knob_force, sig["phase"], sig["slip_speed_rad_s"],
                                  sig["dog_axial_force_N"])
-        out = jnp.stack([xk, vk, knob_force, mech] + [sig[name] for name in model.signal_names]) if record else None
-        return (state, xk_next, vk_next, acc), out
+        out = None
+        if record:
+            out = (jnp.stack([xk, vk, knob_force, mech] + [sig[name] for name in model.signal_names]), state)
+        return (state_next, xk_next, vk_next, acc), out
 
     init = (state0, knob0, jnp.zeros(()), acc0)
     (state, _, _, acc), rows = jax.lax.scan(body, init, jnp.arange(n_steps), unroll=8)
@@ -138,6 +141,7 @@ class Trace:
     columns: dict[str, np.ndarray]
     metrics: dict[str, float]
     setup: ShiftSetup
+    states: np.ndarray | None = None  # (n_steps, state_size): the model state at the start of each step
 
     def write_csv(self, path) -> None:
         names = list(self.columns)
@@ -168,14 +172,15 @@ def simulate(sim: SimInput, maneuver, duration_s: float = 1.0, record: bool = Tr
                       sim.dt, record, position)
     metrics = {k: float(v) for k, v in m.items()}
     columns: dict[str, np.ndarray] = {}
+    states = None
     if record:
-        rows = np.asarray(rows)
+        rows, states = np.asarray(rows[0]), np.asarray(rows[1])
         columns["time_s"] = sim.dt * np.arange(n_steps)
         for j, name in enumerate(KNOB_COLUMNS[1:]):
             columns[name] = rows[:, j]
         for j, name in enumerate(MODELS[sim.kind].signal_names):
             columns[name] = rows[:, len(KNOB_COLUMNS) - 1 + j]
-    return Trace(columns, metrics, sim.setup)
+    return Trace(columns, metrics, sim.setup, states)
 
 
 def _position_arrays(maneuver: PositionManeuver, dt: float, n_max: int):

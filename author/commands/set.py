@@ -1,0 +1,36 @@
+"""`shiftfeel set --rig ID NAME=VALUE...`: change values of a rig's active profile live.
+
+VALUE is in the parameter's SI unit (as in profile files); lists and choice names work too
+(`gate.layout=5+R`). Exit status as for `push`: 0 accepted, 2 invalid here, 3 rejected, 4 no answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from author.rig_client import add_client_arguments, check_updates, client_from_args, parse_assignments, report_lines
+from profiles import wire
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
+    p = subparsers.add_parser(
+        name,
+        help="change parameters of a rig's active profile live",
+        description=__doc__.replace("`", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("assignments", nargs="+", metavar="NAME=VALUE", help="e.g. limits.max_force=150")
+    add_client_arguments(p, rig="wildcard", timeout_s=2.0)
+
+
+def run(args: argparse.Namespace) -> int:
+    updates = parse_assignments(args.assignments)
+    check_updates(updates)
+    wire.encode_params(updates)
+    wire.check_rig_id(args.rig, wildcard=True)
+    with client_from_args(args) as client:
+        result = client.set_params(args.rig, updates, args.timeout)
+        hint = client.unreachable_hint()
+    for line in report_lines(result, args.timeout, hint):
+        print(line)
+    return result.exit_code

@@ -1,0 +1,409 @@
+"""The author's side of Zenoh: push profiles, change live parameters, list rigs, record telemetry, e-stop.
+
+Speaks the contract of `profiles.wire` only; it never imports the runtime.
+
+```python
+with RigClient.open(wire.zenoh_config(connect=["tcp/192.168.1.20:7447"])) as client:
+    for reply in client.push(profiles.resolve_profile("fwd-midsize"), rig="*"):
+        print(reply)
+```
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from zenoh import ext
+
+from physics.params import Problem, check_value
+from physics.registry import MODEL_PARAMS
+from profiles import GEAR_NAMES, Profile, ProfileError, UserError, parse_shift, section_of, wire
+from profiles.model import SECTION_SETS
+
+Reply = wire.Ack | wire.Rejection
+RECORD_SUFFIXES = (".mf4", ".csv")
+MAX_RECORD_S = 3600.0
+"""Longest recording (about 400 MB of records in memory at 1 kHz)."""
+
+
+class NoRigError(UserError):
+    """No rig (or not the named one) answered in time."""
+
+    exit_code = 4
+
+
+@dataclass(frozen=True)
+class RigInfo:
+    """An online rig and its last status (None when none arrived in time)."""
+
+    rig: str
+    status: wire.Status | None
+
+
+@dataclass(frozen=True)
+class PushResult:
+    """Replies to a push or parameter change, and the online rigs that did not answer in time."""
+
+    replies: tuple[Reply, ...]
+    silent: tuple[str, ...]
+
+    @property
+    def exit_code(self) -> int:
+        """0 every answer is an ack, 3 a rig rejected, 4 no answer from some rig (or from any)."""
+        if any(not r.ok for r in self.replies):
+            return 3
+        return 4 if self.silent or not self.replies else 0
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    """What `record` wrote: records kept (sorted by seq, duplicates removed), lost ones counted from seq gaps."""
+
+    path: Path
+    records: int
+    lost: int
+    duplicates: int
+    bad_batches: int
+    first_seq: int
+    last_seq: int
+    duration_s: float
+
+    def __str__(self) -> str:
+        text = (
+            f"recorded {self.records} records (seq {self.first_seq}..{self.last_seq}, {self.duration_s:.3f} s "
+            f"of rig time) to {self.path}; lost {self.lost}"
+        )
+        if self.duplicates:
+            text += f", {self.duplicates} duplicates dropped"
+        if self.bad_batches:
+            text += f", {self.bad_batches} unreadable batches"
+        return text
+
+
+class RigClient:
+    """A Zenoh session that talks to rigs. Use `RigClient.open(config)` as a context manager.
+
+    **Arguments:**
+
+    - `session`: an open Zenoh session; the client closes it only when it opened it (`open`).
+    - `prefix`: key prefix of the rigs (`wire.DEFAULT_PREFIX`).
+    - `endpoints`: where the session connects, only for error messages.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str = wire.DEFAULT_PREFIX, *, endpoints: Iterable[str] = ()):
+        self._session = session
+        self._prefix = wire.check_prefix(prefix)
+        self._endpoints = list(endpoints)
+        self._owns_session = False
+
+    @classmethod
+    def open(cls, config: zenoh.Config, prefix: str = wire.DEFAULT_PREFIX) -> RigClient:
+        """Open a session from a configuration (`wire.zenoh_config` / `wire.config_from_args`)."""
+        client = cls(wire.open_session(config), prefix, endpoints=wire.configured_endpoints(config))
+        client._owns_session = True
+        return client
+
+    def __enter__(self) -> RigClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._owns_session:
+            self._session.close()
+
+    def keys(self, rig: str) -> wire.Keys:
+        return wire.Keys(rig, self._prefix)
+
+    def unreachable_hint(self) -> str:
+        """Why nothing may have answered, when this session has no Zenoh peer or router at all ('' otherwise)."""
+        info = self._session.info
+        if info.peers_zid() or info.routers_zid():
+            return ""
+        where = ", ".join(self._endpoints) or "no endpoint"
+        return f" (no Zenoh node reachable at {where}: nothing listens there, or it refused the credentials)"
+
+    # ------------------------------------------------------------------ queries
+
+    def push(self, profile: Profile, rig: str = "*", timeout_s: float = 2.0) -> PushResult:
+        """Send a validated profile to one rig or every rig (`"*"`); the replies sorted by rig."""
+        return self._query("profile", rig, wire.encode_profile(profile), timeout_s)
+
+    def set_params(self, rig: str, updates: Mapping[str, object], timeout_s: float = 2.0) -> PushResult:
+        """Change values of the active profile of one rig (or `"*"`), checked here first (`check_updates`)."""
+        check_updates(updates)
+        return self._query("params", rig, wire.encode_params(updates), timeout_s)
+
+    def _query(self, op: str, rig: str, payload: bytes, timeout_s: float) -> PushResult:
+        keys = self.keys(rig)
+        replies: dict[str, Reply] = {}
+        extra: list[Reply] = []
+        handler = self._session.get(
+            keys.profile if op == "profile" else keys.params,
+            payload=payload,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=_check_timeout(timeout_s),
+        )
+        for reply in handler:  # ends when every matching rig has answered, or at the timeout
+            if reply.ok is not None:
+                rig_of_key = keys.rig_of(reply.ok.key_expr)
+                payload_of, ok = reply.ok.payload, True
+            elif reply.replier_id is None:  # Zenoh's own "Timeout" error: not a rig's answer
+                continue
+            else:
+                rig_of_key, payload_of, ok = None, reply.err.payload, False
+            try:
+                decoded = wire.decode_reply(payload_of, ok=ok, rig=rig_of_key)
+            except wire.WireError as e:
+                extra.append(wire.Rejection(rig_of_key or "?", op, None, f"unreadable reply: {e}"))
+                continue
+            replies[decoded.rig] = decoded
+        online = self.online(rig, timeout_s=min(timeout_s, 1.0))
+        silent = tuple(r for r in online if r not in replies)
+        if rig != "*" and rig not in replies and rig not in silent:
+            silent = (*silent, rig)
+        return PushResult(tuple(sorted(replies.values(), key=lambda r: r.rig)) + tuple(extra), silent)
+
+    # ------------------------------------------------------------------ discovery and status
+
+    def online(self, rig: str = "*", timeout_s: float = 1.0) -> list[str]:
+        """Ids of the rigs whose liveliness token is present, sorted."""
+        keys = self.keys(rig)
+        found = set()
+        for reply in self._session.liveliness().get(keys.alive, timeout=_check_timeout(timeout_s)):
+            if reply.ok is not None:
+                rig_id = keys.rig_of(reply.ok.key_expr)
+                if rig_id is not None:
+                    found.add(rig_id)
+        return sorted(found)
+
+    def rigs(self, timeout_s: float = 1.0) -> list[RigInfo]:
+        """Online rigs with their last status (late-joiner history of the status publisher)."""
+        deadline = time.monotonic() + _check_timeout(timeout_s)
+        ids = self.online("*", timeout_s)
+        statuses = self.wait_status(ids, lambda s: True, max(0.0, deadline - time.monotonic()))
+        return [RigInfo(r, statuses.get(r)) for r in ids]
+
+    def wait_status(
+        self, rigs: Iterable[str], until: Callable[[wire.Status], bool], timeout_s: float
+    ) -> dict[str, wire.Status]:
+        """The first status of each rig for which `until(status)` holds, waiting at most `timeout_s`.
+
+        The last published status of each rig arrives at once (publisher cache); later ones as published.
+        """
+        wanted = set(rigs)
+        got: dict[str, wire.Status] = {}
+        if not wanted:
+            return got
+        done = threading.Event()
+        lock = threading.Lock()
+        keys = self.keys("*")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                status = wire.Status.from_bytes(sample.payload)
+            except wire.WireError:
+                return
+            if status.rig not in wanted or keys.rig_of(sample.key_expr) != status.rig or not until(status):
+                return
+            with lock:
+                got.setdefault(status.rig, status)
+                if len(got) == len(wanted):
+                    done.set()
+
+        sub = ext.declare_advanced_subscriber(
+            self._session,
+            keys.status,
+            on_sample,
+            history=ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        )
+        try:
+            done.wait(timeout_s)
+        finally:
+            sub.undeclare()
+        with lock:
+            return dict(got)
+
+    # ------------------------------------------------------------------ e-stop
+
+    def estop(
+        self, rig: str = "*", reason: str = "e-stop from the author", timeout_s: float = 1.0
+    ) -> dict[str, wire.Status | None]:
+        """Stop one rig or every rig now, then wait for each online one to report FAULT.
+
+        Returns each online rig's FAULT status, or None where none came within `timeout_s`.
+        """
+        keys = self.keys(rig)
+        self._session.put(
+            keys.estop,
+            wire.encode_estop(reason),
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        online = self.online(rig, timeout_s)
+        faults = self.wait_status(online, lambda s: s.state == "FAULT", timeout_s)
+        return {r: faults.get(r) for r in online}
+
+    # ------------------------------------------------------------------ telemetry
+
+    def record(self, rig: str, seconds: float, out_path: str | Path, timeout_s: float = 1.0) -> RecordSummary:
+        """Record a rig's telemetry for `seconds` into an MF4 (`.mf4`, asammdf) or CSV (`.csv`) file."""
+        wire.check_rig_id(rig)
+        path = Path(out_path)
+        if path.suffix.lower() not in RECORD_SUFFIXES:
+            raise UserError(f"--out {out_path}: the file must end in {' or '.join(RECORD_SUFFIXES)}")
+        if not path.parent.is_dir():
+            raise UserError(f"--out {out_path}: no such directory {path.parent}")
+        if not 0.0 < seconds <= MAX_RECORD_S:
+            raise UserError(f"--seconds {seconds}: must be in (0, {MAX_RECORD_S:g}]")
+        if rig not in self.online(rig, timeout_s):
+            raise NoRigError(f"rig {rig} is not online{self.unreachable_hint()}")
+        chunks: list[np.ndarray] = []
+        bad = [0]
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                chunks.append(wire.decode_telemetry(sample.payload))
+            except wire.WireError:
+                bad[0] += 1
+
+        sub = self._session.declare_subscriber(self.keys(rig).telemetry, on_sample)
+        try:
+            threading.Event().wait(seconds)  # the recording window itself, not a synchronisation
+        finally:
+            sub.undeclare()
+        if not chunks:
+            raise NoRigError(f"rig {rig} sent no telemetry in {seconds:g} s")
+        received = np.concatenate(chunks)
+        lost, duplicates = wire.count_lost(received["seq"])
+        records = received[np.unique(received["seq"], return_index=True)[1]]
+        write_telemetry(records, path, rig)
+        return RecordSummary(
+            path,
+            len(records),
+            lost,
+            duplicates,
+            bad[0],
+            int(records["seq"][0]),
+            int(records["seq"][-1]),
+            float(records["time_s"][-1] - records["time_s"][0]),
+        )
+
+
+def write_telemetry(records: np.ndarray, path: Path, rig: str) -> None:
+    """Write (n,) `wire.TELEMETRY_DTYPE` records: `.mf4` with one channel per field (unit and doc from
+    `wire.TELEMETRY_FIELDS`, master `time_s`), or `.csv` with a header of the field names."""
+    if path.suffix.lower() == ".csv":
+        fmt = [
+            "%d" if np.dtype(f.dtype).kind == "u" else "%.9g" if f.dtype == "<f4" else "%.17g"
+            for f in wire.TELEMETRY_FIELDS
+        ]
+        np.savetxt(path, records, fmt=fmt, delimiter=",", header=",".join(records.dtype.names), comments="")
+        return
+    from asammdf import MDF, Signal  # heavy import, only when writing MF4
+
+    t = records["time_s"]
+    signals = [
+        Signal(records[f.name], t, unit=f.unit, name=f.name, comment=f.doc)
+        for f in wire.TELEMETRY_FIELDS
+        if f.name != "time_s"
+    ]
+    with MDF(version="4.10") as mdf:
+        mdf.append(signals, comment=f"shiftfeel telemetry of rig {rig}")
+        mdf.save(path, overwrite=True)
+
+
+def check_updates(updates: Mapping[str, object]) -> None:
+    """Check live-parameter values locally: each name exists for some model kind and its value fits its
+    range. The rig checks again against its active profile. Raises `ProfileError` listing every problem."""
+    problems: list[Problem] = []
+    for name, value in updates.items():
+        found = [(kind, section) for kind in MODEL_PARAMS if (section := section_of(kind, name)) is not None]
+        if not found:
+            hints = [pset.suggest(name) for pset in (*MODEL_PARAMS.values(), *SECTION_SETS.values())]
+            problems.append(Problem(name, "unknown parameter" + next((h for h in hints if h), "")))
+            continue
+        kind, section = found[0]
+        pset = MODEL_PARAMS[kind] if section == "parameters" else SECTION_SETS[section]
+        if name in pset:
+            problems.extend(check_value(pset[name], value, name)[1])
+        elif name in ("shift", "operating.shift"):
+            try:
+                parse_shift(value)  # type: ignore[arg-type]
+            except ProfileError as e:
+                problems.extend(e.problems)
+        elif value not in GEAR_NAMES:
+            problems.append(Problem(name, f"{json.dumps(value)[:40]} is not one of {' '.join(GEAR_NAMES)}"))
+    if problems:
+        raise ProfileError(problems)
+
+
+def parse_assignments(items: Iterable[str]) -> dict[str, object]:
+    """`NAME=VALUE` arguments to a dict; VALUE is JSON when it parses (`250`, `[0.1, 0.2]`), else text
+    (`rounded`, `2-3`). Raises `UserError` for an item without `=`."""
+    out: dict[str, object] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name.strip():
+            raise UserError(f"{item!r} is not NAME=VALUE (e.g. limits.max_force=150)")
+        try:
+            out[name.strip()] = json.loads(text, parse_constant=_reject_constant)
+        except ValueError:
+            out[name.strip()] = text
+    return out
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(name)
+
+
+def _check_timeout(timeout_s: float) -> float:
+    if not 0.0 < timeout_s <= 60.0:
+        raise UserError(f"--timeout {timeout_s}: must be in (0, 60] s")
+    return float(timeout_s)
+
+
+# ---------------------------------------------------------------------------------------------------- CLI helpers
+
+
+def add_client_arguments(parser: argparse.ArgumentParser, *, rig: str | None, timeout_s: float) -> None:
+    """`--rig` (None: no such option; "wildcard": an id or '*'; "id": an id), `--timeout` and the Zenoh options."""
+    if rig == "wildcard":
+        parser.add_argument("--rig", required=True, metavar="ID", help="rig id, or '*' for every online rig")
+    elif rig == "id":
+        parser.add_argument("--rig", required=True, metavar="ID", help="rig id")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=timeout_s,
+        metavar="S",
+        help=f"seconds to wait for the rigs (default {timeout_s:g})",
+    )
+    wire.add_zenoh_arguments(parser)
+
+
+def client_from_args(args: argparse.Namespace) -> RigClient:
+    """A client on a session configured from the options of `add_client_arguments`."""
+    return RigClient.open(wire.config_from_args(args, "author"), args.prefix)
+
+
+def report_lines(result: PushResult, timeout_s: float, hint: str) -> list[str]:
+    """One line per rig: its ack or reason, then the online rigs that said nothing."""
+    lines = [str(r) for r in result.replies]
+    lines += [f"{r}: no answer within {timeout_s:g} s" for r in result.silent]
+    if not result.replies and not result.silent:
+        lines.append(f"no rig answered within {timeout_s:g} s{hint}")
+    return lines

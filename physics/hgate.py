@@ -1,0 +1,82 @@
+"""The physical model on the whole H-gate: what the rig renders for a `physical` profile.
+
+One sleeve model (`physics.physical`) serves the plane the knob is in: while the knob is in the neutral
+lane and the sleeve is in neutral, the active plane follows the select position and its synchronizer pair
+(gears, cones, ratios) is taken from the gate layout as data; the interlock walls of `physics.gate` keep
+the knob in the lane between planes. The countershaft and the output side are shared by all planes, so
+their speeds are continuous across plane changes: in gear the primary side turns with the output at that
+gear's ratio, out of gear it spins down by drag. The dog-tooth phase of each gear is part of the state
+(seeded from `operating.tooth_phase`), so every engagement meets the teeth where the shafts put them.
+
+State: the plane model's state followed by `PLANE` (active plane index, as a float).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from . import gate as gate_mod
+from . import jaxconfig  # noqa: F401  (float64)
+from . import physical as ph
+from .render import RigModel
+
+PLANE = ph.STATE_SIZE
+STATE_SIZE = ph.STATE_SIZE + 1
+SIGNAL_NAMES = (*ph.SIGNAL_NAMES, "hand_force_y_N", "plane", "vehicle_preset_m_s")
+
+
+def _plane_params(p, gate, plane):
+    """Model parameters seen by the active plane: the lever ratio stretched by the plane's travel scale."""
+    q = dict(p)
+    q["linkage.ratio"] = p["linkage.ratio"] * gate["gate.travel_scale"][plane.astype(jnp.int32)]
+    return q
+
+
+def step(p, gate, operating, state, lever, dt):
+    """One step on the H-gate. Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals)."""
+    x, y, vx, vy = lever[0], lever[1], lever[2], lever[3]
+    presync_start = p["sync.presync_position"][1]
+    free_to_select = (jnp.abs(x) < gate["gate.lane_width"]) & (jnp.abs(state[ph.X_S]) < presync_start)
+    plane = jnp.where(free_to_select, gate_mod.plane_index(gate, y).astype(jnp.float64), state[PLANE])
+    changed = plane != state[PLANE]
+    gear_a, gear_b = gate_mod.plane_gears(gate, plane.astype(jnp.int32))
+    gear_a, gear_b = gear_a.astype(jnp.float64), gear_b.astype(jnp.float64)
+    s = state[: ph.STATE_SIZE]
+    s = s.at[ph.GEAR_A].set(gear_a).at[ph.GEAR_B].set(gear_b)
+    # A new plane's rings start centred and at rest (they float while their sleeve is in neutral).
+    for i in (ph.TH_RA, ph.W_RA, ph.TH_RB, ph.W_RB):
+        s = s.at[i].set(jnp.where(changed, 0.0, s[i]))
+    q = _plane_params(p, gate, plane)
+    s, hand_plane, sig = ph.step(q, gate, operating, s, lever, dt)
+    fx, fy = gate_mod.gate_hand_force(gate, x, y, vx, vy)
+    hand = jnp.stack([hand_plane[0] + fx, fy])
+    signals = dict(sig)
+    signals["hand_force_x_N"] = hand[0]
+    signals["hand_force_y_N"] = hand[1]
+    signals["plane"] = plane
+    signals["vehicle_preset_m_s"] = operating["operating.vehicle_speed"]
+    return jnp.concatenate([s, plane[None]]), hand, signals
+
+
+def initial_state(p, gate, operating):
+    """Rig start: knob and sleeve in neutral in the home plane, the vehicle at its preset speed, the input at idle."""
+    home = gate["gate.home_plane"]
+    gear_a, gear_b = gate_mod.plane_gears(gate, home.astype(jnp.int32))
+    s = ph.initial_state(p, operating, gear_a.astype(jnp.float64), gear_b.astype(jnp.float64), 0.0,
+                         operating["operating.neutral_input_speed"], operating["operating.vehicle_speed"],
+                         operating["operating.tooth_phase"])
+    return jnp.concatenate([s, home[None].astype(jnp.float64)])
+
+
+def from_plane_state(plane_state, plane):
+    """An H-gate state from a one-plane simulation state (for parity checks between simulation and rig)."""
+    return jnp.concatenate([jnp.asarray(plane_state), jnp.asarray([float(plane)])])
+
+
+PHYSICAL_RIG = RigModel(
+    kind="physical",
+    signal_names=SIGNAL_NAMES,
+    state_size=STATE_SIZE,
+    step=step,
+    initial_state=initial_state,
+)

@@ -1,0 +1,152 @@
+"""One renderer for every model kind: a compiled rig tick `(params, state, lever) -> (state, command, signals)`.
+
+A tick advances the model by `tick_s` (default 1 ms) in fixed sub-steps of the profile's `limits.model_step`,
+with the lever moving linearly from its measured state. The command renders, at the measured state, the
+opposite of the hand force, plus the local impedance the drive applies at its own faster rate until the
+next tick: stiffness and damping are `jax.jacfwd` of the hand force with respect to the lever position and
+velocity (clamped to `[0, limits.max_stiffness]` and `>= 0`), so stiff features (end stops, gate walls,
+detent flanks) are rendered by the drive, not by the 1 kHz loop.
+
+Everything a tick needs travels as one flat float64 vector (`pack`), so a new profile or parameter set of
+a compiled kind is only new data: no compilation in the loop, ever.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import jaxconfig  # noqa: F401  (float64)
+from .gate_params import GATE_PARAMS
+from .operating_params import LIMITS_PARAMS, OPERATING_PARAMS
+from .params import ParamSet
+from .registry import MODEL_PARAMS
+
+COMMAND_COLUMNS = ("force_N", "stiffness_N_per_m", "damping_Ns_per_m", "ref_position_m", "ref_velocity_m_s")
+
+
+@dataclass(frozen=True)
+class RigModel:
+    """What a kind must offer to be rendered: a two-axis step on the whole gate and its initial state."""
+
+    kind: str
+    signal_names: tuple[str, ...]
+    state_size: int
+    step: object  # (p, gate, operating, state, lever (4,), dt) -> (state, hand (2,), signals dict)
+    initial_state: object  # (p, gate, operating) -> state
+
+
+def rig_model(kind: str) -> RigModel:
+    if kind == "physical":
+        from .hgate import PHYSICAL_RIG
+
+        return PHYSICAL_RIG
+    if kind == "behavioural":
+        from .behavioural_rig import BEHAVIOURAL_RIG
+
+        return BEHAVIOURAL_RIG
+    raise KeyError(kind)
+
+
+class Renderer:
+    """The compiled tick of one model kind. Build with `compile_renderer(kind)`."""
+
+    def __init__(self, kind: str, tick_s: float = 1.0e-3):
+        self.kind = kind
+        self.tick_s = float(tick_s)
+        self.model = rig_model(kind)
+        self.sets: tuple[ParamSet, ...] = (MODEL_PARAMS[kind], GATE_PARAMS, OPERATING_PARAMS, LIMITS_PARAMS)
+        self.param_size = sum(s.packed_size for s in self.sets)
+        self.state_size = self.model.state_size
+        self.signal_names = tuple(self.model.signal_names)
+        self._tick = jax.jit(self._tick_impl)
+        self._init = jax.jit(self._init_impl)
+
+    # --- data --------------------------------------------------------------------------------------
+    def pack(self, profile) -> np.ndarray:
+        """A profile of this kind as the flat vector the tick reads, float64 (param_size,)."""
+        if profile.kind != self.kind:
+            raise ValueError(f"a {profile.kind} profile cannot be packed for the {self.kind} renderer")
+        parts = (profile.parameters, profile.gate, profile.operating, profile.limits)
+        return np.concatenate([s.pack(v) for s, v in zip(self.sets, parts, strict=True)])
+
+    def _unpack(self, packed):
+        out, i = [], 0
+        for s in self.sets:
+            out.append(s.unpack(packed[i : i + s.packed_size]))
+            i += s.packed_size
+        return out
+
+    # --- compiled functions --------------------------------------------------------------------------
+    def _init_impl(self, packed):
+        p, gate, operating, _ = self._unpack(packed)
+        return self.model.initial_state(p, gate, operating)
+
+    def _tick_impl(self, packed, state, lever):
+        p, gate, operating, limits = self._unpack(packed)
+        n_sub = jnp.maximum(jnp.round(self.tick_s / limits["limits.model_step"]), 1.0)
+        dt = self.tick_s / n_sub
+
+        def hand_at(lv):
+            _, hand, _ = self.model.step(p, gate, operating, state, lv, dt)
+            return hand
+
+        hand0 = hand_at(lever)
+        jac = jax.jacfwd(hand_at)(lever)  # (2, 4): d hand / d [x, y, vx, vy]
+        stiffness = jnp.clip(jnp.stack([jac[0, 0], jac[1, 1]]), 0.0, limits["limits.max_stiffness"])
+        damping = jnp.maximum(jnp.stack([jac[0, 2], jac[1, 3]]), 0.0)
+        max_force = limits["limits.max_force"]
+        force = jnp.clip(-hand0, -max_force, max_force)
+        command = jnp.stack([force, stiffness, damping, lever[:2], lever[2:]], axis=1)
+
+        def sub(i, carry):
+            s, _ = carry
+            lv = lever.at[:2].add(lever[2:] * (i * dt))
+            s, _, sig = self.model.step(p, gate, operating, s, lv, dt)
+            return s, jnp.stack([sig[name] for name in self.signal_names])
+
+        zero_sig = jnp.zeros(len(self.signal_names))
+        state, signals = jax.lax.fori_loop(0, n_sub.astype(jnp.int32), sub, (state, zero_sig))
+        return state, command, signals
+
+    # --- public API ----------------------------------------------------------------------------------
+    def initial_state(self, packed: np.ndarray) -> np.ndarray:
+        return np.asarray(self._init(jnp.asarray(packed)))
+
+    def tick(self, packed, state, lever):
+        """Advance one tick. lever (4,) = [x, y, vx, vy]; returns (state, command (2, 5), signals)."""
+        s, c, sig = self._tick(packed, state, lever)
+        return np.asarray(s), np.asarray(c), np.asarray(sig)
+
+    def tick_device(self, packed, state, lever):
+        """`tick` without the copy back to numpy (for callers that keep the arrays on the device)."""
+        return self._tick(packed, state, lever)
+
+    def warm_up(self, profile) -> None:
+        packed = self.pack(profile)
+        state = self.initial_state(packed)
+        self.tick(packed, state, np.zeros(4))
+
+
+def compile_renderer(kind: str, tick_s: float = 1.0e-3, profile=None) -> Renderer:
+    """A renderer of `kind`, compiled and warmed up once (seconds); `profile` defaults to a library profile."""
+    renderer = Renderer(kind, tick_s)
+    if profile is None:
+        from profiles import library_names, resolve_profile
+
+        name = next(n for n in ["fwd-midsize", "presentation-demo", *library_names()]
+                    if _kind_of(n) == kind)
+        profile = resolve_profile(name)
+    renderer.warm_up(profile)
+    return renderer
+
+
+def _kind_of(name: str) -> str | None:
+    from profiles import library_names, resolve_profile
+
+    if name not in library_names():
+        return None
+    return resolve_profile(name).kind
