@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .gate import FRICTION_SPEED, bump, gate_hand_force, notch, plane_gears, plane_index
+from .gate import FRICTION_SPEED, bump, contact, detent, gate_hand_force, notch, plane_gears, plane_index
 
 jax.config.update("jax_enable_x64", True)
 
@@ -68,18 +68,21 @@ TWO_PI = 2.0 * np.pi
 Values = Mapping[str, jnp.ndarray]
 
 
-def init_state(p: Values, gate: Values, operating: Values, engaged_gear: int) -> jnp.ndarray:
+def init_state(p: Values, gate: Values, operating: Values, engaged_gear: int | jnp.ndarray) -> jnp.ndarray:
     """State (N_STATE,) float64 of a knob at rest in neutral (`engaged_gear` 0) or in gear 1..6 / 7 = R.
 
-    The knob is expected at `physics.gate.gear_position(gate, engaged_gear)`.
+    The knob is expected at `physics.gate.gear_position(gate, engaged_gear)`; `engaged_gear` may be traced.
     """
-    in_gear = engaged_gear != 0
-    state = jnp.zeros(N_STATE, jnp.float64)
-    state = state.at[Q].set(1.0 if in_gear else 0.0)
-    state = state.at[ARMED].set(0.0 if in_gear else 1.0)
-    state = state.at[TOOTH_PHASE].set(operating["operating.tooth_phase"])
-    state = state.at[ENGAGED].set(float(engaged_gear))
-    return state.at[CLICK_ARMED].set(0.0 if in_gear else 1.0)
+    gear = jnp.asarray(engaged_gear, jnp.float64)
+    in_gear = jnp.where(gear != 0.0, 1.0, 0.0)
+    zero = jnp.zeros((), jnp.float64)
+    state = [zero] * N_STATE
+    state[Q] = in_gear
+    state[ARMED] = 1.0 - in_gear
+    state[TOOTH_PHASE] = jnp.asarray(operating["operating.tooth_phase"], jnp.float64)
+    state[ENGAGED] = gear
+    state[CLICK_ARMED] = 1.0 - in_gear
+    return jnp.stack(state)
 
 
 def _per_gear(table: jnp.ndarray, gear: jnp.ndarray) -> jnp.ndarray:
@@ -144,7 +147,7 @@ def step(
     wall_at = jnp.where(released, u_dog, u_sync)
     pen = u - wall_at
     wall_on = has_gear & ~synced & (pen > 0.0)
-    f_wall = jnp.where(wall_on, jnp.maximum(p["sync.wall_stiffness"] * pen + p["sync.wall_damping"] * vu, 0.0), 0.0)
+    f_wall = jnp.where(wall_on, contact(p["sync.wall_stiffness"], p["sync.wall_damping"], pen, vu), 0.0)
 
     # Second bump over the tooth phase.
     gap = p["second_bump.gap_fraction"]
@@ -154,16 +157,15 @@ def step(
 
     engaging = ~is_engaged
     features = (
-        p["detent.neutral_force"] * notch(u / p["detent.neutral_width"])
+        p["detent.neutral_force"] * detent(u / p["detent.neutral_width"])
         + p["presync.force"] * bump((u - free) / p["presync.width"])
         + jnp.where(released & engaging & (u > u_sync), p["release.force"] * jnp.clip(1.0 - (u - u_sync) / w_rel, 0.0, 1.0), 0.0)
         + jnp.where((u > u_sync) & (u < end - w_ig), p["free_fly.drag"] * jnp.clip(vu / FRICTION_SPEED, -1.0, 1.0), 0.0)
         + jnp.where(synced & engaging, f_second, 0.0)
-        - p["detent.in_gear_force"] * notch((end - u) / w_ig)
+        - p["detent.in_gear_force"] * detent((end - u) / w_ig)
         + _table(u, p["curve.position"], p["curve.force"])
     )
-    over = u - end
-    f_end = jnp.where(over > 0.0, jnp.maximum(p["end_stop.stiffness"] * over + p["end_stop.damping"] * vu, 0.0), 0.0)
+    f_end = contact(p["end_stop.stiffness"], p["end_stop.damping"], u - end, vu)
     f_u = fscale * features + f_wall + f_end
     latch = jnp.where(has_gear, p["latch.force"] * notch((jnp.abs(x) - gate["gate.lane_width"]) / p["latch.width"] + 0.5), 0.0)
 

@@ -36,11 +36,11 @@ BEHAVIOURAL_PARAMS = ParamSet(
     (
         # --- detents ---------------------------------------------------------------------------------
         _p("detent.neutral_force", "N", 12.0, 0.0, 80.0, "peak force to push the knob out of neutral"),
-        _p("detent.neutral_width", "m", 0.008, 0.002, 0.03, "travel from neutral over the crest of the neutral detent "
-           "to where it lets go (the crest is half-way)", display=MM),
+        _p("detent.neutral_width", "m", 0.008, 0.002, 0.03, "travel from neutral over which the neutral detent holds "
+           "(its peak a third of the way)", display=MM),
         _p("detent.in_gear_force", "N", 15.0, 0.0, 80.0, "peak force to pull the knob out of gear (and the pull into it)"),
-        _p("detent.in_gear_width", "m", 0.008, 0.002, 0.03, "travel of the in-gear detent before the end stop; the gear "
-           "counts as engaged inside it", display=MM),
+        _p("detent.in_gear_width", "m", 0.008, 0.002, 0.03, "travel before the end stop over which the in-gear detent "
+           "pulls the knob in and holds it (peak a third of the way out); the gear counts as engaged inside it", display=MM),
         # --- towards the synchronizer -------------------------------------------------------------------
         _p("travel.free", "m", 0.008, 0.0, 0.04, "free travel: knob travel from neutral to the start of the pre-sync bump; "
            "back inside it the synchronizer re-arms for the next shift", display=MM),

@@ -8,11 +8,12 @@ the drive renders the opposite.
 Gate features (all of them pure functions of the lever state, no state of their own):
 
 - neutral-lane spring towards the home plane with a preload, built up over the slot play;
-- plane detents: a notch around each plane along y (a valley at the plane, a crest, zero again);
+- plane detents: a groove at each plane along y (`detent`: the force to leave it peaks a third of
+  `gate.plane_detent_width` out and is gone at its end);
 - reverse lock-out: a threshold force that builds over `gate.reverse_lockout_width` and then gives way
   over half that travel: on the select axis, centred half-way to reverse, when reverse has a plane of
   its own; on the shift axis from the slot entry when it shares a plane with a forward gear;
-- walls, as plain penalty springs of `gate.wall_stiffness` (the renderer derives their local
+- walls, as plain penalty springs of `gate.wall_stiffness` with `gate.wall_damping` while pressed (`contact`; the renderer derives their local
   stiffness by `jax.jacfwd` and sends it as local impedance): the interlock wall at
   `|x| = gate.lane_width` while the knob is between planes or in front of a side without a gear,
   the slot walls in y once the knob is inside a slot, and the two ends of the neutral lane. Inside
@@ -41,6 +42,8 @@ REVERSE = GEAR_NAMES.index("R")
 # Velocity over which Coulomb friction builds to its full value (linear, no tanh), m/s. Explicit friction
 # is stable while F_c h / (m v) < 2 (reference/physics.md section 5): 5 N at h = 1e-4 s on 0.2 kg needs v > 1.25 mm/s.
 FRICTION_SPEED = 0.005
+# Penetration over which a wall's damping builds up (Hunt-Crossley-like), m.
+CONTACT_DEPTH = 0.0005
 
 
 def _gear_code(name: str) -> int:
@@ -70,9 +73,24 @@ def _layout_tables() -> tuple[np.ndarray, ...]:
 LAYOUT_GEARS, LAYOUT_PLANES, REVERSE_PLANE, REVERSE_SIDE, REVERSE_ALONE = _layout_tables()
 
 
+def contact(stiffness: jnp.ndarray, damping: jnp.ndarray, depth: jnp.ndarray, speed: jnp.ndarray) -> jnp.ndarray:
+    """Penalty force (N, >= 0) of a wall pressed `depth` m deep at `speed` m/s inwards; zero when not pressed.
+
+    The damping builds up over the first CONTACT_DEPTH of penetration, so a contact starts without a force step."""
+    grip = jnp.clip(depth / CONTACT_DEPTH, 0.0, 1.0)
+    return jnp.where(depth > 0.0, jnp.maximum(stiffness * depth + damping * grip * speed, 0.0), 0.0)
+
+
+def detent(r: jnp.ndarray) -> jnp.ndarray:
+    """A detent groove over `r` in [0, 1] from its bottom (r = 0) to the land beyond (r = 1), zero outside:
+    the force to climb out rises at once (slope 27/4), peaks at 1 at r = 1/3 and falls smoothly to zero."""
+    inside = (r > 0.0) & (r < 1.0)
+    return jnp.where(inside, 6.75 * r * (1.0 - r) * (1.0 - r), 0.0)
+
+
 def notch(r: jnp.ndarray) -> jnp.ndarray:
-    """A detent notch over `r` in [0, 1], zero outside: force peaks at 1 near r = 0.21, crosses zero at 0.5
-    (the crest) and pulls on to the next valley at r = 1 with the opposite sign. Net work over the notch is zero."""
+    """A latch notch over `r` in [0, 1], zero outside: the force peaks at 1 near r = 0.21, crosses zero at the
+    crest (r = 0.5) and pulls on into the valley at r = 1 with the opposite sign; its net work is zero."""
     inside = (r > 0.0) & (r < 1.0)
     return jnp.where(inside, 6.0 * np.sqrt(3.0) * r * (1.0 - r) * (1.0 - 2.0 * r), 0.0)
 
@@ -181,12 +199,13 @@ def gate_hand_force(
     between = in_slot_x & off_plane & ~lane_end
     x_wall = in_slot_x & (~has_slot | (between & (px < py)))
     y_wall = lane_end | (between & has_slot & (py <= px))
-    fx = jnp.where(x_wall, kw * px * sx, 0.0)
-    fy = jnp.where(y_wall, kw * py * sy, 0.0)
+    cw = gate["gate.wall_damping"]
+    fx = jnp.where(x_wall, contact(kw, cw, px, vx * sx) * sx, 0.0)
+    fy = jnp.where(y_wall, contact(kw, cw, py, vy * sy) * sy, 0.0)
 
     # Neutral-lane spring with its preload taken up over the slot play, and the plane detents.
     fy = fy + gate["gate.lane_preload"] * jnp.clip(y / half, -1.0, 1.0) + gate["gate.lane_stiffness"] * y
-    fy = fy + gate["gate.plane_detent_force"] * sy * notch(ady / gate["gate.plane_detent_width"])
+    fy = fy + gate["gate.plane_detent_force"] * sy * detent(ady / gate["gate.plane_detent_width"])
 
     # Reverse lock-out: across the lane half-way to a plane of its own, or at the entry of its shared slot.
     r_plane = jnp.asarray(REVERSE_PLANE)[layout]

@@ -47,12 +47,13 @@ GATE_PARAMS = ParamSet(
            "when reverse has a plane of its own, on the shift axis when it shares one"),
         _p("gate.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of gate walls and the interlock (rendered through local impedance)",
            display=N_PER_MM),
+        _p("gate.wall_damping", "N s/m", 60.0, 0.0, 1000.0, "damping of gate walls and the interlock while pressed"),
         _p("gate.slot_width", "m", 0.004, 0.001, 0.015, "free select play inside a plane's slot, at the knob", display=MM),
         _p("gate.select_damping", "N s/m", 3.0, 0.0, 100.0, "viscous damping of the select axis"),
         _p("gate.lane_width", "m", 0.006, 0.002, 0.02, "shift travel either side of the neutral lane before the knob is in a "
            "plane's slot: where the interlock wall stands between planes and where a slot begins", display=MM),
-        _p("gate.plane_detent_width", "m", 0.008, 0.002, 0.025, "select travel from a plane to the crest of its detent and back "
-           "to zero force (keep below half the pitch so neighbouring detents do not overlap)", display=MM),
+        _p("gate.plane_detent_width", "m", 0.008, 0.002, 0.025, "select travel either side of a plane over which its detent acts "
+           "(peak at a third of it; keep it below half the pitch)", display=MM),
         _p("gate.reverse_lockout_width", "m", 0.004, 0.001, 0.015, "travel over which the reverse lock-out force builds "
            "before it gives way (over half that travel)", display=MM),
         _p("gate.select_friction", "N", 1.0, 0.0, 20.0, "Coulomb friction of the select axis"),

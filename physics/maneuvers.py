@@ -1,7 +1,9 @@
 """Offline drivers of the knob: what moves the lever in a simulation.
 
 - `PositionManeuver`: the knob follows a time series (what the rig does: the hand moves, the model answers).
-- `ForceManeuver`: a knob force ramped up in `ramp_s` and held; the knob (outer mass) moves under it.
+- `ForceManeuver`: a knob force ramped up in `ramp_s` and held; the knob (outer mass) moves under it. Like a
+  hand (or a throttled shift cylinder) the push fades with knob speed, to zero at `free_speed_m_s`, so the
+  knob does not slam through neutral; whenever the knob is held (blocking) the force is the full push.
 - `RobotManeuver`: the open-loop robot driver of shift-quality testing (seed 001): an actuator with a
   trapezoidal velocity profile pushes the knob through a spring-damper; spring rate and speed set the
   force level.
@@ -25,14 +27,20 @@ from . import jaxconfig  # noqa: F401  (float64)
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class ForceManeuver:
-    """Constant knob force after a linear ramp. push_force_N: N (+ towards the target gear), ramp_s: s."""
+    """Constant knob force after a linear ramp, fading with forward knob speed.
+
+    push_force_N: N (+ towards the target gear); ramp_s: s; free_speed_m_s: knob speed at which the push
+    has faded to zero (a hand cannot push harder than it can follow).
+    """
 
     push_force_N: jax.Array | float = 80.0
     ramp_s: jax.Array | float = 0.02
+    free_speed_m_s: jax.Array | float = 0.4
 
     def applied_force(self, t, x, v):
-        del x, v
-        return self.push_force_N * jnp.clip(t / self.ramp_s, 0.0, 1.0)
+        del x
+        fade = jnp.clip(1.0 - v / self.free_speed_m_s, 0.0, 1.0)
+        return self.push_force_N * jnp.clip(t / self.ramp_s, 0.0, 1.0) * fade
 
 
 @jax.tree_util.register_dataclass

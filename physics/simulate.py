@@ -98,8 +98,11 @@ def _setup_arrays(setup: ShiftSetup):
                       setup.plane_y], jnp.float64)
 
 
-@partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position"))
-def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position):
+UNROLL = 8  # scan unrolling of the simulation loop (measured: see tests/benchmarks/simulate.py)
+
+
+@partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position", "unroll"))
+def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position, unroll=UNROLL):
     model: ModelKind = MODELS[kind]
     state0 = model.initial_state(params, gate, operating, setup_arr)
     knob0 = model.knob_start(params, gate, setup_arr)
@@ -130,7 +133,7 @@ def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record
         return (state_next, xk_next, vk_next, acc), out
 
     init = (state0, knob0, jnp.zeros(()), acc0)
-    (state, _, _, acc), rows = jax.lax.scan(body, init, jnp.arange(n_steps), unroll=8)
+    (state, _, _, acc), rows = jax.lax.scan(body, init, jnp.arange(n_steps), unroll=unroll)
     return metrics_mod.finish(acc), rows, state
 
 
