@@ -47,13 +47,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import jaxconfig  # noqa: F401  (float64)
 from .gate import FRICTION_SPEED, bump, contact, detent, gate_hand_force, notch, plane_gears, plane_index
-
-jax.config.update("jax_enable_x64", True)
 
 # State vector layout.
 Q, ARMED, TOOTH_PHASE, ENGAGED, ENGINE_PHASE, GRIND_PHASE, CLICK_ARMED, CLICK_ENVELOPE, CLICK_PHASE = range(9)
@@ -61,6 +59,10 @@ N_STATE = 9
 STATE_NAMES = (
     "sync_progress", "armed", "tooth_phase", "engaged_gear", "engine_phase", "grind_phase", "click_armed",
     "click_envelope", "click_phase",
+)  # fmt: skip
+SIGNAL_NAMES = (
+    "engaged_gear", "target_gear", "plane", "phase", "slip_speed", "sync_progress", "blocking_force", "tooth_phase",
+    "second_bump_size",
 )  # fmt: skip
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 TWO_PI = 2.0 * np.pi
@@ -159,7 +161,9 @@ def step(
     features = (
         p["detent.neutral_force"] * detent(u / p["detent.neutral_width"])
         + p["presync.force"] * bump((u - free) / p["presync.width"])
-        + jnp.where(released & engaging & (u > u_sync), p["release.force"] * jnp.clip(1.0 - (u - u_sync) / w_rel, 0.0, 1.0), 0.0)
+        + jnp.where(
+            released & engaging & (u > u_sync), p["release.force"] * jnp.clip(1.0 - (u - u_sync) / w_rel, 0.0, 1.0), 0.0
+        )
         + jnp.where((u > u_sync) & (u < end - w_ig), p["free_fly.drag"] * jnp.clip(vu / FRICTION_SPEED, -1.0, 1.0), 0.0)
         + jnp.where(synced & engaging, f_second, 0.0)
         - p["detent.in_gear_force"] * detent((end - u) / w_ig)
@@ -167,7 +171,9 @@ def step(
     )
     f_end = contact(p["end_stop.stiffness"], p["end_stop.damping"], u - end, vu)
     f_u = fscale * features + f_wall + f_end
-    latch = jnp.where(has_gear, p["latch.force"] * notch((jnp.abs(x) - gate["gate.lane_width"]) / p["latch.width"] + 0.5), 0.0)
+    latch = jnp.where(
+        has_gear, p["latch.force"] * notch((jnp.abs(x) - gate["gate.lane_width"]) / p["latch.width"] + 0.5), 0.0
+    )
 
     # Vibrations: phases in cycles, frequencies capped.
     f_max = p["effects.max_frequency"]
@@ -214,19 +220,19 @@ def step(
         ]
     )
 
-    phase = jnp.select(
-        [
-            is_engaged & (vu < -FRICTION_SPEED) & (u >= end - w_ig) & (u < end),
-            is_engaged,
+    leaving = is_engaged & (vu < -FRICTION_SPEED) & (u >= end - w_ig) & (u < end)
+    phase = jnp.where(
+        is_engaged,
+        jnp.where(leaving, 1.0, 8.0),
+        jnp.where(
             in_free,
-            ~released & (u <= u_sync),
-            ~released,
-            u < u_sync + w_rel,
-            u < u_dog,
-            u < end - w_ig,
-        ],
-        [jnp.float64(c) for c in (1, 8, 2, 3, 4, 5, 6, 7)],
-        jnp.float64(8),
+            2.0,
+            jnp.where(
+                ~released,
+                jnp.where(u <= u_sync, 3.0, 4.0),
+                jnp.where(u < u_sync + w_rel, 5.0, jnp.where(u < u_dog, 6.0, jnp.where(u < end - w_ig, 7.0, 8.0))),
+            ),
+        ),
     )
     signals = {
         "engaged_gear": engaged_new,

@@ -31,6 +31,8 @@ def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:
     return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
 
 
+# One row per parameter, as in physics/physical_params.py.
+# fmt: off
 BEHAVIOURAL_PARAMS = ParamSet(
     "behavioural",
     (
@@ -108,3 +110,4 @@ BEHAVIOURAL_PARAMS = ParamSet(
         _p("gear.slip_scale", "1", _ONES, 0.0, 5.0, "factor on sync.slip_speed for shifts into 1 2 3 4 5 6 R"),
     ),
 )
+# fmt: on

@@ -2,12 +2,14 @@
 
 Contacts are penalty springs with a smoothed onset (`pos`), so gradients flow, while the force once in
 contact is the plain spring-damper force: the contact impulse stays that of the stiff contact.
-Everything here is elementwise and cheap (square roots and one tanh; no exp/log), because it runs
-10 000 times per simulated second.
+Everything here is elementwise and cheap: square roots and divisions only (no tanh, exp or log, which run
+as scalar library calls in float64 and dominate a batched step), because it runs 10 000 times per simulated
+second and vmapped over thousands of tooth phases.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from . import jaxconfig  # noqa: F401  (float64)
@@ -40,29 +42,36 @@ def dead_zone_weight(d, half_width, eps=EPS_LENGTH):
     return step_weight(d - half_width, eps) + step_weight(-d - half_width, eps)
 
 
+def smooth_sign(z):
+    """A smooth sign with unit slope at 0, z / sqrt(1 + z^2): like tanh, but a vectorised square root."""
+    return z * jax.lax.rsqrt(1.0 + z * z)
+
+
 def coulomb(force, velocity, v_eps=EPS_SPEED):
     """Regularised Coulomb friction opposing `velocity` (explicitly stable while F h / (m v_eps) < 2)."""
-    return force * jnp.tanh(velocity / v_eps)
+    return force * smooth_sign(velocity / v_eps)
 
 
 def table(knots_x, knots_f, x):
     """Piecewise-linear table f(x), held constant outside the knots. Shapes: (n,), (n,), () -> ().
 
-    Written as a sum of clipped ramps so that it vectorises and differentiates in knots_f cheaply.
+    Written as clipped ramps times the segment slopes, contracted by a matrix product (several times faster on
+    the CPU than a summing reduction, and linear in knots_f); `x` may be an array, then the result has its shape.
     """
     dx = knots_x[1:] - knots_x[:-1]
     slopes = (knots_f[1:] - knots_f[:-1]) / dx
+    x = jnp.asarray(x)[..., None]
     ramps = jnp.clip(x, knots_x[:-1], knots_x[1:]) - knots_x[:-1]
-    return knots_f[0] + jnp.sum(slopes * ramps)
+    return knots_f[0] + ramps @ slopes
 
 
-def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, flank_angle, mu, tip_land, tip_radius,
+def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, cot_flank, mu, tip_land, tip_radius,
                   stiffness, damping):
     """Contact of a sleeve tooth tip with a row of chamfered teeth (blocker ring or dog teeth).
 
     Geometry in the unrolled pitch circle: the sleeve tip is a point, the opposing teeth are roofs of
-    half-width `thickness` (sleeve plus opposing half-thicknesses) with flanks at `flank_angle` from the
-    shaft axis, a flat land of half-width `tip_land` and a tip radius `tip_radius`; below the roof they
+    half-width `thickness` (sleeve plus opposing half-thicknesses) with flanks at an angle from the shaft
+    axis whose cotangent is `cot_flank`, a flat land of half-width `tip_land` and a tip radius `tip_radius`; below the roof they
     have side faces parallel to the axis.
 
     **Arguments:**
@@ -81,7 +90,7 @@ def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, flan
     a_rate = -side * offset_rate
     run = pos(a - tip_land, 1e-9)
     root = jnp.sqrt(run * run + tip_radius * tip_radius + 1e-12)
-    cot = 1.0 / jnp.tan(flank_angle)
+    cot = cot_flank
     z = (root - tip_radius) * cot  # axial depth of the roof surface at a
     slope = run / root * cot  # dz/da = cot(local flank angle)
     norm = jnp.sqrt(1.0 + slope * slope)
@@ -93,10 +102,10 @@ def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, flan
     pen_rate = jnp.where(on_side, -a_rate, (depth_rate - slope * a_rate) * s_loc)
     overlap = step_weight(pen_side, 1e-7)  # 0 once the tip is in the gap (a > thickness)
     normal = jnp.maximum(stiffness * pos(pen) + damping * pen_rate * step_weight(pen), 0.0) * overlap
-    slide = jnp.tanh((depth_rate * c_loc + a_rate * s_loc) / EPS_FLANK_SPEED)
+    slide = smooth_sign((depth_rate * c_loc + a_rate * s_loc) / EPS_FLANK_SPEED)
     axial_flank = -normal * (s_loc + mu * slide * c_loc)
     tang_flank = normal * (c_loc - mu * slide * s_loc)
-    axial = jnp.where(on_side, -mu * normal * jnp.tanh(depth_rate / EPS_FLANK_SPEED), axial_flank)
+    axial = jnp.where(on_side, -mu * normal * smooth_sign(depth_rate / EPS_FLANK_SPEED), axial_flank)
     tangential = jnp.where(on_side, normal, tang_flank)
     # The tangential force pushes the tip away from the tooth centre: towards the gap centre.
     return axial, -side * tangential, normal

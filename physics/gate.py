@@ -13,8 +13,9 @@ Gate features (all of them pure functions of the lever state, no state of their 
 - reverse lock-out: a threshold force that builds over `gate.reverse_lockout_width` and then gives way
   over half that travel: on the select axis, centred half-way to reverse, when reverse has a plane of
   its own; on the shift axis from the slot entry when it shares a plane with a forward gear;
-- walls, as plain penalty springs of `gate.wall_stiffness` with `gate.wall_damping` while pressed (`contact`; the renderer derives their local
-  stiffness by `jax.jacfwd` and sends it as local impedance): the interlock wall at
+- walls, as plain penalty springs of `gate.wall_stiffness` with `gate.wall_damping` while pressed
+  (`contact`; the renderer derives their local stiffness by `jax.jacfwd` and sends it as local
+  impedance): the interlock wall at
   `|x| = gate.lane_width` while the knob is between planes or in front of a side without a gear,
   the slot walls in y once the knob is inside a slot, and the two ends of the neutral lane. Inside
   the region between two slots (only reachable by pushing into a wall) the wall of the shallower
@@ -29,13 +30,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import jaxconfig  # noqa: F401  (float64)
 from .gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES, MAX_PLANES
-
-jax.config.update("jax_enable_x64", True)
 
 GEAR_NAMES = ("N", "1", "2", "3", "4", "5", "6", "R")
 REVERSE = GEAR_NAMES.index("R")

@@ -30,6 +30,8 @@ def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:
     return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
 
 
+# One row per parameter, as in physics/physical_params.py.
+# fmt: off
 GATE_PARAMS = ParamSet(
     "gate",
     (
@@ -61,3 +63,4 @@ GATE_PARAMS = ParamSet(
            "gate.shift_travel; a shift model's positions stretch with it (a reverse plane often throws further)"),
     ),
 )
+# fmt: on

@@ -33,7 +33,7 @@ def _plane_params(p, gate, plane):
 
 
 def step(p, gate, operating, state, lever, dt):
-    """One step on the H-gate. Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals)."""
+    """One step on the H-gate; `p` = `physical.prepare(params)`. Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals)."""
     x, y, vx, vy = lever[0], lever[1], lever[2], lever[3]
     presync_start = p["sync.presync_position"][1]
     free_to_select = (jnp.abs(x) < gate["gate.lane_width"]) & (jnp.abs(state[ph.X_S]) < presync_start)
@@ -77,6 +77,7 @@ PHYSICAL_RIG = RigModel(
     kind="physical",
     signal_names=SIGNAL_NAMES,
     state_size=STATE_SIZE,
+    prepare=ph.prepare,
     step=step,
     initial_state=initial_state,
 )

@@ -89,7 +89,7 @@ def update(acc, t, dt, knob_x, force, phase, slip, dog_force):
         "clash_slip": jnp.where(dog_now, jnp.maximum(acc["clash_slip"], jnp.abs(slip)),
                                 acc["clash_slip"]),
         "t_start": jnp.where(moved, jnp.minimum(acc["t_start"], t), acc["t_start"]),
-        "t_end": jnp.where(phase == 8.0, jnp.minimum(acc["t_end"], t), acc["t_end"]),
+        "t_end": jnp.where((phase == 8.0) & (acc["t_start"] < t), jnp.minimum(acc["t_end"], t), acc["t_end"]),
         "knob_start": acc["knob_start"],
         "knob_end": knob_x,
         "detent_out": jnp.where(phase == 1.0, jnp.maximum(acc["detent_out"], force), acc["detent_out"]),

@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from . import jaxconfig  # noqa: F401  (float64)
-from .contact import coulomb, dead_zone, dead_zone_weight, table, tooth_contact, wrap
+from .contact import coulomb, dead_zone, dead_zone_weight, smooth_sign, table, tooth_contact, wrap
 
 # State layout.
 X_S, V_S = 0, 1
@@ -58,6 +58,10 @@ SIGNAL_NAMES = (
 RING_LUG_HZ = 800.0  # index-stop (lug) contact frequency on the ring inertia
 RING_LUG_DAMPING_RATIO = 0.2
 CONE_SLIP_EPS = 0.05  # rad/s, regularisation of the cone friction sign
+CONTACT_FORCE_THRESHOLD = 5.0  # N, a tooth contact counts as loaded above this
+SYNC_SLIP_THRESHOLD = 1.0  # rad/s, synchronization counts as reached below this slip
+POINTED_TIP_RADIUS = 2.0e-5  # m, the smoothing radius of a "pointed" tip
+SIDES = (-1.0, 1.0)  # side A (gear at -x), side B (gear at +x)
 
 
 def gear_index(code):
@@ -65,100 +69,56 @@ def gear_index(code):
     return jnp.clip(code.astype(jnp.int32) - 1, 0, 6)
 
 
-def _side(p, state, s, gear_code, th_r, w_r, w_hub, th_out):
-    """Forces of one synchronizer side s (+1 towards +x, -1 towards -x).
+def _tip(shape, size):
+    """Flat land half-width and tip radius of a tip shape code (0 pointed, 1 flat, 2 rounded)."""
+    return jnp.where(shape == 1.0, size, 0.0), jnp.where(shape == 2.0, size, POINTED_TIP_RADIUS)
 
-    Returns axial force on the sleeve along +x, torque on the ring, torque on the idler gear, torque on
-    the hub, plus signals.
+
+def prepare(p):
+    """Parameters plus the constants derived from them, computed once per run instead of once per step.
+
+    The result is what `derivatives` and `step` read; derived entries start with an underscore.
     """
-    present = (gear_code > 0.5).astype(jnp.float64)
-    gi = gear_index(gear_code)
-    phase = state[PHASES + gi]
-    ratio = p["gearbox.ratios"][gi]
-    cones = p["sync.cones"][gi]
-    i_cm = p["gearbox.constant_mesh_ratio"]
+    c = dict(p)
     r_b = p["sync.blocker_radius"]
-    pitch = 2.0 * jnp.pi * r_b / p["sync.teeth"]
-    xi = s * state[X_S]  # travel towards this side's gear
-    xi_rate = s * state[V_S]
-    k, c = p["sync.contact_stiffness"], p["sync.contact_damping"]
-
-    shape = p["sync.tip_shape"]
-    land = jnp.where(shape == 1.0, p["sync.tip_size"], 0.0)
-    radius = jnp.where(shape == 2.0, p["sync.tip_size"], 2.0e-5)
-    # Blocker ring chamfers: the ring's gap centre sits on the sleeve tooth at ring angle 0.
-    ring_ax, ring_tan, _ = tooth_contact(
-        xi - p["sync.blocker_travel"], xi_rate, -r_b * th_r, -r_b * w_r, pitch, p["sync.tooth_thickness"],
-        p["sync.chamfer_angle"], p["sync.flank_mu"], land, radius, k, c,
-    )
-    presync = table(p["sync.presync_position"], p["sync.presync_force"], xi)
-    ring_press = -ring_ax + presync  # axial force pressing the ring on the cone, N (>= 0)
-
-    # Cone friction: static above dynamic near zero slip (a smooth rational blend), sign regularised.
-    w_gear = state[W_CS] * i_cm / ratio
-    slip = w_gear - w_hub
-    mu = p["sync.cone_mu"] * (1.0 + (p["sync.cone_mu_static_ratio"] - 1.0)
-                              / (1.0 + (slip / p["sync.cone_stick_speed"]) ** 2))
-    cone = cones * mu * ring_press * p["sync.cone_radius"] / jnp.sin(p["sync.cone_half_angle"])
-    cone_torque = cone * jnp.tanh(slip / CONE_SLIP_EPS) * present  # on the ring, from the gear
-
-    # Engagement (dog) teeth: the gear angle relative to the hub, modulo the pitch (seed 001's remainder).
-    rel_angle = state[TH_CS] * i_cm / ratio - th_out
-    offset = wrap(-(r_b * rel_angle + phase * pitch), pitch)
-    dshape = p["sync.dog_tip_shape"]
-    dland = jnp.where(dshape == 1.0, p["sync.dog_tip_size"], 0.0)
-    dradius = jnp.where(dshape == 2.0, p["sync.dog_tip_size"], 2.0e-5)
-    dog_ax, dog_tan, _ = tooth_contact(
-        xi - p["sync.dog_travel"], xi_rate, offset, -r_b * slip, pitch, p["sync.dog_tooth_thickness"],
-        p["sync.dog_chamfer_angle"], p["sync.flank_mu"], dland, dradius, k, c,
-    )
-
-    # Ring index stops (lugs in the hub) and drag.
+    c["_pitch"] = 2.0 * jnp.pi * r_b / p["sync.teeth"]
+    land, radius = _tip(p["sync.tip_shape"], p["sync.tip_size"])
+    dland, dradius = _tip(p["sync.dog_tip_shape"], p["sync.dog_tip_size"])
+    # Contact rows: ring A, ring B, dog A, dog B.
+    two = jnp.ones(2)
+    c["_thickness"] = jnp.concatenate([two * p["sync.tooth_thickness"], two * p["sync.dog_tooth_thickness"]])
+    c["_cot"] = jnp.concatenate([two / jnp.tan(p["sync.chamfer_angle"]), two / jnp.tan(p["sync.dog_chamfer_angle"])])
+    c["_land"] = jnp.concatenate([two * land, two * dland])
+    c["_radius"] = jnp.concatenate([two * radius, two * dradius])
+    c["_travel"] = jnp.concatenate([two * p["sync.blocker_travel"], two * p["sync.dog_travel"]])
+    c["_cone_gain"] = p["sync.cone_mu"] * p["sync.cone_radius"] / jnp.sin(p["sync.cone_half_angle"])
     lug_k = p["sync.ring_inertia"] * (2.0 * jnp.pi * RING_LUG_HZ) ** 2
-    lug_c = 2.0 * RING_LUG_DAMPING_RATIO * jnp.sqrt(lug_k * p["sync.ring_inertia"])
-    gap = p["sync.index_travel"]
-    lug = -lug_k * dead_zone(th_r, gap) - lug_c * w_r * dead_zone_weight(th_r, gap)
-    ring_drag = -p["sync.ring_damping"] * w_r
-
-    axial = s * (ring_ax + dog_ax - presync) * present
-    # `tooth_contact` returns the tangential force on the sleeve along +offset (+u in the hub frame);
-    # the ring's and the gear's teeth get the reaction.
-    ring_torque = (cone_torque - ring_tan * r_b + lug + ring_drag) * present
-    gear_torque = (-cone_torque - dog_tan * r_b) * present
-    hub_torque = (-(lug + ring_drag) + (ring_tan + dog_tan) * r_b) * present
-    signals = {
-        "gear_speed": w_gear,
-        "slip": slip,
-        "cone_torque": cone_torque,
-        "ring_axial": -ring_ax * present,
-        "dog_axial": -dog_ax * present,
-        "presync": presync * present,
-        "in_gear": (xi > p["sync.dog_travel"] + 0.5 * (p["sync.engaged_travel"] - p["sync.dog_travel"])) & (present > 0),
-        "phase": _phase(p, xi, -ring_ax, -dog_ax, slip, th_r, present),
-    }
-    return axial, ring_torque, gear_torque, hub_torque, ratio, signals
+    c["_lug_k"] = lug_k
+    c["_lug_c"] = 2.0 * RING_LUG_DAMPING_RATIO * jnp.sqrt(lug_k * p["sync.ring_inertia"])
+    j1, k1, j3 = driveline_constants(p)
+    c["_j1"], c["_k1"], c["_j3"] = j1, k1, j3
+    c["_j_cs"] = p["gearbox.primary_inertia"] * p["gearbox.constant_mesh_ratio"] ** 2
+    c["_prepared"] = jnp.ones(())
+    return c
 
 
-CONTACT_FORCE_THRESHOLD = 5.0  # N, a tooth contact counts as loaded above this
-SYNC_SLIP_THRESHOLD = 1.0  # rad/s, synchronization counts as reached below this slip
-
-
-def _phase(p, xi, ring_force, dog_force, slip, ring_angle, present):
+def _phase(c, xi, ring_force, dog_force, slip, ring_angle, present):
     """Shift phase 1..8 of reference/physics.md section 2, seen from one side's synchronizer (0 if absent).
 
     From the side's own sleeve travel `xi` and contact forces: 2 neutral free travel, 3 pre-synchronization
     (strut zone and approach to the chamfers, ring indexed, no chamfer load), 4 blocking (chamfer loaded, slip
     above the threshold), 5 ring turn-back (chamfer loaded at low slip), 6 free fly (ring turned back or
-    passed, no load), 7 engagement (dog tips reached, not yet through), 8 final travel. Phase 1 (leaving the old gear) is assigned by the caller from the other side.
+    passed, no load), 7 engagement (dog tips reached, not yet through), 8 final travel. Phase 1 (leaving the
+    old gear) is assigned by the caller from the other side.
     """
-    presync_start = p["sync.presync_position"][1]
-    ring_through = p["sync.blocker_travel"] + p["sync.tooth_thickness"] / jnp.tan(p["sync.chamfer_angle"])
-    dog_through = p["sync.dog_travel"] + p["sync.dog_tooth_thickness"] / jnp.tan(p["sync.dog_chamfer_angle"])
+    presync_start = c["sync.presync_position"][1]
+    ring_through = c["sync.blocker_travel"] + c["sync.tooth_thickness"] * c["_cot"][0]
+    dog_through = c["sync.dog_travel"] + c["sync.dog_tooth_thickness"] * c["_cot"][2]
     loaded = ring_force > CONTACT_FORCE_THRESHOLD
-    turned_back = jnp.abs(ring_angle) < 0.5 * p["sync.index_travel"]
-    free = (xi > ring_through) | ((xi > p["sync.blocker_travel"]) & turned_back)
+    turned_back = jnp.abs(ring_angle) < 0.5 * c["sync.index_travel"]
+    free = (xi > ring_through) | ((xi > c["sync.blocker_travel"]) & turned_back)
     phase = jnp.select(
-        [xi >= dog_through, (xi >= p["sync.dog_travel"]) | (dog_force > CONTACT_FORCE_THRESHOLD),
+        [xi >= dog_through, (xi >= c["sync.dog_travel"]) | (dog_force > CONTACT_FORCE_THRESHOLD),
          loaded & (jnp.abs(slip) > SYNC_SLIP_THRESHOLD), loaded, free, xi > presync_start],
         [8.0, 7.0, 4.0, 5.0, 6.0, 3.0],
         2.0,
@@ -177,111 +137,161 @@ def driveline_constants(p):
     return j1, k1, j3
 
 
-def derivatives(p, operating, state, lever):
+def derivatives(c, operating, state, lever):
     """Accelerations of every degree of freedom and the signals, for a knob state `lever` (4,).
 
-    Returns `(acc, hand_force_x, signals)` where `acc` holds, at the velocity indices of the state, the
-    time derivative of that velocity (all other entries 0).
+    `c` is `prepare(params)`. Both synchronizers are computed at once as vectors over the sides (A, B) and
+    their four tooth contacts (ring A, ring B, dog A, dog B) in one call, which keeps the step cheap.
+    Returns `(acc, hand_force_x, signals)` where `acc` holds, at the velocity indices of the state, the time
+    derivative of that velocity (all other entries 0).
     """
     x_k, v_k = lever[0], lever[2]
-    ratio = p["linkage.ratio"]
-    fd = p["driveline.final_drive"]
+    ratio = c["linkage.ratio"]
+    fd = c["driveline.final_drive"]
     w_hub = state[W_1] * fd
     th_out = state[TH_1] * fd
+    r_b = c["sync.blocker_radius"]
+    pitch = c["_pitch"]
+    i_cm = c["gearbox.constant_mesh_ratio"]
 
     # Spring-damper-backlash element between the outer linkage (at the sleeve) and the inner mass.
     d = x_k / ratio - state[X_S]
     d_rate = v_k / ratio - state[V_S]
-    half_lash = 0.5 * p["linkage.backlash"]
-    link = p["linkage.stiffness"] * dead_zone(d, half_lash) + p["linkage.damping"] * d_rate * dead_zone_weight(d, half_lash)
+    half_lash = 0.5 * c["linkage.backlash"]
+    link = c["linkage.stiffness"] * dead_zone(d, half_lash) + c["linkage.damping"] * d_rate * dead_zone_weight(d, half_lash)
 
-    ax_a, tr_a, tg_a, th_a, ratio_a, sig_a = _side(p, state, -1.0, state[GEAR_A], state[TH_RA],
-                                                   state[W_RA], w_hub, th_out)
-    ax_b, tr_b, tg_b, th_b, ratio_b, sig_b = _side(p, state, 1.0, state[GEAR_B], state[TH_RB],
-                                                   state[W_RB], w_hub, th_out)
+    # Both synchronizers, as vectors over the sides (A, B).
+    side = jnp.array(SIDES)
+    gears = jnp.stack([state[GEAR_A], state[GEAR_B]])
+    present = (gears > 0.5).astype(jnp.float64)
+    gi = gear_index(gears)
+    # Per-gear tables read through one-hot weights instead of gathers: vectorises under vmap.
+    pick = (gi[:, None] == jnp.arange(7)[None, :]).astype(jnp.float64)  # (2, 7)
+    gear_ratio = pick @ c["gearbox.ratios"]
+    phase = pick @ state[PHASES : PHASES + 7]
+    th_r = jnp.stack([state[TH_RA], state[TH_RB]])
+    w_r = jnp.stack([state[W_RA], state[W_RB]])
+    xi = side * state[X_S]
+    xi_rate = side * state[V_S]
+    w_gear = state[W_CS] * i_cm / gear_ratio
+    slip = w_gear - w_hub
+    rel_angle = state[TH_CS] * i_cm / gear_ratio - th_out
+    dog_offset = wrap(-(r_b * rel_angle + phase * pitch), pitch)
 
-    travel = p["sync.engaged_travel"]
-    end_stop = -p["inner.end_stop_stiffness"] * dead_zone(state[X_S], travel)
-    f_sleeve = (link + table(p["inner.detent_position"], p["inner.detent_force"], state[X_S])
-                - p["inner.damping"] * state[V_S] - coulomb(p["inner.friction"], state[V_S], 5.0e-3)
-                + ax_a + ax_b + end_stop)
+    axial, tangential, _ = tooth_contact(
+        jnp.concatenate([xi, xi]) - c["_travel"],
+        jnp.concatenate([xi_rate, xi_rate]),
+        jnp.concatenate([-r_b * th_r, dog_offset]),
+        jnp.concatenate([-r_b * w_r, -r_b * slip]),
+        pitch, c["_thickness"], c["_cot"], c["sync.flank_mu"], c["_land"], c["_radius"],
+        c["sync.contact_stiffness"], c["sync.contact_damping"],
+    )
+    ring_ax, dog_ax = axial[:2], axial[2:]
+    ring_tan, dog_tan = tangential[:2], tangential[2:]
+    presync = table(c["sync.presync_position"], c["sync.presync_force"], xi)
+    ring_press = -ring_ax + presync  # axial force pressing each ring on its cone, N
 
-    i_cm = p["gearbox.constant_mesh_ratio"]
-    j_cs = p["gearbox.primary_inertia"] * i_cm * i_cm
+    # Cone friction: static above dynamic near zero slip (a smooth rational blend), sign regularised.
+    cones = pick @ c["sync.cones"]
+    mu_blend = 1.0 + (c["sync.cone_mu_static_ratio"] - 1.0) / (1.0 + (slip / c["sync.cone_stick_speed"]) ** 2)
+    cone_torque = cones * c["_cone_gain"] * mu_blend * ring_press * smooth_sign(slip / CONE_SLIP_EPS) * present
+
+    # Ring index stops (lugs in the hub) and drag.
+    gap = c["sync.index_travel"]
+    lug = -c["_lug_k"] * dead_zone(th_r, gap) - c["_lug_c"] * w_r * dead_zone_weight(th_r, gap)
+    ring_drag = -c["sync.ring_damping"] * w_r
+    # `tooth_contact` returns the tangential force on the sleeve along +offset (+u in the hub frame);
+    # the ring's and the gear's teeth get the reaction.
+    ring_torque = (cone_torque - ring_tan * r_b + lug + ring_drag) * present
+    gear_torque = (-cone_torque - dog_tan * r_b) * present
+    hub_torque = jnp.sum((-(lug + ring_drag) + (ring_tan + dog_tan) * r_b) * present)
+    sync_axial = jnp.sum(side * (ring_ax + dog_ax - presync) * present)
+
+    travel = c["sync.engaged_travel"]
+    end_stop = -c["inner.end_stop_stiffness"] * dead_zone(state[X_S], travel)
+    f_sleeve = (link + table(c["inner.detent_position"], c["inner.detent_force"], state[X_S])
+                - c["inner.damping"] * state[V_S] - coulomb(c["inner.friction"], state[V_S], 5.0e-3)
+                + sync_axial + end_stop)
+
     w_in = state[W_CS] * i_cm
-    drag = i_cm * (coulomb(p["gearbox.drag_torque"], w_in, 1.0) + p["gearbox.drag_viscous"] * w_in)
-    t_cs = tg_a * i_cm / ratio_a + tg_b * i_cm / ratio_b - drag
+    drag = i_cm * (coulomb(c["gearbox.drag_torque"], w_in, 1.0) + c["gearbox.drag_viscous"] * w_in)
+    t_cs = jnp.sum(gear_torque * i_cm / gear_ratio) - drag
 
-    j1, k1, j3 = driveline_constants(p)
-    r = p["driveline.wheel_radius"]
-    t12 = k1 * state[Q_12] + p["driveline.halfshaft_damping"] * (state[W_1] - state[W_2])
-    t23 = p["driveline.tyre_stiffness"] * state[Q_23] + p["driveline.tyre_damping"] * (state[W_2] - state[W_3])
+    r = c["driveline.wheel_radius"]
+    t12 = c["_k1"] * state[Q_12] + c["driveline.halfshaft_damping"] * (state[W_1] - state[W_2])
+    t23 = c["driveline.tyre_stiffness"] * state[Q_23] + c["driveline.tyre_damping"] * (state[W_2] - state[W_3])
     preset = operating["operating.vehicle_speed"] / r
-    hold = coulomb(p["driveline.hold_torque"], state[W_3] - preset, p["driveline.hold_slip_speed"])
-    resist = coulomb(p["driveline.resistance_force"] * r, state[W_3], 0.1)
+    hold = coulomb(c["driveline.hold_torque"], state[W_3] - preset, c["driveline.hold_slip_speed"])
+    resist = coulomb(c["driveline.resistance_force"] * r, state[W_3], 0.1)
 
-    acc = jnp.zeros(STATE_SIZE)
-    acc = acc.at[V_S].set(f_sleeve / p["inner.mass"])
-    acc = acc.at[W_RA].set(tr_a / p["sync.ring_inertia"])
-    acc = acc.at[W_RB].set(tr_b / p["sync.ring_inertia"])
-    acc = acc.at[W_CS].set(t_cs / j_cs)
-    acc = acc.at[W_1].set(((th_a + th_b) * fd - t12) / j1)
-    acc = acc.at[W_2].set((t12 - t23) / p["driveline.wheel_inertia"])
-    acc = acc.at[W_3].set((t23 - hold - resist) / j3)
+    zero = jnp.zeros(())
+    ring_acc = ring_torque / c["sync.ring_inertia"]
+    # Accelerations at the velocity indices, zero elsewhere; built by stacking (no scatter in the hot loop).
+    acc = jnp.concatenate([
+        jnp.stack([zero, f_sleeve / c["inner.mass"], zero, ring_acc[0], zero, ring_acc[1], zero, t_cs / c["_j_cs"],
+                   zero, (hub_torque * fd - t12) / c["_j1"], zero, (t12 - t23) / c["driveline.wheel_inertia"], zero,
+                   (t23 - hold - resist) / c["_j3"]]),
+        jnp.zeros(STATE_SIZE - 14),
+    ])
 
-    hand = (link / (ratio * p["linkage.efficiency"])
-            - table(p["linkage.outer_detent_position"], p["linkage.outer_detent_force"], x_k)
-            + p["linkage.outer_damping"] * v_k + coulomb(p["linkage.outer_friction"], v_k, 1.0e-2))
-    engaged = jnp.where(sig_b["in_gear"], state[GEAR_B], jnp.where(sig_a["in_gear"], state[GEAR_A], 0.0))
+    hand = (link / (ratio * c["linkage.efficiency"])
+            - table(c["linkage.outer_detent_position"], c["linkage.outer_detent_force"], x_k)
+            + c["linkage.outer_damping"] * v_k + coulomb(c["linkage.outer_friction"], v_k, 1.0e-2))
+    half_in = c["sync.dog_travel"] + 0.5 * (travel - c["sync.dog_travel"])
+    in_gear = (xi > half_in) & (present > 0.5)
+    engaged = jnp.where(in_gear[1], gears[1], jnp.where(in_gear[0], gears[0], 0.0))
     # The phase of the shift towards B; leaving gear A is phase 1 while the sleeve is still in its dog teeth.
-    leaving = -state[X_S] > p["sync.dog_travel"]
-    phase = jnp.where(leaving & (state[GEAR_A] > 0.5), 1.0, sig_b["phase"])
+    phase_b = _phase(c, xi[1], -ring_ax[1], -dog_ax[1], slip[1], th_r[1], present[1])
+    shift_phase = jnp.where((xi[0] > c["sync.dog_travel"]) & (present[0] > 0.5), 1.0, phase_b)
     signals = {
         "sleeve_position_m": state[X_S],
         "sleeve_velocity_m_s": state[V_S],
         "countershaft_speed_rad_s": state[W_CS],
-        "gear_speed_rad_s": sig_b["gear_speed"],
-        "other_gear_speed_rad_s": sig_a["gear_speed"],
+        "gear_speed_rad_s": w_gear[1],
+        "other_gear_speed_rad_s": w_gear[0],
         "hub_speed_rad_s": w_hub,
-        "slip_speed_rad_s": sig_b["slip"],
-        "cone_torque_Nm": sig_b["cone_torque"],
-        "ring_axial_force_N": sig_b["ring_axial"],
-        "dog_axial_force_N": sig_b["dog_axial"],
-        "presync_force_N": sig_b["presync"],
+        "slip_speed_rad_s": slip[1],
+        "cone_torque_Nm": cone_torque[1],
+        "ring_axial_force_N": -ring_ax[1] * present[1],
+        "dog_axial_force_N": -dog_ax[1] * present[1],
+        "presync_force_N": presync[1] * present[1],
         "linkage_force_N": link,
         "ring_angle_rad": state[TH_RB],
         "vehicle_speed_m_s": state[W_3] * r,
         "engaged_gear": engaged,
-        "phase": phase,
+        "phase": shift_phase,
         "hand_force_x_N": hand,
     }
     return acc, hand, signals
 
 
-_VEL_OF_POS = ((X_S, V_S), (TH_RA, W_RA), (TH_RB, W_RB), (TH_CS, W_CS), (TH_1, W_1))
+def _rates(v):
+    """Position rates of the first 14 state entries from the (new) velocities: d(position) = velocity, the twists
+    d(q12) = w1 - w2, d(q23) = w2 - w3, velocities themselves 0 (they were updated by the accelerations)."""
+    zero = jnp.zeros(())
+    return jnp.stack([v[V_S], zero, v[W_RA], zero, v[W_RB], zero, v[W_CS], zero, v[W_1], zero,
+                      v[W_1] - v[W_2], zero, v[W_2] - v[W_3], zero])
 
 
 def integrate(state, acc, dt):
     """Semi-implicit (symplectic) Euler: velocities first, then positions and twists with the new velocities."""
     new = state + acc * dt
-    pos_idx = jnp.array([i for i, _ in _VEL_OF_POS] + [Q_12, Q_23])
-    rates = jnp.stack([new[v] for _, v in _VEL_OF_POS] + [new[W_1] - new[W_2], new[W_2] - new[W_3]])
-    return new.at[pos_idx].add(rates * dt)
+    return new + jnp.concatenate([_rates(new) * dt, jnp.zeros(STATE_SIZE - 14)])
 
 
 def state_derivative(p, operating, state, lever):
     """Time derivative of the whole state (continuous form of `integrate`), for linearisation. Shape (STATE_SIZE,)."""
-    acc, _, _ = derivatives(p, operating, state, lever)
-    d = acc
-    for i, v in _VEL_OF_POS:
-        d = d.at[i].set(state[v])
-    return d.at[Q_12].set(state[W_1] - state[W_2]).at[Q_23].set(state[W_2] - state[W_3])
+    acc, _, _ = derivatives(prepare(p), operating, state, lever)
+    return acc + jnp.concatenate([_rates(state), jnp.zeros(STATE_SIZE - 14)])
 
 
-def step(p, gate, operating, state, lever, dt):
-    """One fixed step of the plane model. Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals)."""
+def step(c, gate, operating, state, lever, dt):
+    """One fixed step of the plane model. `c` = `prepare(params)`.
+
+    Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals).
+    """
     del gate  # the select axis is added by the H-gate wrapper
-    acc, hand_x, signals = derivatives(p, operating, state, lever)
+    acc, hand_x, signals = derivatives(c, operating, state, lever)
     return integrate(state, acc, dt), jnp.stack([hand_x, 0.0]), signals
 
 

@@ -35,7 +35,8 @@ class RigModel:
     kind: str
     signal_names: tuple[str, ...]
     state_size: int
-    step: object  # (p, gate, operating, state, lever (4,), dt) -> (state, hand (2,), signals dict)
+    prepare: object  # (p) -> what step reads (params plus derived constants)
+    step: object  # (prepared p, gate, operating, state, lever (4,), dt) -> (state, hand (2,), signals dict)
     initial_state: object  # (p, gate, operating) -> state
 
 
@@ -87,6 +88,7 @@ class Renderer:
 
     def _tick_impl(self, packed, state, lever):
         p, gate, operating, limits = self._unpack(packed)
+        p = self.model.prepare(p)
         n_sub = jnp.maximum(jnp.round(self.tick_s / limits["limits.model_step"]), 1.0)
         dt = self.tick_s / n_sub
 

@@ -17,7 +17,7 @@ import numpy as np
 from . import jaxconfig  # noqa: F401  (float64)
 from . import metrics as metrics_mod
 from .maneuvers import ForceManeuver, PositionManeuver, RobotManeuver
-from .models import MODELS, ModelKind
+from .models import ModelKind, model_kind
 
 GEAR_CODES = {"N": 0, "1": 1, "2": 2, "3": 3, "4": 4, "5": 5, "6": 6, "R": 7}
 KNOB_COLUMNS = ("time_s", "knob_position_m", "knob_velocity_m_s", "knob_force_N", "mechanism_force_N")
@@ -40,6 +40,9 @@ class ShiftSetup:
     input_speed: float
     vehicle_speed: float
     plane_y: float
+    plane_y_old: float
+    side_old: float
+    side_new: float
 
     @property
     def name(self) -> str:
@@ -73,11 +76,18 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
     if overrides:
         params.update(overrides)
     operating = dict(profile.operating)
-    model = MODELS[profile.kind]
+    model = model_kind(profile.kind)
     layout = GATE_LAYOUTS[LAYOUT_NAMES[int(profile.gate["gate.layout"])]]
-    plane_index = next(i for i, plane in enumerate(layout) if b in plane)
     home = int(profile.gate["gate.home_plane"])
-    plane_y = (plane_index - home) * float(profile.gate["gate.plane_pitch"])
+    pitch = float(profile.gate["gate.plane_pitch"])
+
+    def place(gear):
+        k = next(i for i, plane in enumerate(layout) if gear in plane)
+        return (k - home) * pitch, (-1.0 if layout[k][0] == gear else 1.0)
+
+    plane_y, side_new = place(b)
+    plane_y_old, side_old = place(a) if a != "N" else (plane_y, 0.0)
+    plane_index = next(i for i, plane in enumerate(layout) if b in plane)
     if a == "N":
         partner = [g for g in layout[plane_index] if g and g != b]
         gear_a = GEAR_CODES[partner[0]] if partner else 0
@@ -87,15 +97,17 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
         gear_a, side = GEAR_CODES[a], -1.0
         w_in = float(operating["operating.shift_speed"])
         v_vehicle = model.vehicle_speed_in_gear(params, GEAR_CODES[a], w_in)
+        if v_vehicle is None:
+            v_vehicle = float(operating["operating.vehicle_speed"])
     operating["operating.vehicle_speed"] = np.float64(v_vehicle)
-    setup = ShiftSetup(a, b, gear_a, GEAR_CODES[b], side, w_in, v_vehicle, plane_y)
+    setup = ShiftSetup(a, b, gear_a, GEAR_CODES[b], side, w_in, v_vehicle, plane_y, plane_y_old, side_old, side_new)
     return SimInput(profile.kind, jnp_values(params), jnp_values(profile.gate), jnp_values(operating), setup,
                     float(profile.limits["limits.model_step"]))
 
 
 def _setup_arrays(setup: ShiftSetup):
     return jnp.array([setup.gear_a, setup.gear_b, setup.engaged_side, setup.input_speed, setup.vehicle_speed,
-                      setup.plane_y], jnp.float64)
+                      setup.plane_y, setup.plane_y_old, setup.side_old, setup.side_new], jnp.float64)
 
 
 UNROLL = 8  # scan unrolling of the simulation loop (measured: see tests/benchmarks/simulate.py)
@@ -103,8 +115,9 @@ UNROLL = 8  # scan unrolling of the simulation loop (measured: see tests/benchma
 
 @partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position", "unroll"))
 def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position, unroll=UNROLL):
-    model: ModelKind = MODELS[kind]
+    model: ModelKind = model_kind(kind)
     state0 = model.initial_state(params, gate, operating, setup_arr)
+    prepared = model.prepare(params)
     knob0 = model.knob_start(params, gate, setup_arr)
     plane_y = setup_arr[5]
     m_outer = model.outer_mass(params)
@@ -116,7 +129,8 @@ def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record
         if position:
             xk, vk, ak = maneuver[0][i], maneuver[1][i], maneuver[2][i]
         lever = jnp.stack([xk, plane_y, vk, 0.0])
-        state_next, hand, sig = model.step(params, gate, operating, state, lever, dt)
+        extra = (setup_arr,) if model.needs_setup else ()
+        state_next, hand, sig = model.step(prepared, gate, operating, state, lever, dt, *extra)
         mech = hand[0]
         if position:
             knob_force = mech + m_outer * ak
@@ -154,7 +168,7 @@ class Trace:
 
 def default_maneuver(sim: SimInput, kind: str = "robot", push_force_N: float = 80.0):
     """The manoeuvre of a kind with defaults matched to the profile's travel."""
-    model = MODELS[sim.kind]
+    model = model_kind(sim.kind)
     start = float(model.knob_start(sim.params, sim.gate, _setup_arrays(sim.setup)))
     end = float(model.knob_end(sim.params, sim.gate))
     if kind == "robot":
@@ -181,7 +195,7 @@ def simulate(sim: SimInput, maneuver, duration_s: float = 1.0, record: bool = Tr
         columns["time_s"] = sim.dt * np.arange(n_steps)
         for j, name in enumerate(KNOB_COLUMNS[1:]):
             columns[name] = rows[:, j]
-        for j, name in enumerate(MODELS[sim.kind].signal_names):
+        for j, name in enumerate(model_kind(sim.kind).signal_names):
             columns[name] = rows[:, len(KNOB_COLUMNS) - 1 + j]
     return Trace(columns, metrics, sim.setup, states)
 
