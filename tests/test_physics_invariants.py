@@ -90,7 +90,7 @@ def test_blocking_does_not_depend_on_push_force(ideal, angle_deg, blocks):
 
 def test_synchronizers_of_a_plane_mirror_each_other(ideal):
     sim = sim_input(ideal, "1-2")
-    p, op = sim.params, sim.operating
+    p, op = ph.prepare(sim.params), sim.operating
     rng = np.random.default_rng(3)
     for _ in range(20):
         s = np.array(ph.initial_state(p, op, 1.0, 2.0, 0.0, 300.0, 7.0, 0.3))
