@@ -19,6 +19,11 @@ COMMANDS: dict[str, str] = {
     "simulate": "author.commands.simulate",
     "params": "author.commands.params",
     "validate": "author.commands.validate",
+    "push": "author.commands.push",
+    "rigs": "author.commands.rigs",
+    "set": "author.commands.set",
+    "record": "author.commands.record",
+    "estop": "author.commands.estop",
 }
 
 

@@ -20,6 +20,7 @@ EPS_SPEED = 2.0e-3
 # Sliding speed over which tooth-flank friction builds up: explicit stability needs mu N h / (m eps) < 2 for the
 # largest contact force N on the lightest body (the ring); 0.05 m/s keeps that at 1e-4 s for N up to ~1 kN.
 EPS_FLANK_SPEED = 5.0e-2
+CORNER_BLEND = 2.0e-5  # m, penetration difference over which a contact turns from a flank to a side face
 
 
 def pos(z, eps=EPS_LENGTH):
@@ -97,16 +98,19 @@ def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, cot_
     s_loc, c_loc = 1.0 / norm, slope / norm  # sin, cos of the local flank angle
     pen_flank = (depth - z) * s_loc
     pen_side = thickness - a
-    on_side = (pen_side < pen_flank) & (depth > z)
-    pen = jnp.where(on_side, pen_side, pen_flank)
-    pen_rate = jnp.where(on_side, -a_rate, (depth_rate - slope * a_rate) * s_loc)
+    # Below the roof the tip meets the side face; at the corner between roof and side the contact normal turns
+    # from the flank's to the side's over CORNER_BLEND of penetration difference, so the force stays continuous.
+    w_side = step_weight(pen_flank - pen_side, CORNER_BLEND) * step_weight(depth - z, CORNER_BLEND)
+    pen = pen_side * w_side + pen_flank * (1.0 - w_side)
+    pen_rate = -a_rate * w_side + (depth_rate - slope * a_rate) * s_loc * (1.0 - w_side)
     overlap = step_weight(pen_side, 1e-7)  # 0 once the tip is in the gap (a > thickness)
     normal = jnp.maximum(stiffness * pos(pen) + damping * pen_rate * step_weight(pen), 0.0) * overlap
     slide = smooth_sign((depth_rate * c_loc + a_rate * s_loc) / EPS_FLANK_SPEED)
     axial_flank = -normal * (s_loc + mu * slide * c_loc)
     tang_flank = normal * (c_loc - mu * slide * s_loc)
-    axial = jnp.where(on_side, -mu * normal * smooth_sign(depth_rate / EPS_FLANK_SPEED), axial_flank)
-    tangential = jnp.where(on_side, normal, tang_flank)
+    axial_side = -mu * normal * smooth_sign(depth_rate / EPS_FLANK_SPEED)
+    axial = axial_side * w_side + axial_flank * (1.0 - w_side)
+    tangential = normal * w_side + tang_flank * (1.0 - w_side)
     # The tangential force pushes the tip away from the tooth centre: towards the gap centre.
     return axial, -side * tangential, normal
 

@@ -85,8 +85,10 @@ def check_value(spec: ParamSpec, raw: object, field_name: str | None = None) -> 
         if raw not in spec.choices:
             return None, [Problem(where, f"{raw!r} is not one of {', '.join(spec.choices)}")]
         raw = float(spec.choices.index(raw))
-    if isinstance(raw, bool) or raw is None:
-        return None, [Problem(where, f"expected a number, got {type(raw).__name__}")]
+    if isinstance(raw, bool) or raw is None or isinstance(raw, str | bytes):
+        return None, [Problem(where, f"expected {_expected(spec)}, got {_short(raw)}")]
+    if isinstance(raw, list | tuple) and any(isinstance(v, bool | str | bytes) or v is None for v in raw):
+        return None, [Problem(where, f"expected {_expected(spec)}, got {_short(raw)}")]
     try:
         value = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError):

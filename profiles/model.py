@@ -91,7 +91,7 @@ class Profile:
         for name, value in updates.items():
             section = section_of(self.kind, name)
             if section is None:
-                raise ProfileError([Problem(f"{where} {name}", f"unknown parameter{self.param_set.suggest(name)}")])
+                raise ProfileError([Problem(f"{where} {name}", f"unknown parameter{_suggest_any(self.kind, name)}")])
             key = name.removeprefix("operating.") if name in _OPERATING_TEXT else name
             data[section][key] = value
         return parse_profile(data)
@@ -111,6 +111,14 @@ def section_of(kind: str, name: str) -> str | None:
     if name in _OPERATING_TEXT:
         return "operating"
     return None
+
+
+def _suggest_any(kind: str, name: str) -> str:
+    import difflib
+
+    names = [*MODEL_PARAMS[kind].names, *(n for pset in SECTION_SETS.values() for n in pset.names), *_OPERATING_TEXT]
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
 def parse_shift(text: str, field_name: str = "operating.shift") -> tuple[str, str]:
