@@ -1,0 +1,737 @@
+"""Rig node and author client over REAL Zenoh sessions on 127.0.0.1 (free ports), with an in-memory backend.
+
+The backend below holds profiles in memory and makes telemetry records at 1 kHz of wall-clock time; the
+loop-process backend of the runtime plugs into the same `RigBackend` protocol.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import profiles
+from author import cli
+from author.rig_client import RigClient, check_updates, parse_assignments
+from physics.registry import MODEL_PARAMS
+from profiles import Profile, ProfileError, UserError, wire
+from profiles.model import SECTION_SETS
+from runtime.zenoh_rig import RigNode
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = ROOT / "runtime" / "config"
+RIG = "rig-a"
+HOSTILE = settings(deadline=None, database=None, suppress_health_check=list(HealthCheck))
+
+
+class MemoryBackend:
+    """A `RigBackend` that keeps profiles in memory and makes one telemetry record per ms of wall time."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.estopped = threading.Event()
+        self.reset()
+
+    def reset(self) -> None:
+        with self._lock:
+            self.active: Profile | None = None
+            self.loaded: list[str] = []
+            self.state = "RUNNING"
+            self.faults: list[str] = []
+            self.estopped.clear()
+            self._t0 = time.monotonic()
+            self._next = 0
+            self._gap: tuple[int, int] = (0, 0)
+
+    def lose(self, first_seq: int, count: int) -> None:
+        """Leave the records first_seq .. first_seq + count - 1 out (a loss the recorder must count)."""
+        with self._lock:
+            self._gap = (first_seq, first_seq + count)
+
+    @property
+    def next_seq(self) -> int:
+        with self._lock:
+            return self._next
+
+    def load_profile(self, profile: Profile) -> None:
+        if profile.id == "refuse-me":
+            raise UserError("this rig has not compiled that kind (restart the rig to add it)")
+        with self._lock:
+            self.active = profile
+            self.loaded.append(profile.content_hash)
+
+    def set_params(self, updates: dict[str, object]) -> Profile:
+        with self._lock:
+            if self.active is None:
+                raise UserError("no active profile to change")
+            self.active = self.active.with_values(updates, where="params")
+            return self.active
+
+    def active_profile(self) -> Profile | None:
+        with self._lock:
+            return self.active
+
+    def status(self) -> dict:
+        with self._lock:
+            active = None if self.active is None else wire.ActiveProfile.of(self.active).to_dict()
+            return {"state": self.state, "active": active, "faults": list(self.faults), "loop": {"ticks": self._next}}
+
+    def read_telemetry(self) -> np.ndarray:
+        with self._lock:
+            end = int((time.monotonic() - self._t0) * 1000.0)
+            seq = np.arange(self._next, max(end, self._next), dtype=np.uint64)
+            self._next = max(end, self._next)
+            seq = seq[(seq < self._gap[0]) | (seq >= self._gap[1])]
+        rec = wire.empty_telemetry(len(seq))
+        rec["seq"] = seq
+        rec["time_s"] = seq * 1e-3
+        rec["x_m"] = 0.03 * np.sin(rec["time_s"])
+        rec["state"] = wire.RIG_STATES.index("RUNNING")
+        return rec
+
+    def estop(self, reason: str) -> None:
+        with self._lock:
+            self.state = "FAULT"
+            self.faults.append(reason)
+        self.estopped.set()
+
+
+# ---------------------------------------------------------------------------------------------------- fixtures
+
+
+def free_endpoint(proto: str = "tcp") -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"{proto}/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_online(client: RigClient, rig: str, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while rig not in client.online(rig, 0.5):
+        assert time.monotonic() < deadline, f"rig {rig} did not come online within {timeout_s} s"
+
+
+@pytest.fixture(scope="session")
+def endpoint() -> str:
+    return free_endpoint()
+
+
+@pytest.fixture(scope="session")
+def backend() -> MemoryBackend:
+    return MemoryBackend()
+
+
+@pytest.fixture(scope="session")
+def node(endpoint, backend):
+    session = wire.open_session(wire.zenoh_config(listen=[endpoint]))
+    # A long status period: a late joiner that gets the status at once gets it from the publisher's cache.
+    with RigNode(session, RIG, backend, status_period_s=30.0) as n:
+        yield n
+    session.close()
+
+
+@pytest.fixture(scope="session")
+def client(endpoint, node):
+    with RigClient.open(wire.zenoh_config(connect=[endpoint])) as c:
+        wait_online(c, RIG)
+        yield c
+
+
+@pytest.fixture
+def rig(backend, client, node) -> MemoryBackend:
+    """The rig's backend, reset, with its reset state published."""
+    backend.reset()
+    node.status_changed()
+    client.wait_status([RIG], lambda s: s.active is None and s.state == "RUNNING", 2.0)
+    return backend
+
+
+def make_profile(**limits: float) -> Profile:
+    d = {"schema_version": 1, "id": "test-a", "name": "Test A", "kind": "physical"}
+    d["limits"] = {f"limits.{k}": v for k, v in limits.items()}
+    return profiles.parse_profile(d)
+
+
+def query_raw(session: zenoh.Session, key: str, payload: bytes, timeout_s: float = 2.0) -> list:
+    """Every reply to a raw query: decoded acks and rejections, "timeout" for Zenoh's timeout."""
+    out: list = []
+    for reply in session.get(
+        key,
+        payload=payload,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    ):
+        if reply.ok is not None:
+            out.append(wire.decode_reply(reply.ok.payload, ok=True, rig=wire.Keys("*").rig_of(reply.ok.key_expr)))
+        elif reply.replier_id is None:
+            out.append("timeout")
+        else:
+            out.append(wire.decode_reply(reply.err.payload, ok=False))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- profile
+
+
+def test_valid_push_is_acknowledged_with_its_hash_and_shows_in_status(client, rig):
+    p = make_profile(max_force=200.0)
+    result = client.push(p, RIG)
+    assert result.exit_code == 0 and result.silent == ()
+    (ack,) = result.replies
+    assert ack.ok and (ack.rig, ack.op, ack.hash, ack.kind, ack.name) == (
+        RIG,
+        "profile",
+        p.content_hash,
+        "physical",
+        "Test A",
+    )
+    assert rig.active_profile().content_hash == p.content_hash
+    status = client.wait_status([RIG], lambda s: s.active is not None, 1.0)[RIG]
+    assert status.active.hash == p.content_hash and status.state == "RUNNING"
+
+
+def test_push_to_every_rig_answers_for_each(client, rig, node, endpoint):
+    second = MemoryBackend()
+    with RigNode(node._session, "rig-b", second):
+        wait_online(client, "rig-b")
+        result = client.push(make_profile(), "*")
+    assert [r.rig for r in result.replies] == [RIG, "rig-b"] and result.exit_code == 0
+    assert second.active_profile().content_hash == rig.active_profile().content_hash
+
+
+def test_invalid_push_names_the_field_and_the_rig_keeps_its_profile(client, rig):
+    good = make_profile()
+    client.push(good, RIG)
+    bad = good.to_dict()
+    bad["limits"]["limits.max_force"] = 5000.0
+    (rejection,) = query_raw(client._session, wire.Keys(RIG).profile, json.dumps(bad).encode())
+    assert not rejection.ok and rejection.field == "limits.max_force"
+    assert rejection.reason == "limits.max_force: value 5000 N is outside [1, 1000]"
+    assert rig.active_profile().content_hash == good.content_hash and rig.loaded == [good.content_hash]
+
+
+def test_refusal_by_the_rig_gives_its_reason(client, rig):
+    result = client.push(make_profile().renamed("refuse-me"), RIG)
+    assert result.exit_code == 3 and result.replies[0].field is None
+    assert "has not compiled that kind" in result.replies[0].reason and rig.active_profile() is None
+
+
+def test_push_to_an_absent_rig_reports_no_answer(client, rig):
+    result = client.push(make_profile(), "nobody", timeout_s=0.3)
+    assert result.replies == () and result.silent == ("nobody",) and result.exit_code == 4
+
+
+# ---------------------------------------------------------------------------------------------------- params
+
+
+def test_live_params_change_the_active_profile(client, rig):
+    client.push(make_profile(), RIG)
+    result = client.set_params(RIG, {"limits.max_force": 120.0, "sync.tip_shape": "rounded"})
+    expected = make_profile().with_values({"limits.max_force": 120.0, "sync.tip_shape": "rounded"})
+    assert result.exit_code == 0 and result.replies[0].hash == expected.content_hash
+    assert rig.active_profile().content_hash == expected.content_hash
+    status = client.wait_status([RIG], lambda s: s.active is not None and s.active.hash == expected.content_hash, 1.0)
+    assert RIG in status
+
+
+def test_bad_live_params_are_rejected_by_field_and_change_nothing(client, rig):
+    client.push(make_profile(), RIG)
+    before = rig.active_profile().content_hash
+    (rej,) = query_raw(client._session, wire.Keys(RIG).params, b'{"limits.max_force": -3}')
+    assert rej.field == "limits.max_force" and "outside [1, 1000]" in rej.reason
+    (rej,) = query_raw(client._session, wire.Keys(RIG).params, b'{"linkage.ratoi": 3}')
+    assert rej.field == "params linkage.ratoi" and "did you mean linkage.ratio" in rej.reason
+    assert rig.active_profile().content_hash == before
+
+
+def test_params_without_an_active_profile_are_refused(client, rig):
+    result = client.set_params(RIG, {"limits.max_force": 100.0})
+    assert result.exit_code == 3 and result.replies[0].reason == "no active profile to change"
+
+
+def test_params_are_checked_locally_before_sending():
+    check_updates({"limits.max_force": 100.0, "operating.shift": "2-3", "engaged_gear": "3", "gate.layout": "5+R"})
+    with pytest.raises(ProfileError) as e:
+        check_updates({"limits.max_force": 5000.0, "linkage.ratoi": 1.0, "shift": "2-N", "engaged_gear": "9"})
+    fields = [p.field for p in e.value.problems]
+    assert fields == ["limits.max_force", "linkage.ratoi", "operating.shift", "engaged_gear"]
+    assert "did you mean linkage.ratio" in str(e.value)
+    assert parse_assignments(["a=1", "b=[1, 2]", "c=rounded", "d=2-3", "e=NaN"]) == {
+        "a": 1,
+        "b": [1, 2],
+        "c": "rounded",
+        "d": "2-3",
+        "e": "NaN",
+    }
+    with pytest.raises(UserError, match="NAME=VALUE"):
+        parse_assignments(["max_force"])
+
+
+# ---------------------------------------------------------------------------------------------------- status
+
+
+def test_late_joiner_gets_the_last_status_from_the_cache(endpoint, client, node, rig):
+    p = make_profile(max_force=180.0)
+    client.push(p, RIG)
+    client.wait_status([RIG], lambda s: s.active is not None and s.active.hash == p.content_hash, 1.0)
+    published = node.counters.status_published
+    with RigClient.open(wire.zenoh_config(connect=[endpoint])) as late:
+        t0 = time.monotonic()
+        (info,) = late.rigs(timeout_s=1.0)
+        took = time.monotonic() - t0
+    assert info.rig == RIG and info.status.active.hash == p.content_hash
+    assert info.status.seq == published - 1  # the cached sample, not a new publication (period is 30 s)
+    assert took < 0.5
+
+
+def test_status_is_published_on_change_and_counts(client, rig, node):
+    before = node.counters.status_published
+    client.push(make_profile(max_force=190.0), RIG)
+    got = client.wait_status([RIG], lambda s: s.active is not None and s.active.hash == rig.active.content_hash, 1.0)
+    assert got[RIG].node["accepted"] >= 1 and node.counters.status_published > before
+
+
+# ---------------------------------------------------------------------------------------------------- e-stop
+
+
+def test_estop_reaches_the_backend_and_the_rig_reports_fault(client, rig):
+    confirmed = client.estop(RIG, "hand slipped", timeout_s=1.0)
+    assert rig.estopped.is_set() and rig.faults == ["estop over Zenoh: hand slipped"]
+    assert confirmed[RIG].state == "FAULT" and confirmed[RIG].faults == ("estop over Zenoh: hand slipped",)
+
+
+def test_any_sample_on_the_estop_key_stops(client, rig):
+    client._session.put(wire.Keys(RIG).estop, b"\x00garbage")
+    assert rig.estopped.wait(1.0)
+    assert rig.faults[0].startswith("estop over Zenoh (unreadable reason")
+
+
+# ---------------------------------------------------------------------------------------------------- presence
+
+
+def test_closed_rig_node_disappears_from_rigs_within_1_s(client, node):
+    extra = RigNode(node._session, "rig-tmp", MemoryBackend()).start()
+    wait_online(client, "rig-tmp")
+    assert "rig-tmp" in [r.rig for r in client.rigs(1.0)]
+    t0 = time.monotonic()
+    extra.close()
+    while "rig-tmp" in client.online("*", 1.0):
+        assert time.monotonic() - t0 < 1.0, "closed rig still listed after 1 s"
+    assert [r.rig for r in client.rigs(1.0)] == [RIG]
+
+
+CHILD = """
+import sys
+from profiles import UserError, wire
+from runtime.zenoh_rig import RigNode
+
+class Idle:
+    def load_profile(self, profile): pass
+    def set_params(self, updates): raise UserError("no active profile to change")
+    def active_profile(self): return None
+    def status(self): return {"state": "RUNNING", "active": None, "faults": [], "loop": {}}
+    def read_telemetry(self): return wire.empty_telemetry(0)
+    def estop(self, reason): pass
+
+session = wire.open_session(wire.zenoh_config(listen=[sys.argv[1]]))
+with RigNode(session, "rig-proc", Idle()):
+    print("ready", flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_killed_rig_process_disappears_from_rigs_within_1_s():
+    ep = free_endpoint()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, ep], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        with RigClient.open(wire.zenoh_config(connect=[ep])) as c:
+            wait_online(c, "rig-proc")
+            assert [r.rig for r in c.rigs(1.0)] == ["rig-proc"]
+            t0 = time.monotonic()
+            proc.kill()
+            proc.wait(timeout=5)
+            while c.online("*", 1.0):
+                assert time.monotonic() - t0 < 1.0, "killed rig still listed after 1 s"
+    finally:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
+# ---------------------------------------------------------------------------------------------------- telemetry
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".mf4"])
+def test_record_1khz_telemetry_without_loss(client, rig, tmp_path, suffix):
+    out = tmp_path / f"t{suffix}"
+    summary = client.record(RIG, 0.4, out)
+    assert summary.lost == 0 and summary.duplicates == 0 and summary.bad_batches == 0
+    assert 200 <= summary.records <= 450 and summary.last_seq - summary.first_seq + 1 == summary.records
+    if suffix == ".csv":
+        data = np.genfromtxt(out, delimiter=",", names=True)
+        assert data.dtype.names == wire.TELEMETRY_DTYPE.names and len(data) == summary.records
+        assert np.all(np.diff(data["seq"]) == 1)
+    else:
+        from asammdf import MDF
+
+        with MDF(out) as mdf:
+            x = mdf.get("x_m")
+            assert x.unit == "m" and len(x.samples) == summary.records
+            assert np.allclose(x.timestamps, np.arange(summary.first_seq, summary.last_seq + 1) * 1e-3)
+            assert mdf.get("force_x_N").unit == "N"
+
+
+def test_record_counts_lost_records_from_the_sequence_numbers(client, rig, tmp_path):
+    rig.lose(rig.next_seq + 200, 7)
+    summary = client.record(RIG, 0.6, tmp_path / "t.csv")
+    assert summary.lost == 7 and summary.records == summary.last_seq - summary.first_seq + 1 - 7
+
+
+def test_record_needs_an_online_rig_and_a_known_suffix(client, tmp_path):
+    with pytest.raises(UserError, match="must end in .mf4 or .csv"):
+        client.record(RIG, 0.1, tmp_path / "t.txt")
+    with pytest.raises(UserError, match="not online") as e:
+        client.record("nobody", 0.1, tmp_path / "t.csv", timeout_s=0.2)
+    assert e.value.exit_code == 4
+
+
+# ---------------------------------------------------------------------------------------------------- hostile input
+
+
+VALID = make_profile().to_dict()
+SPECS = (
+    [("gate", s) for s in SECTION_SETS["gate"]]
+    + [("limits", s) for s in SECTION_SETS["limits"]]
+    + [("operating", s) for s in SECTION_SETS["operating"]]
+    + [("parameters", s) for s in MODEL_PARAMS["physical"]]
+)
+JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=10),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
+    max_leaves=15,
+)
+WORD = st.text("abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=8)
+
+
+def bad_values(spec) -> st.SearchStrategy:
+    """Values that `spec` never accepts."""
+    options = [
+        st.none(),
+        st.booleans(),
+        st.just({}),
+        WORD.filter(lambda w: w not in (spec.choices or ()) and w not in ("nan", "inf", "infinity")),
+    ]
+    size = spec.shape[0] if spec.shape else 1
+    options.append(st.just([spec.default_value().reshape(-1)[0]] * (size + 1)))
+    for edge in (spec.upper + abs(spec.upper) + 1.0, spec.lower - abs(spec.lower) - 1.0):
+        if math.isfinite(edge):
+            options.append(st.just(edge if not spec.shape else [edge] * size))
+    if spec.integer and spec.lower + 0.5 < spec.upper:
+        options.append(st.just(spec.lower + 0.5 if not spec.shape else [spec.lower + 0.5] * size))
+    return st.one_of(options)
+
+
+@st.composite
+def one_bad_field(draw) -> tuple[bytes, str]:
+    """A stock-looking profile with one field wrong; returns (payload, the field the error must name)."""
+    d = copy.deepcopy(VALID)
+    if draw(st.booleans()):
+        section, spec = draw(st.sampled_from(SPECS))
+        d[section][spec.name] = draw(bad_values(spec))
+        return json.dumps(d).encode(), spec.name
+    name, bad = draw(
+        st.sampled_from(
+            [
+                ("schema_version", st.sampled_from(["1", None, 1.5, True, [1]])),
+                ("id", st.sampled_from(["", "Upper", "a b", 5, None, "x" * 70])),
+                ("name", st.sampled_from(["", 7, ["x"], "y" * 501])),
+                ("kind", st.sampled_from(["quantum", 3, None, ""])),
+                ("gate", st.sampled_from([[1], "x", 2])),
+                ("operating", st.sampled_from([[], "x"])),
+                ("operating.shift", st.sampled_from(["1-1", "2-N", "x", 5, None])),
+                ("operating.engaged_gear", st.sampled_from(["9", 0, None])),
+                ("colour", JSON),
+            ]
+        )
+    )
+    value = draw(bad)
+    if name.startswith("operating."):
+        d["operating"][name.split(".")[1]] = value
+    else:
+        d[name] = value
+    return json.dumps(d).encode(), name
+
+
+def truncated(draw_cut: int) -> bytes:
+    text = json.dumps(VALID).encode()
+    return text[: draw_cut % len(text)]
+
+
+PROFILE_PAYLOADS = st.one_of(
+    st.binary(max_size=600).map(lambda b: (b, None)),
+    st.integers(0, 10**6).map(lambda n: (truncated(n), None)),
+    st.integers(800, 120_000).map(lambda n: (b'{"a":' * n + b"1" + b"}" * n, None)),
+    st.integers(2000, 200_000).map(lambda n: (b"[" * n + b"]" * n, None)),
+    st.integers(1, 3000).map(lambda n: (b" " * (wire.MAX_PROFILE_BYTES + n) + b"{}", "profile")),
+    JSON.map(lambda v: (json.dumps(v).encode(), None)),
+    one_bad_field(),
+)
+
+
+def test_hostile_profile_payloads_each_get_an_error_and_the_rig_keeps_working(client, backend, node):
+    backend.reset()
+    good = make_profile()
+    assert client.push(good, RIG).exit_code == 0
+    rejected_before = node.counters.rejected
+    count = [0]
+
+    @settings(HOSTILE, max_examples=750)
+    @given(PROFILE_PAYLOADS)
+    def hostile(case):
+        payload, field = case
+        replies = query_raw(client._session, wire.Keys(RIG).profile, payload, timeout_s=5.0)
+        assert len(replies) == 1 and replies[0] != "timeout" and not replies[0].ok, (payload[:200], replies)
+        if field is not None:
+            assert field in replies[0].field, (field, replies[0])
+        count[0] += 1
+
+    hostile()
+    assert count[0] >= 700, f"only {count[0]} examples ran"
+    assert node.counters.rejected - rejected_before >= count[0]
+    assert backend.active_profile().content_hash == good.content_hash
+    assert client.push(make_profile(max_force=99.0), RIG).exit_code == 0
+
+
+PARAM_NAMES = [spec.name for _, spec in SPECS]
+
+
+@st.composite
+def bad_update(draw) -> tuple[bytes, str | None]:
+    section, spec = draw(st.sampled_from(SPECS))
+    updates = {spec.name: draw(bad_values(spec))}
+    if draw(st.booleans()):
+        updates[draw(st.sampled_from(PARAM_NAMES).filter(lambda n: n != spec.name))] = draw(JSON)
+    return json.dumps(updates).encode(), None
+
+
+PARAMS_PAYLOADS = st.one_of(
+    st.binary(max_size=300).map(lambda b: (b, None)),
+    st.dictionaries(WORD.filter(lambda w: w not in PARAM_NAMES), JSON, min_size=1, max_size=5).map(
+        lambda d: (json.dumps(d).encode(), None)
+    ),
+    JSON.filter(lambda v: not isinstance(v, dict) or not v).map(lambda v: (json.dumps(v).encode(), "params")),
+    st.integers(1, 3000).map(
+        lambda n: (b'{"limits.max_force": ' + b"1" * (wire.MAX_PARAMS_BYTES + n) + b"}", "params")
+    ),
+    st.integers(500, 5000).map(lambda n: (b'{"limits.max_force":' + b"[" * n + b"]" * n + b"}", None)),
+    bad_update(),
+)
+
+
+def test_hostile_params_payloads_each_get_an_error_and_the_rig_keeps_working(client, backend, node):
+    backend.reset()
+    good = make_profile()
+    assert client.push(good, RIG).exit_code == 0
+    count = [0]
+
+    @settings(HOSTILE, max_examples=350)
+    @given(PARAMS_PAYLOADS)
+    def hostile(case):
+        payload, field = case
+        replies = query_raw(client._session, wire.Keys(RIG).params, payload, timeout_s=5.0)
+        assert len(replies) == 1 and replies[0] != "timeout" and not replies[0].ok, (payload[:200], replies)
+        if field is not None:
+            assert replies[0].field == field, replies[0]
+        count[0] += 1
+
+    hostile()
+    assert count[0] >= 300, f"only {count[0]} examples ran"
+    assert backend.active_profile().content_hash == good.content_hash
+    assert client.set_params(RIG, {"limits.max_force": 99.0}).exit_code == 0
+
+
+# ---------------------------------------------------------------------------------------------------- CLI
+
+
+@pytest.fixture
+def run_cli(monkeypatch, capsys, endpoint):
+    commands = {name: f"author.commands.{name}" for name in ("push", "rigs", "set", "record", "estop")}
+    monkeypatch.setattr(cli, "COMMANDS", commands)
+
+    def run(*argv: str) -> tuple[int, str, str]:
+        code = cli.main([*argv, "--connect", endpoint])
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run
+
+
+def test_cli_push_exit_codes(run_cli, rig, tmp_path):
+    good = tmp_path / "good.json"
+    good.write_text(make_profile().to_json())
+    code, out, _ = run_cli("push", str(good), "--rig", "*")
+    assert code == 0 and out.startswith(f'{RIG}: accepted profile test-a (physical, "Test A") hash ')
+    bad = tmp_path / "bad.json"
+    bad.write_text(make_profile().to_json().replace('"limits.max_force": 250.0', '"limits.max_force": 5000.0'))
+    code, out, err = run_cli("push", str(bad), "--rig", RIG)
+    assert code == 2 and out == "" and err == "error: limits.max_force: value 5000 N is outside [1, 1000]\n"
+    bad.write_text(make_profile().renamed("refuse-me").to_json())
+    code, out, _ = run_cli("push", str(bad), "--rig", RIG)
+    assert code == 3 and out.startswith(f"{RIG}: rejected: this rig has not compiled")
+    code, out, _ = run_cli("push", str(good), "--rig", "nobody", "--timeout", "0.3")
+    assert code == 4 and out == "nobody: no answer within 0.3 s\n"
+
+
+def test_cli_rigs_set_estop(run_cli, rig):
+    code, out, _ = run_cli("rigs")
+    assert code == 0 and out.splitlines()[0].split() == ["RIG", "STATE", "PROFILE", "KIND", "HASH", "FAULTS"]
+    assert out.splitlines()[1].split()[:3] == [RIG, "RUNNING", "-"]
+    code, out, err = run_cli("set", "--rig", RIG, "limits.max_force=150")
+    assert code == 3 and "no active profile" in out
+    rig.load_profile(make_profile())
+    code, out, _ = run_cli("set", "--rig", RIG, "limits.max_force=150", "sync.tip_shape=flat")
+    assert code == 0 and out.startswith(f"{RIG}: accepted parameters of test-a")
+    code, out, err = run_cli("set", "--rig", RIG, "limits.max_force=5000")
+    assert code == 2 and err.startswith("error: limits.max_force: value 5000 N is outside")
+    code, out, _ = run_cli("rigs", "--json")
+    (listed,) = json.loads(out)
+    assert listed["rig"] == RIG and listed["status"]["active"]["hash"] == rig.active_profile().content_hash
+    code, out, _ = run_cli("estop", "--rig", RIG, "--reason", "demo over")
+    assert code == 0 and out == f"{RIG}: FAULT (estop over Zenoh: demo over)\n"
+    code, out, _ = run_cli("estop", "--rig", "nobody", "--timeout", "0.2")
+    assert code == 4 and "no rig nobody is online" in out
+
+
+def test_cli_record(run_cli, rig, tmp_path):
+    code, out, _ = run_cli("record", "--rig", RIG, "--seconds", "0.2", "--out", str(tmp_path / "r.csv"))
+    assert code == 0 and out.startswith("recorded ") and out.rstrip().endswith("lost 0")
+    code, _, err = run_cli("record", "--rig", RIG, "--seconds", "0.2", "--out", str(tmp_path / "r.txt"))
+    assert code == 1 and "must end in .mf4 or .csv" in err
+
+
+def test_cli_bad_endpoint_is_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "COMMANDS", {"rigs": "author.commands.rigs"})
+    assert cli.main(["rigs", "--connect", "tcp/127.0.0.1:99999"]) == 1
+    assert capsys.readouterr().err == (
+        "error: --connect 'tcp/127.0.0.1:99999': not an endpoint like "
+        "tcp/192.168.1.20:7447 (port '99999' is not 1-65535)\n"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------- security
+
+
+def _author_config(endpoint: str, file: Path, **usrpwd: str) -> zenoh.Config:
+    config = wire.zenoh_config(connect=[endpoint], config_file=file)
+    if usrpwd:
+        config.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    return config
+
+
+@pytest.fixture(scope="module")
+def secured_rigs():
+    """Two rigs from the shipped example files: user/password only, and user/password with access control."""
+    rigs = {}
+    sessions = []
+    for name, file in (("rig-pw", "zenoh-userpass-rig.json5"), ("rig-acl", "zenoh-acl-rig.json5")):
+        ep = free_endpoint()
+        session = wire.open_session(wire.zenoh_config(listen=[ep], config_file=CONFIG_DIR / file))
+        sessions.append(session)
+        backend = MemoryBackend()
+        rigs[name] = (ep, backend, RigNode(session, name, backend).start())
+    yield rigs
+    for _, _, n in rigs.values():
+        n.close()
+    for s in sessions:
+        s.close()
+
+
+def test_userpass_author_pushes_and_wrong_password_cannot(secured_rigs):
+    ep, backend, _ = secured_rigs["rig-pw"]
+    with RigClient.open(_author_config(ep, CONFIG_DIR / "zenoh-userpass-author.json5")) as c:
+        wait_online(c, "rig-pw")
+        assert c.push(make_profile(), "rig-pw").exit_code == 0
+    assert backend.active_profile() is not None
+    backend.reset()
+    wrong = _author_config(ep, CONFIG_DIR / "zenoh-userpass-author.json5", user="author", password="guess")
+    with RigClient.open(wrong) as c:
+        result = c.push(make_profile(), "rig-pw", timeout_s=0.3)
+        assert result.exit_code == 4 and c.online() == [] and "refused the credentials" in c.unreachable_hint()
+    with RigClient.open(wire.zenoh_config(connect=[ep])) as c:  # no credentials at all
+        assert c.push(make_profile(), "rig-pw", timeout_s=0.3).exit_code == 4
+    assert backend.active_profile() is None
+
+
+def test_access_control_lets_only_the_author_push(secured_rigs):
+    ep, backend, _ = secured_rigs["rig-acl"]
+    with RigClient.open(_author_config(ep, CONFIG_DIR / "zenoh-userpass-viewer.json5")) as viewer:
+        wait_online(viewer, "rig-acl")
+        (info,) = viewer.rigs(1.0)
+        assert info.status is not None and info.status.state == "RUNNING"
+        result = viewer.push(make_profile(), "rig-acl", timeout_s=0.3)
+        assert result.replies == () and result.silent == ("rig-acl",)
+        assert backend.active_profile() is None
+    with RigClient.open(_author_config(ep, CONFIG_DIR / "zenoh-userpass-author.json5")) as author:
+        wait_online(author, "rig-acl")
+        assert author.push(make_profile(), "rig-acl").exit_code == 0
+        assert author.set_params("rig-acl", {"limits.max_force": 100.0}).exit_code == 0
+    with RigClient.open(_author_config(ep, CONFIG_DIR / "zenoh-userpass-viewer.json5")) as viewer:
+        assert viewer.estop("rig-acl")["rig-acl"].state == "FAULT"  # anyone on the lab network may stop a rig
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test certificates")
+def test_tls_with_client_certificates_and_access_control(tmp_path):
+    for f in ("zenoh-tls-rig.json5", "zenoh-tls-author.json5"):
+        shutil.copy(CONFIG_DIR / f, tmp_path / f)
+    subprocess.run(
+        [
+            "sh",
+            str(CONFIG_DIR / "make-lab-certs.sh"),
+            "--out",
+            str(tmp_path / "certs"),
+            "--user",
+            "author",
+            "--user",
+            "guest",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    ep = free_endpoint("tls")
+    session = wire.open_session(wire.zenoh_config(listen=[ep], config_file=tmp_path / "zenoh-tls-rig.json5"))
+    backend = MemoryBackend()
+    try:
+        with RigNode(session, "rig-tls", backend):
+            with RigClient.open(wire.zenoh_config(connect=[ep], config_file=tmp_path / "zenoh-tls-author.json5")) as c:
+                wait_online(c, "rig-tls")
+                assert c.push(make_profile(), "rig-tls").exit_code == 0
+            guest = wire.zenoh_config(connect=[ep], config_file=tmp_path / "zenoh-tls-author.json5")
+            guest.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(tmp_path / "certs/guest.pem")))
+            guest.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(tmp_path / "certs/guest.key")))
+            with RigClient.open(guest) as c:
+                wait_online(c, "rig-tls")
+                assert c.push(make_profile(max_force=99.0), "rig-tls", timeout_s=0.3).exit_code == 4
+            no_cert = wire.zenoh_config(connect=[ep])
+            no_cert.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(tmp_path / "certs/ca.pem")))
+            with RigClient.open(no_cert) as c:
+                assert c.online() == []
+    finally:
+        session.close()
+    assert backend.loaded == [make_profile().content_hash]
