@@ -112,20 +112,22 @@ class Renderer:
 
         zero_sig = jnp.zeros(len(self.signal_names))
         state, signals = jax.lax.fori_loop(0, n_sub.astype(jnp.int32), sub, (state, zero_sig))
-        return state, command, signals
+        # The command and the signals as one flat output: a single transfer to the host per tick.
+        return state, jnp.concatenate([command.reshape(-1), signals])
 
     # --- public API ----------------------------------------------------------------------------------
     def initial_state(self, packed: np.ndarray) -> np.ndarray:
         return np.asarray(self._init(jnp.asarray(packed)))
 
     def tick(self, packed, state, lever):
-        """Advance one tick. lever (4,) = [x, y, vx, vy]; returns (state, command (2, 5), signals)."""
-        s, c, sig = self._tick(packed, state, lever)
-        return np.asarray(s), np.asarray(c), np.asarray(sig)
+        """Advance one tick. lever (4,) = [x, y, vx, vy]; returns (state, command (2, 5), signals), numpy views.
 
-    def tick_device(self, packed, state, lever):
-        """`tick` without the copy back to numpy (for callers that keep the arrays on the device)."""
-        return self._tick(packed, state, lever)
+        Numpy arguments go straight to the compiled function (its fast path); the command and the signals come
+        back as views of one output buffer.
+        """
+        state, out = self._tick(packed, state, lever)
+        out = np.asarray(out)
+        return np.asarray(state), out[:10].reshape(2, 5), out[10:]
 
     def warm_up(self, profile) -> None:
         packed = self.pack(profile)
