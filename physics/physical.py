@@ -55,8 +55,8 @@ SIGNAL_NAMES = (
     "hand_force_x_N",
 )
 
-RING_LUG_HZ = 800.0  # index-stop (lug) contact frequency on the ring inertia
-RING_LUG_DAMPING_RATIO = 0.2
+RING_LUG_HZ = 1800.0  # index-stop (lug) contact frequency on the ring inertia: stiff, below the step bound
+RING_LUG_DAMPING_RATIO = 0.5  # a brass lug on steel hardly rebounds
 CONE_SLIP_EPS = 0.05  # rad/s, regularisation of the cone friction sign
 CONTACT_FORCE_THRESHOLD = 5.0  # N, a tooth contact counts as loaded above this
 SYNC_SLIP_THRESHOLD = 1.0  # rad/s, synchronization counts as reached below this slip
