@@ -20,7 +20,7 @@ EPS_SPEED = 2.0e-3
 # Sliding speed over which tooth-flank friction builds up: explicit stability needs mu N h / (m eps) < 2 for the
 # largest contact force N on the lightest body (the ring); 0.05 m/s keeps that at 1e-4 s for N up to ~1 kN.
 EPS_FLANK_SPEED = 5.0e-2
-CORNER_BLEND = 2.0e-5  # m, penetration difference over which a contact turns from a flank to a side face
+CORNER_BLEND = 1.0e-4  # m, penetration difference over which a contact turns from a flank to a side face (an edge radius)
 
 
 def pos(z, eps=EPS_LENGTH):
@@ -98,10 +98,12 @@ def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, cot_
     s_loc, c_loc = 1.0 / norm, slope / norm  # sin, cos of the local flank angle
     pen_flank = (depth - z) * s_loc
     pen_side = thickness - a
-    # Below the roof the tip meets the side face; at the corner between roof and side the contact normal turns
-    # from the flank's to the side's over CORNER_BLEND of penetration difference, so the force stays continuous.
-    w_side = step_weight(pen_flank - pen_side, CORNER_BLEND) * step_weight(depth - z, CORNER_BLEND)
-    pen = pen_side * w_side + pen_flank * (1.0 - w_side)
+    # The tip meets whichever surface it penetrates least: the roof flank or, below the roof, the side face. At the
+    # corner between them a smooth minimum over CORNER_BLEND turns the contact normal, so the force is continuous.
+    gap = pen_flank - pen_side
+    root_gap = jnp.sqrt(gap * gap + CORNER_BLEND * CORNER_BLEND)
+    w_side = 0.5 * (1.0 + gap / root_gap)
+    pen = 0.5 * (pen_flank + pen_side - root_gap)
     pen_rate = -a_rate * w_side + (depth_rate - slope * a_rate) * s_loc * (1.0 - w_side)
     overlap = step_weight(pen_side, 1e-7)  # 0 once the tip is in the gap (a > thickness)
     normal = jnp.maximum(stiffness * pos(pen) + damping * pen_rate * step_weight(pen), 0.0) * overlap

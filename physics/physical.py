@@ -55,12 +55,13 @@ SIGNAL_NAMES = (
     "hand_force_x_N",
 )
 
-RING_LUG_HZ = 1800.0  # index-stop (lug) contact frequency on the ring inertia: stiff, below the step bound
-RING_LUG_DAMPING_RATIO = 0.5  # a brass lug on steel hardly rebounds
+RING_LUG_HZ = 1400.0  # index-stop (lug) contact frequency on the ring inertia: stiff, below the step bound
+RING_LUG_DAMPING_RATIO = 0.9  # a brass lug on steel hardly rebounds (explicit limit: 2 zeta w h < 2)
 CONE_SLIP_EPS = 0.05  # rad/s, regularisation of the cone friction sign
 CONTACT_FORCE_THRESHOLD = 5.0  # N, a tooth contact counts as loaded above this
 SYNC_SLIP_THRESHOLD = 1.0  # rad/s, synchronization counts as reached below this slip
-POINTED_TIP_RADIUS = 2.0e-5  # m, the smoothing radius of a "pointed" tip
+POINTED_TIP_RADIUS = 2.0e-4  # m, edge radius of a "pointed" tip (and of a flat land's edges): keeps the contact normal
+# from turning faster than the step can follow at tip-to-tip contact
 SIDES = (-1.0, 1.0)  # side A (gear at -x), side B (gear at +x)
 
 

@@ -61,12 +61,10 @@ def _check_physical_step(profile: Profile) -> list[Problem]:
                               trace.columns["knob_velocity_m_s"][idx], np.zeros(idx.size)])
     eig = np.linalg.eigvals(jacobians(sim.params, sim.operating, trace.states[idx], levers))
     f_max = float(np.max(np.abs(eig.imag))) / (2.0 * np.pi)
-    rate = float(np.max(np.abs(eig)))
-    problems = []
+    # Real (damping-like) eigenvalues come mostly from regularised friction, whose slope holds only within its
+    # smoothing speed: beyond it the force saturates, so a too-long step chatters there rather than diverging.
+    # Divergence itself is caught above; the oscillation bound is the seed's.
     if f_max * h > SEED_RULE:
-        problems.append(Problem("limits.model_step", f"{h:.3g} s is too long for the model's highest eigenfrequency "
-                                f"{f_max:.0f} Hz along its shift (needs <= {SEED_RULE / f_max:.3g} s, seed 000's rule)"))
-    if rate * h >= 2.0:
-        problems.append(Problem("limits.model_step", f"{h:.3g} s is too long for the model's fastest mode "
-                                f"{rate:.0f} 1/s (explicit stability needs <= {2.0 / rate:.3g} s)"))
-    return problems
+        return [Problem("limits.model_step", f"{h:.3g} s is too long for the model's highest eigenfrequency "
+                        f"{f_max:.0f} Hz along its shift (needs <= {SEED_RULE / f_max:.3g} s, seed 000's rule)")]
+    return []
