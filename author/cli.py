@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "set": "author.commands.set",
     "record": "author.commands.record",
     "estop": "author.commands.estop",
+    "rig": "runtime.rig_cli",
 }
 
 

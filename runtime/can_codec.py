@@ -1,0 +1,235 @@
+"""The actuator protocol (`runtime/actuator.dbc`) with its end-to-end protection, for both ends of the bus.
+
+The runtime (DBC node `Host`) and the virtual actuator (node `Drive`) use the same `ActuatorCodec`, each with
+its own node name: a codec encodes only the messages its node sends and accepts only the messages its node
+receives. Encoding and decoding are cantools' (messages looked up once, `encode(..., strict=True)`); this module
+adds what a DBC cannot express:
+
+- **CRC**: CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF) over the message's 16-bit
+  `E2E_DataID` attribute (low byte, high byte) and bytes 1..7 of the encoded frame, carried in the `CRC` signal.
+- **Alive counter**: 4 bits, +1 (mod 16) per frame of a message; the frames of one set (`COMMAND_SET`,
+  `FEEDBACK_SET`) are encoded together and share one counter value, so a receiver can pair them.
+- **Receive checks**, in this order: frame kind and id (`unknown_id`, or `extra["error_frame"]`,
+  `extra["remote_frame"]`), length (`length`), CRC (`crc`), counter (`counter`: anything but +1; the
+  receiver resynchronises on that frame, so one lost frame costs one more dropped frame), decoding and the
+  signal ranges of the DBC (`decode`). A dropped frame is counted in `bad_frames` and never raises.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from enum import IntEnum
+from pathlib import Path
+
+import can
+import cantools
+from cantools.database.can.message import Message as DbcMessage
+
+from runtime.interfaces import BadFrameCounts
+
+DEFAULT_DBC_PATH = Path(__file__).with_name("actuator.dbc")
+
+HOST = "Host"
+DRIVE = "Drive"
+
+COMMAND_SET = ("Command_Shift", "Command_Select", "Command_Damping")
+FEEDBACK_SET = ("Feedback_Shift", "Feedback_Select")
+
+CRC_SIGNAL = "CRC"
+COUNTER_SIGNAL = "AliveCounter"
+COUNTER_MODULO = 16
+
+
+class DriveMode(IntEnum):
+    """How the drive uses the command set (`Control.Mode`)."""
+
+    IMPEDANCE = 0
+    FORCE = 1
+
+
+class FaultCode(IntEnum):
+    """Cause of a latched drive fault (`DriveStatus.FaultCode`)."""
+
+    NONE = 0
+    COMMAND_TIMEOUT = 1
+    HEARTBEAT_TIMEOUT = 2
+
+
+class ProtocolError(ValueError):
+    """A value that this protocol cannot carry (non-finite, or outside the DBC range); names the signal."""
+
+
+def _crc8_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_TABLE = _crc8_table()
+
+
+def crc8_sae_j1850(data: bytes | bytearray) -> int:
+    """CRC-8 SAE J1850 of `data` (polynomial 0x1D, init 0xFF, final XOR 0xFF; check value of b"123456789" 0x4B)."""
+    crc = 0xFF
+    table = _CRC8_TABLE
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc ^ 0xFF
+
+
+@dataclass(frozen=True, slots=True)
+class DecodedFrame:
+    """One received frame that passed every check: message name, alive counter, signal values, timestamp (s)."""
+
+    name: str
+    counter: int
+    values: dict[str, float]
+    timestamp: float
+
+
+class _Spec:
+    """What the codec needs of one DBC message, looked up once."""
+
+    __slots__ = ("message", "name", "data_id", "ranges", "tx_counter", "rx_counter")
+
+    def __init__(self, message: DbcMessage):
+        self.message = message
+        self.name = message.name
+        attribute = (message.dbc.attributes if message.dbc is not None else {}).get("E2E_DataID")
+        if attribute is None:
+            raise ValueError(f"message {message.name} in the actuator DBC has no E2E_DataID attribute")
+        self.data_id = bytes((attribute.value & 0xFF, (attribute.value >> 8) & 0xFF))
+        crc = message.get_signal_by_name(CRC_SIGNAL)
+        counter = message.get_signal_by_name(COUNTER_SIGNAL)
+        if message.length != 8 or (crc.start, crc.length) != (0, 8) or (counter.start, counter.length) != (8, 4):
+            raise ValueError(f"message {message.name}: expected 8 bytes, CRC in byte 0 and AliveCounter in bits 8..11")
+        self.ranges = tuple(
+            (s.name, s.minimum, s.maximum, abs(s.conversion.scale) * 1e-6)
+            for s in message.signals
+            if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
+        )
+        self.tx_counter = 0
+        self.rx_counter: int | None = None
+
+
+class ActuatorCodec:
+    """Encode the frames a node sends and check and decode the frames it receives.
+
+    **Arguments:**
+
+    - `node`: `HOST` (the runtime) or `DRIVE` (the virtual actuator).
+    - `dbc_path`: the protocol; defaults to `runtime/actuator.dbc`.
+
+    `bad_frames` counts dropped frames by cause. Not thread-safe: one codec per bus user.
+    """
+
+    def __init__(self, node: str, dbc_path: str | Path = DEFAULT_DBC_PATH):
+        db = cantools.database.load_file(str(dbc_path), strict=True)
+        if node not in {n.name for n in db.nodes}:
+            raise ValueError(f"node {node!r} is not in {dbc_path}")
+        self.node = node
+        self.db = db
+        self.bad_frames = BadFrameCounts()
+        self._tx: dict[str, _Spec] = {}
+        self._rx: dict[int, _Spec] = {}
+        for message in db.messages:
+            spec = _Spec(message)
+            if node in message.senders:
+                self._tx[message.name] = spec
+            elif node in message.receivers:
+                self._rx[message.frame_id] = spec
+
+    def message(self, name: str) -> DbcMessage:
+        """The cantools message `name` of the DBC."""
+        return self.db.get_message_by_name(name)
+
+    def cycle_time_s(self, name: str) -> float | None:
+        """Nominal period of message `name` from its `GenMsgCycleTime`, s (None for event messages)."""
+        cycle = self.db.get_message_by_name(name).cycle_time
+        return cycle * 1e-3 if cycle else None
+
+    # --- sending -------------------------------------------------------------------------------------------
+
+    def encode(self, name: str, values: dict[str, float]) -> can.Message:
+        """One frame of message `name` (sent by this node) with its next alive counter and its CRC."""
+        spec = self._tx[name]
+        message = self._encode(spec, values, spec.tx_counter)
+        spec.tx_counter = (spec.tx_counter + 1) % COUNTER_MODULO
+        return message
+
+    def encode_set(self, values: dict[str, dict[str, float]]) -> list[can.Message]:
+        """The frames of one set (`COMMAND_SET` or `FEEDBACK_SET`, in that order) with one shared counter.
+
+        All frames are encoded before any counter advances: a value out of range raises `ProtocolError`
+        and leaves the counters as they were.
+        """
+        specs = [self._tx[name] for name in values]
+        counter = specs[0].tx_counter
+        frames = [self._encode(spec, values[spec.name], counter) for spec in specs]
+        for spec in specs:
+            spec.tx_counter = (counter + 1) % COUNTER_MODULO
+        return frames
+
+    def _encode(self, spec: _Spec, values: dict[str, float], counter: int) -> can.Message:
+        for name, value in values.items():
+            if not math.isfinite(value):
+                raise ProtocolError(f"{spec.name}.{name}: {value} is not a finite number")
+        signals = {CRC_SIGNAL: 0, COUNTER_SIGNAL: counter, **values}
+        try:
+            data = spec.message.encode(signals, strict=True)
+        except cantools.database.EncodeError as exc:
+            raise ProtocolError(f"{spec.name}: {exc}") from exc
+        signals[CRC_SIGNAL] = crc8_sae_j1850(spec.data_id + data[1:])
+        # Same values, already range-checked by the strict pass above; only the CRC signal differs.
+        data = spec.message.encode(signals, strict=False)
+        return can.Message(
+            arbitration_id=spec.message.frame_id,
+            is_extended_id=False,
+            data=data,
+            timestamp=time.time(),
+            is_rx=False,
+        )
+
+    # --- receiving -----------------------------------------------------------------------------------------
+
+    def decode(self, msg: can.Message) -> DecodedFrame | None:
+        """Check and decode one received frame; None (and one more in `bad_frames`) when it is dropped."""
+        bad = self.bad_frames
+        if msg.is_error_frame or msg.is_remote_frame:
+            key = "error_frame" if msg.is_error_frame else "remote_frame"
+            bad.extra[key] = bad.extra.get(key, 0) + 1
+            return None
+        spec = None if msg.is_extended_id else self._rx.get(msg.arbitration_id)
+        if spec is None:
+            bad.unknown_id += 1
+            return None
+        data = bytes(msg.data)
+        if len(data) != 8 or msg.dlc != 8:
+            bad.length += 1
+            return None
+        if crc8_sae_j1850(spec.data_id + data[1:]) != data[0]:
+            bad.crc += 1
+            return None
+        counter = data[1] & 0x0F
+        last = spec.rx_counter
+        spec.rx_counter = counter
+        if last is not None and counter != (last + 1) % COUNTER_MODULO:
+            bad.counter += 1
+            return None
+        try:
+            values = spec.message.decode(data, decode_choices=False)
+        except (cantools.database.DecodeError, ValueError):
+            bad.decode += 1
+            return None
+        for name, low, high, tolerance in spec.ranges:
+            value = values[name]
+            if not low - tolerance <= value <= high + tolerance:
+                bad.decode += 1
+                return None
+        return DecodedFrame(spec.name, counter, values, msg.timestamp)

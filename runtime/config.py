@@ -1,0 +1,254 @@
+"""The rig configuration: a TOML file (`runtime/config/rig.example.toml`), command-line overrides on top.
+
+Every setting has a default except the CAN bus, which must be given explicitly (or `--virtual`): python-can
+would otherwise merge its own configuration files and environment variables silently, which a process that
+drives an actuator must not do. The resolved settings are logged at start (`RigConfig.to_dict`).
+
+A bad value is a one-line `profiles.UserError` naming the file and the key (`rig.toml: loop.rate_hz: ...`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from profiles.errors import UserError
+
+from .safety import AxisLimits
+
+EXAMPLE_CONFIG = Path(__file__).with_name("config") / "rig.example.toml"
+
+# Ranges the actuator protocol can carry (runtime/actuator.dbc: Force, Stiffness, Damping_*).
+PROTOCOL_MAX_FORCE_N = 327.0
+PROTOCOL_MAX_STIFFNESS_N_PER_M = 327_675.0
+PROTOCOL_MAX_DAMPING_NS_PER_M = 204.7
+
+
+class ConfigError(UserError):
+    """A rig configuration value that is missing, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class CanSettings:
+    """The bus, passed to `can.Bus(interface=..., channel=..., bitrate=..., **options)` as given, nothing else."""
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    options: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.interface) and self.channel not in (None, "")
+
+
+@dataclass(frozen=True)
+class AxisConfig:
+    """Limits of one axis of this rig; they win over any profile's."""
+
+    max_force_N: float = 200.0
+    max_stiffness_N_per_m: float = 6.0e4
+    max_damping_Ns_per_m: float = 150.0
+    slew_N_per_s: float = 2.0e4
+    travel_m: float = 0.1
+
+    def limits(self) -> AxisLimits:
+        return AxisLimits(self.max_force_N, self.max_stiffness_N_per_m, self.max_damping_Ns_per_m, self.slew_N_per_s)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 1000.0
+    spin_s: float = 3e-4
+    max_catchup_ticks: int = 4
+    realtime_priority: int = 80
+    lock_memory: bool = True
+    cpu: str = "auto"  # "auto" (the highest CPU when there are several), "none", or a CPU index as text
+    status_period_s: float = 0.02
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def cpu_index(self, auto: int | None) -> int | None:
+        if self.cpu == "none":
+            return None
+        if self.cpu == "auto":
+            return auto
+        return int(self.cpu)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    feedback_timeout_s: float = 0.05
+    crossfade_s: float = 0.2
+    ramp_in_s: float = 0.5
+    ramp_down_s: float = 0.3
+    fault_ramp_s: float = 0.1
+    setup_timeout_s: float = 5.0
+    enable_timeout_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """Everything the loop process needs besides the profile. Picklable (sent to the spawned loop)."""
+
+    can: CanSettings = field(default_factory=CanSettings)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    shift: AxisConfig = field(default_factory=AxisConfig)
+    select: AxisConfig = field(default_factory=AxisConfig)
+    drive_mode: str = "impedance"
+    source: str = "defaults"
+
+    def axis_limits(self) -> tuple[AxisLimits, AxisLimits]:
+        return self.shift.limits(), self.select.limits()
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+# name: (type, lower, upper); bounds inclusive; None = unbounded
+_NUM = {
+    "loop.rate_hz": (float, 50.0, 10_000.0),
+    "loop.spin_s": (float, 0.0, 0.002),
+    "loop.max_catchup_ticks": (int, 1, 50),
+    "loop.realtime_priority": (int, 0, 99),
+    "loop.status_period_s": (float, 0.001, 1.0),
+    "safety.feedback_timeout_s": (float, 0.002, 1.0),
+    "safety.crossfade_s": (float, 0.05, 2.0),
+    "safety.ramp_in_s": (float, 0.0, 10.0),
+    "safety.ramp_down_s": (float, 0.0, 10.0),
+    "safety.fault_ramp_s": (float, 0.0, 1.0),
+    "safety.setup_timeout_s": (float, 0.01, 120.0),
+    "safety.enable_timeout_s": (float, 0.01, 10.0),
+}
+for _axis in ("shift", "select"):
+    _NUM.update(
+        {
+            f"{_axis}.max_force_N": (float, 0.0, PROTOCOL_MAX_FORCE_N),
+            f"{_axis}.max_stiffness_N_per_m": (float, 0.0, PROTOCOL_MAX_STIFFNESS_N_PER_M),
+            f"{_axis}.max_damping_Ns_per_m": (float, 0.0, PROTOCOL_MAX_DAMPING_NS_PER_M),
+            f"{_axis}.slew_N_per_s": (float, 1.0, 1.0e6),
+            f"{_axis}.travel_m": (float, 0.001, 0.13),
+        }
+    )
+_BOOL = {"loop.lock_memory"}
+_TEXT = {"loop.cpu", "drive_mode", "can.interface", "can.channel"}
+_SECTIONS = ("can", "loop", "safety", "shift", "select")
+_TOP = ("drive_mode",)
+
+
+def _check(where: str, key: str, value: object) -> object:
+    if key in _NUM:
+        kind, lo, hi = _NUM[key]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: {key}: expected a number, got {value!r}")
+        if kind is int and (not float(value).is_integer()):
+            raise ConfigError(f"{where}: {key}: expected a whole number, got {value!r}")
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise ConfigError(f"{where}: {key}: value {value!r} is outside [{lo:g}, {hi:g}]")
+        return kind(value)
+    if key in _BOOL:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: {key}: expected true or false, got {value!r}")
+        return value
+    if key == "can.bitrate":
+        if isinstance(value, bool) or not isinstance(value, int) or not 1_000 <= value <= 10_000_000:
+            raise ConfigError(f"{where}: {key}: expected a bit rate in [1000, 10000000] bit/s, got {value!r}")
+        return value
+    if key in _TEXT:
+        if isinstance(value, int) and not isinstance(value, bool) and key in ("loop.cpu", "can.channel"):
+            value = str(value)
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{where}: {key}: expected text, got {value!r}")
+        if key == "drive_mode" and value not in ("impedance", "force"):
+            raise ConfigError(f"{where}: {key}: {value!r} is not one of impedance, force")
+        if key == "loop.cpu" and value not in ("auto", "none") and not (value.isdigit() and int(value) < 1024):
+            raise ConfigError(f"{where}: {key}: {value!r} is not auto, none or a CPU index")
+        return value
+    raise ConfigError(f"{where}: {key}: unknown setting{_suggest(key)}")
+
+
+def _suggest(key: str) -> str:
+    import difflib
+
+    known = [*_NUM, *_BOOL, *_TEXT, "can.bitrate", "can.options"]
+    close = difflib.get_close_matches(key, known, n=2, cutoff=0.6)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
+def _flatten(data: Mapping[str, object], where: str) -> dict[str, object]:
+    flat: dict[str, object] = {}
+    for top, value in data.items():
+        if top in _TOP:
+            flat[top] = value
+        elif top in _SECTIONS:
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{where}: [{top}]: expected a table")
+            for key, item in value.items():
+                if top == "can" and key == "options":
+                    if not isinstance(item, Mapping):
+                        raise ConfigError(f"{where}: can.options: expected a table of python-can bus arguments")
+                    flat["can.options"] = dict(item)
+                else:
+                    flat[f"{top}.{key}"] = item
+        else:
+            raise ConfigError(f"{where}: {top}: unknown section (allowed: {', '.join((*_SECTIONS, *_TOP))})")
+    return flat
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, object] | None = None) -> RigConfig:
+    """The rig configuration from the defaults, then the TOML file at `path`, then `overrides`
+    (dotted keys such as `loop.rate_hz` or `can.channel`; None values are ignored)."""
+    values: dict[str, object] = {}
+    source = "defaults"
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError(f"--config {path}: no such file") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"--config {path}: cannot read: {e}") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p.name}: not valid TOML: {e}") from None
+        for key, value in _flatten(data, p.name).items():
+            values[key] = value if key == "can.options" else _check(p.name, key, value)
+        source = str(p)
+    for key, value in (overrides or {}).items():
+        if value is not None:
+            values[key] = _check("command line", key, value)
+    return _build(values, source)
+
+
+def _build(values: Mapping[str, object], source: str) -> RigConfig:
+    def section(prefix: str) -> dict[str, object]:
+        return {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith(prefix + ".") and k != "can.options"}
+
+    can = CanSettings(options=dict(values.get("can.options", {})), **section("can"))  # type: ignore[arg-type]
+    cfg = RigConfig(
+        can=can,
+        loop=LoopConfig(**section("loop")),  # type: ignore[arg-type]
+        safety=SafetyConfig(**section("safety")),  # type: ignore[arg-type]
+        shift=AxisConfig(**section("shift")),  # type: ignore[arg-type]
+        select=AxisConfig(**section("select")),  # type: ignore[arg-type]
+        drive_mode=str(values.get("drive_mode", "impedance")),
+        source=source,
+    )
+    if cfg.safety.feedback_timeout_s < 2.0 / cfg.loop.rate_hz:
+        raise ConfigError(
+            f"{source}: safety.feedback_timeout_s: {cfg.safety.feedback_timeout_s:g} s is shorter than two ticks "
+            f"at {cfg.loop.rate_hz:g} Hz"
+        )
+    return cfg
+
+
+def with_can(cfg: RigConfig, can: CanSettings) -> RigConfig:
+    """The configuration with another bus (the virtual actuator's)."""
+    return replace(cfg, can=can)

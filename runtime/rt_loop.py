@@ -1,0 +1,274 @@
+"""The real-time scheduler of the rig loop: absolute deadlines, sleep then spin, skipped overruns.
+
+Each tick has an absolute deadline `d[k+1] = d[k] + period_s` (no drift: the period is never measured from
+"now"). `Scheduler.wait()` sleeps until `spin_s` before the deadline and busy-waits the rest, because
+`time.sleep` on this kind of machine wakes 50-100 us late (timer slack, hypervisor) while the spin is
+accurate to a microsecond.
+
+**Overruns.** When the loop wakes (or finds itself, after a long tick) one full period or more past a
+deadline, the deadlines in between are *skipped*, never caught up with a burst of back-to-back ticks: they
+are counted in `Scheduler.overruns`, and `wait()` returns how many periods have elapsed since the previous
+tick, so the caller can advance its physics by that much (clamped; see `runtime/loop_process.py`).
+
+**Statistics.** `LatencyHistogram` keeps lateness and compute times in a fixed array of 1 us bins (no
+allocation per sample); percentiles come from its cumulative sum.
+
+**Real-time settings.** `apply_realtime()` tries SCHED_FIFO, `mlockall`, CPU pinning and a 1 ns timer slack
+for the calling thread, and reports what it applied and what the system refused, and why.
+
+**Garbage collection.** `GcControl` freezes everything allocated at start-up (`gc.freeze()`), disables the
+automatic collector, and runs a generation-0 collection only in the slack of a tick (when enough time is left
+before the next deadline), so a collection never lands in the middle of a tick.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import gc
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_PR_SET_TIMERSLACK = 29
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+
+
+class LatencyHistogram:
+    """Durations in 1 us bins from 0 to `max_us`; longer ones land in the last bin (the exact maximum is kept).
+
+    `add()` does no allocation beyond Python's own float arithmetic, so it may run every tick.
+    """
+
+    def __init__(self, max_us: int = 20_000):
+        self.max_us = int(max_us)
+        self.counts = np.zeros(self.max_us + 1, dtype=np.int64)
+        self.count = 0
+        self.max_s = 0.0
+        self.sum_s = 0.0
+
+    def add(self, value_s: float) -> None:
+        """Record one duration, s (negative values count as 0)."""
+        us = int(value_s * 1e6)
+        if us < 0:
+            us = 0
+        elif us > self.max_us:
+            us = self.max_us
+        self.counts[us] += 1
+        self.count += 1
+        self.sum_s += value_s
+        if value_s > self.max_s:
+            self.max_s = value_s
+
+    def percentile_us(self, q: float) -> float:
+        """The q-th percentile (0..100), us, at 1 us resolution (upper edge of its bin); 0 when empty."""
+        return self.percentiles_us((q,))[0]
+
+    def percentiles_us(self, qs: tuple[float, ...]) -> tuple[float, ...]:
+        """Several percentiles from one cumulative sum (about 20 us for the default 20001 bins)."""
+        if self.count == 0:
+            return tuple(0.0 for _ in qs)
+        cum = np.cumsum(self.counts)
+        out = []
+        for q in qs:
+            rank = max(1, int(np.ceil(self.count * q / 100.0)))
+            idx = int(np.searchsorted(cum, rank))
+            out.append(float(idx + 1) if idx < self.max_us else self.max_s * 1e6)
+        return tuple(out)
+
+    def summary(self) -> dict[str, float]:
+        """`{p50, p99, max, mean}` in us and the sample `count`."""
+        p50, p99 = self.percentiles_us((50.0, 99.0))
+        return {
+            "p50": p50,
+            "p99": p99,
+            "max": round(self.max_s * 1e6, 1),
+            "mean": round(self.sum_s / self.count * 1e6, 1) if self.count else 0.0,
+            "count": self.count,
+        }
+
+    def reset(self) -> None:
+        self.counts[:] = 0
+        self.count = 0
+        self.max_s = 0.0
+        self.sum_s = 0.0
+
+
+class Scheduler:
+    """Absolute-deadline periodic clock with sleep-then-spin waiting and skipped overruns.
+
+    **Arguments:**
+
+    - `period_s`: tick period, s (1e-3 for 1 kHz).
+    - `spin_s`: how long before the deadline to stop sleeping and busy-wait, s. Choose it above the
+      machine's usual sleep overshoot (measure with `shiftfeel rig --self-test`); 0.2-0.5 ms is typical,
+      larger costs CPU, smaller costs lateness.
+    - `clock`, `sleep`: injectable for tests; `time.perf_counter` is CLOCK_MONOTONIC, shared by all
+      processes of the machine.
+
+    After `start()`, each `wait()` returns at the next deadline and gives the number of periods elapsed since
+    the previous tick (1 on time, 1 + skipped otherwise). `deadline_s` is the deadline of the tick now
+    running, `tick_start_s` when it actually started, `lateness_s` the difference.
+    """
+
+    def __init__(
+        self,
+        period_s: float,
+        spin_s: float = 3e-4,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
+        if not period_s > 0:
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        self.period_s = float(period_s)
+        self.spin_s = max(0.0, float(spin_s))
+        self._clock = clock
+        self._sleep = sleep
+        self.deadline_s = 0.0
+        self.tick_start_s = 0.0
+        self.lateness_s = 0.0
+        self.ticks = 0
+        self.overruns = 0
+        self.idle: Callable[[float], None] | None = None
+
+    def start(self, now_s: float | None = None) -> None:
+        """Make `now_s` (default: the clock) the deadline of tick 0; the first `wait()` returns a period later."""
+        self.deadline_s = self._clock() if now_s is None else now_s
+        self.tick_start_s = self.deadline_s
+        self.lateness_s = 0.0
+
+    def wait(self) -> int:
+        """Wait for the next deadline; the number of periods elapsed since the previous tick (>= 1)."""
+        period = self.period_s
+        target = self.deadline_s + period
+        now = self._clock()
+        if now < target:
+            if self.idle is not None:
+                self.idle(target - now)
+                now = self._clock()
+            remaining = target - now
+            if remaining > self.spin_s:
+                self._sleep(remaining - self.spin_s)
+            now = self._clock()
+            while now < target:
+                now = self._clock()
+        skipped = int((now - target) / period)
+        if skipped:
+            target += skipped * period
+            self.overruns += skipped
+        self.deadline_s = target
+        self.tick_start_s = now
+        self.lateness_s = now - target
+        self.ticks += 1
+        return 1 + skipped
+
+
+class GcControl:
+    """Garbage collection kept out of the ticks.
+
+    `freeze()` moves every object that exists after start-up into the permanent generation and disables the
+    automatic collector. `in_slack(remaining_s)` (a `Scheduler.idle` hook) runs a generation-0 collection
+    when more than `threshold` objects were allocated since the last one and at least `budget_s` is left
+    before the next deadline; a generation-0 collection of a few hundred objects takes tens of us.
+    """
+
+    def __init__(self, threshold: int = 500, budget_s: float = 4e-4):
+        self.threshold = threshold
+        self.budget_s = budget_s
+        self.collections = 0
+
+    def freeze(self) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def in_slack(self, remaining_s: float) -> None:
+        if remaining_s > self.budget_s and gc.get_count()[0] > self.threshold:
+            gc.collect(0)
+            self.collections += 1
+
+    @staticmethod
+    def restore() -> None:
+        gc.unfreeze()
+        gc.enable()
+
+
+@dataclass
+class RealtimeReport:
+    """What `apply_realtime` applied and what was refused (each entry one line of text)."""
+
+    applied: list[str] = field(default_factory=list)
+    refused: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, list[str]]:
+        return {"applied": list(self.applied), "refused": list(self.refused)}
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    return ctypes.CDLL(name, use_errno=True) if name else None
+
+
+def apply_realtime(priority: int, lock_memory: bool, cpu: int | None, all_threads: bool = False) -> RealtimeReport:
+    """Try the real-time settings for the calling thread; report each as applied or refused with the reason.
+
+    **Arguments:**
+
+    - `priority`: SCHED_FIFO priority 1..99; 0 leaves the scheduler alone. Keep it below the kernel's
+      interrupt threads (50 on PREEMPT_RT) unless the rig computer is dedicated; the kernel's RT throttling
+      (`/proc/sys/kernel/sched_rt_runtime_us`) still leaves 5 % of each CPU to others.
+    - `lock_memory`: `mlockall(MCL_CURRENT | MCL_FUTURE)`, so no page fault stalls a tick.
+    - `cpu`: pin the thread to this CPU (an index in the allowed set); None leaves it unpinned.
+    - `all_threads`: scheduler and CPU for every thread of the process, not only the caller: the loop waits
+      for the XLA runtime's worker threads during a renderer tick, and a worker at normal priority on a busy
+      machine would delay the real-time thread (priority inversion).
+    """
+    report = RealtimeReport()
+    libc = _libc()
+    if libc is not None and libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+        report.applied.append("timer slack 1 ns")
+    else:
+        report.refused.append("timer slack: prctl(PR_SET_TIMERSLACK) not available")
+    tids = [int(t) for t in os.listdir("/proc/self/task")] if all_threads else [0]
+    which = f" ({len(tids)} threads)" if all_threads else ""
+    if priority > 0:
+        try:
+            for tid in tids:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+            report.applied.append(f"SCHED_FIFO priority {int(priority)}{which}")
+        except PermissionError:
+            report.refused.append("SCHED_FIFO: not permitted (needs CAP_SYS_NICE or an rtprio limit)")
+        except OSError as e:
+            report.refused.append(f"SCHED_FIFO priority {priority}: {e.strerror}")
+    if lock_memory:
+        if libc is None:
+            report.refused.append("mlockall: libc not found")
+        elif libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            report.applied.append("mlockall(MCL_CURRENT | MCL_FUTURE)")
+        else:
+            err = ctypes.get_errno()
+            why = "not permitted or above RLIMIT_MEMLOCK" if err in (errno.EPERM, errno.ENOMEM) else os.strerror(err)
+            report.refused.append(f"mlockall: {why}")
+    if cpu is not None:
+        allowed = sorted(os.sched_getaffinity(0))
+        if cpu not in allowed:
+            report.refused.append(f"CPU pinning: CPU {cpu} is not in the allowed set {allowed}")
+        else:
+            try:
+                for tid in tids:
+                    os.sched_setaffinity(tid, {cpu})
+                report.applied.append(f"pinned to CPU {cpu}{which}")
+            except OSError as e:
+                report.refused.append(f"CPU pinning to {cpu}: {e.strerror}")
+    return report
+
+
+def auto_cpu() -> int | None:
+    """The CPU a rig loop pins to by default: the highest allowed one, or None on a single-CPU machine."""
+    allowed = sorted(os.sched_getaffinity(0))
+    return allowed[-1] if len(allowed) > 1 else None

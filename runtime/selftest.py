@@ -1,0 +1,168 @@
+"""`shiftfeel rig --self-test`: can this machine hold the rig's rate?
+
+Measured in one run, one after the other:
+
+1. **bare loop**: the scheduler alone (same period, spin and real-time settings as the rig) in a child
+   process: lateness percentiles and missed deadlines with no work at all. This is what the machine (and its
+   hypervisor) allows.
+2. **runtime loop**: the real rig loop process on the virtual actuator with a scripted hand shifting, first on
+   a physical profile, then crossfaded to a behavioural one: lateness, tick compute time, missed deadlines,
+   and each renderer's tick cost, measured inside the loop.
+
+Verdict: the machine holds the rate when the runtime loop misses at most 0.1 % of its deadlines and its tick
+compute p99 stays under 80 % of the period. When it does not, the report says whether the bare loop already
+misses deadlines (the machine stalls: a virtual machine, CPU contention) or the runtime's tick is too slow.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+from typing import Any
+
+from profiles import DEFAULT_PROFILE, Profile, parse_profile, resolve_profile
+
+from .config import RigConfig
+from .rt_loop import LatencyHistogram, Scheduler, apply_realtime, auto_cpu
+
+MAX_MISSED_FRACTION = 1e-3
+MAX_COMPUTE_FRACTION = 0.8
+
+
+def _bare_loop(conn: Any, period_s: float, spin_s: float, seconds: float, priority: int, lock: bool,
+               cpu: int | None) -> None:  # fmt: skip
+    """Child process: the scheduler with no work; sends back its statistics."""
+    report = apply_realtime(priority, lock, cpu)
+    sched = Scheduler(period_s, spin_s)
+    hist = LatencyHistogram()
+    sched.start()
+    end = sched.deadline_s + seconds
+    while sched.deadline_s < end:
+        sched.wait()
+        hist.add(sched.lateness_s)
+    conn.send({"lateness_us": hist.summary(), "ticks": sched.ticks, "missed_deadlines": sched.overruns,
+               "realtime": report.as_dict()})  # fmt: skip
+
+
+def measure_bare_loop(cfg: RigConfig, seconds: float) -> dict[str, Any]:
+    """The bare scheduler's lateness and missed deadlines over `seconds`, in its own process."""
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    lp = cfg.loop
+    p = ctx.Process(target=_bare_loop, name="bare-loop", daemon=True,
+                    args=(child, lp.period_s, lp.spin_s, seconds, lp.realtime_priority, lp.lock_memory,
+                          lp.cpu_index(auto_cpu())))  # fmt: skip
+    p.start()
+    try:
+        if not parent.poll(seconds + 60.0):
+            raise TimeoutError("the bare loop process did not report")
+        return parent.recv()
+    finally:
+        p.join(5.0)
+        if p.is_alive():
+            p.terminate()
+
+
+def behavioural_profile() -> Profile:
+    """A behavioural profile with the default feel (the self-test's second renderer)."""
+    return parse_profile({"schema_version": 1, "id": "selftest-behavioural", "name": "self-test behavioural",
+                          "kind": "behavioural"})  # fmt: skip
+
+
+def measure_runtime(cfg: RigConfig, seconds: float, profile: Profile | None = None,
+                    kinds: tuple[str, ...] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The rig loop on the virtual actuator for `seconds` (physical, then behavioural for the second half)."""
+    from .shm import KINDS
+    from .supervisor import Rig, VirtualOptions
+
+    kinds = kinds or KINDS
+    first = profile or resolve_profile(DEFAULT_PROFILE)
+    rig = Rig(cfg, first, virtual=VirtualOptions(driver="N-1-2-3-4-3-2-1"), kinds=kinds)
+    with rig:
+        rig.wait_for(lambda st: st["state_name"] in ("RUNNING", "FAULT"), 30.0, "the rig to run")
+        t0 = time.monotonic()
+        switched = len(kinds) < 2
+        while time.monotonic() - t0 < seconds:
+            rig.poll()
+            if not switched and time.monotonic() - t0 > seconds / 2:
+                rig.load_profile(behavioural_profile())
+                switched = True
+            time.sleep(0.05)  # pacing of this (non-real-time) supervisor; the loop runs on its own
+    summary = rig.summary()
+    summary["kinds"] = list(kinds)
+    return summary
+
+
+def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any]:
+    """Measure the bare loop and the runtime loop; the report as a dictionary with a `text` rendering."""
+    bare_s = seconds if seconds is not None else 3.0
+    runtime_s = 2 * seconds if seconds is not None else 6.0
+    bare = measure_bare_loop(cfg, bare_s)
+    runtime = measure_runtime(cfg, runtime_s)
+    period_us = cfg.loop.period_s * 1e6
+    bare_missed = bare["missed_deadlines"] / max(1, bare["ticks"] + bare["missed_deadlines"])
+    rt_missed = runtime["overruns"] / max(1, runtime["ticks"] + runtime["overruns"])
+    compute_p99 = runtime["tick_compute_us"]["p99"]
+    holds = (
+        rt_missed <= MAX_MISSED_FRACTION and compute_p99 <= MAX_COMPUTE_FRACTION * period_us and not runtime["faults"]
+    )
+    if holds:
+        why = "missed deadlines and tick compute time are within bounds"
+    elif bare_missed > MAX_MISSED_FRACTION:
+        why = (f"the bare loop alone misses {bare_missed:.2%} of its deadlines: this machine stalls (a virtual "
+               "machine or CPU contention); a dedicated core or an RT kernel is needed")  # fmt: skip
+    elif compute_p99 > MAX_COMPUTE_FRACTION * period_us:
+        why = f"the runtime tick takes {compute_p99:.0f} us at p99, over 80 % of the {period_us:.0f} us period"
+    elif runtime["faults"]:
+        why = f"the runtime loop faulted: {runtime['fault'] or runtime['transitions'][-1]['reason']}"
+    else:
+        why = f"the runtime loop misses {rt_missed:.2%} of its deadlines (the bare loop {bare_missed:.2%})"
+    report = {
+        "rate_hz": cfg.loop.rate_hz,
+        "cpus": len(os.sched_getaffinity(0)),
+        "holds_rate": holds,
+        "reason": why,
+        "bare": {
+            "lateness_us": bare["lateness_us"],
+            "missed_deadlines": bare["missed_deadlines"],
+            "ticks": bare["ticks"],
+            "seconds": bare_s,
+        },  # fmt: skip
+        "runtime": {
+            "lateness_us": runtime["lateness_us"],
+            "tick_compute_us": runtime["tick_compute_us"],
+            "missed_deadlines": runtime["overruns"],
+            "ticks": runtime["ticks"],
+            "faults": runtime["faults"],
+            "clamped_ticks": runtime["clamped_ticks"],
+            "seconds": runtime_s,
+        },  # fmt: skip
+        "render_us": {k: v for k, v in runtime["render_us"].items() if k in runtime["kinds"]},
+        "realtime": runtime["realtime"],
+    }
+    report["text"] = _text(report)
+    return report
+
+
+def _text(r: dict[str, Any]) -> str:
+    b, rt = r["bare"], r["runtime"]
+    lines = [
+        f"self-test at {r['rate_hz']:g} Hz on {r['cpus']} CPUs",
+        f"  bare loop    ({b['seconds']:g} s): lateness p50 {b['lateness_us']['p50']:.0f} us, p99 "
+        f"{b['lateness_us']['p99']:.0f} us, max {b['lateness_us']['max']:.0f} us; missed deadlines "
+        f"{b['missed_deadlines']} ({b['missed_deadlines'] / max(1, b['ticks'] + b['missed_deadlines']):.2%})",
+        f"  runtime loop ({rt['seconds']:g} s): lateness p50 {rt['lateness_us']['p50']:.0f} us, p99 "
+        f"{rt['lateness_us']['p99']:.0f} us; tick compute p50 {rt['tick_compute_us']['p50']:.0f} us, p99 "
+        f"{rt['tick_compute_us']['p99']:.0f} us; missed deadlines {rt['missed_deadlines']} "
+        f"({rt['missed_deadlines'] / max(1, rt['ticks'] + rt['missed_deadlines']):.2%}); faults {rt['faults']}",
+        "  renderer tick: "
+        + "; ".join(
+            f"{k} p50 {v['p50']:.0f} us, p99 {v['p99']:.0f} us" for k, v in r["render_us"].items()
+        ),  # fmt: skip
+        "  real-time: applied "
+        + (", ".join(r["realtime"].get("applied", [])) or "nothing")
+        + ("; refused " + "; ".join(r["realtime"]["refused"]) if r["realtime"].get("refused") else ""),
+        f"  verdict: {'holds' if r['holds_rate'] else 'does NOT hold'} {r['rate_hz']:g} Hz: {r['reason']}",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,154 @@
+"""Benchmark of the edge runtime at 1 kHz on the virtual actuator; prints one JSON object.
+
+`python tests/benchmarks/runtime.py [--seconds 60] [--rate-hz 1000]`
+
+1. **Bare loop** (`--seconds`): the scheduler alone in its own process, same real-time settings: lateness
+   and missed deadlines of this machine.
+2. **Runtime loop** (`--seconds`): the real loop process, socketcand hub and virtual actuator with a hand
+   shifting N-1-2-3-4-3-2-1; the physical profile `fwd-midsize` for the first half, then crossfaded to a
+   behavioural profile: lateness, missed deadlines, and the renderer's tick compute time per kind, measured
+   inside the loop (`tick_compute_us`; the whole tick, CAN included, is `loop_tick_compute_us`).
+3. **End-stop stiffness**: the highest stiffness of a one-sided end stop (a spring, no damping; the hand
+   pushes 20 N into it) that the virtual actuator renders without sustained oscillation when the 1 kHz loop
+   hands the stiffness to the drive (`DriveMode.IMPEDANCE`: the drive closes it at 10 kHz) versus when the
+   loop sends the force only (`DriveMode.FORCE`). The virtual actuator's plant and drive law run in this
+   process with commands through the rig's `OutputStage`, ticked every 1 ms with the state of that instant:
+   no CAN transport and no scheduling jitter, so the force-only case is its best case and the ratio is a
+   lower bound. Sustained oscillation: over the last 0.5 s of 1.5 s the knob moves more than 0.2 mm peak to
+   peak or leaves the stop. Found by bisection in log stiffness between the stable and the unstable end of
+   a grid up to the protocol's 327675 N/m.
+
+Goals (issue 5): physical tick p99 <= 150 us; lateness p99 <= 1.5 x the bare loop's; impedance hand-off
+>= 10 x the stiffness of force-only commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from runtime.can_codec import DriveMode  # noqa: E402
+from runtime.config import PROTOCOL_MAX_STIFFNESS_N_PER_M, load_config  # noqa: E402
+from runtime.interfaces import AxisCommand, DriveStatus  # noqa: E402
+from runtime.safety import AxisLimits, OutputStage  # noqa: E402
+from runtime.selftest import measure_bare_loop, measure_runtime  # noqa: E402
+
+WALL_M = 0.02
+PUSH_N = 20.0
+SIM_S = 1.5
+TAIL_S = 0.5
+OSCILLATION_P2P_M = 2e-4
+
+
+def end_stop_trace(stiffness: float, mode: DriveMode, damping: float = 0.0) -> np.ndarray:
+    """Knob position (n,) every 1 ms while the hand pushes into an end stop rendered at 1 kHz."""
+    import can
+
+    from runtime.virtual_actuator import VirtualActuator, VirtualActuatorConfig
+
+    with can.Bus(interface="virtual", channel="end-stop-benchmark") as bus:
+        va = VirtualActuator(VirtualActuatorConfig(initial_position_m=(WALL_M - 0.005, 0.0)), bus)
+        va.state = DriveStatus.ENABLED
+        va.mode = mode
+        va.hand_force = (PUSH_N, 0.0)
+        limits = AxisLimits(327.0, PROTOCOL_MAX_STIFFNESS_N_PER_M, 204.7, 1e6)
+        stage = OutputStage((limits, limits))
+        stage.reset(np.zeros(4))
+        stage.ramp.to(1.0, 0.0)
+        impedance = mode is DriveMode.IMPEDANCE
+        law = np.zeros((2, 5))
+        lever = np.zeros(4)
+        n = round(SIM_S / 1e-3)
+        xs = np.zeros(n)
+        shift, select = va.axes
+        for i in range(n):
+            x, v = shift.x, shift.v
+            lever[:] = (x, select.x, v, select.v)
+            depth = x - WALL_M
+            if depth > 0.0:
+                law[0] = (-stiffness * depth - damping * v, stiffness if impedance else 0.0,
+                          damping if impedance else 0.0, x, v)  # fmt: skip
+            else:
+                law[0] = (0.0, 0.0, 0.0, x, v)
+            cmd = stage.render(law, None, lever, 1e-3)
+            shift.command = AxisCommand(*(float(c) for c in cmd[0]))
+            va.advance(1e-3)
+            xs[i] = shift.x
+        return xs
+
+
+def oscillates(xs: np.ndarray) -> bool:
+    tail = xs[-round(TAIL_S / 1e-3) :]
+    return bool(np.ptp(tail) > OSCILLATION_P2P_M or tail.min() < WALL_M - 1e-3)
+
+
+def max_stable_stiffness(mode: DriveMode, damping: float = 0.0) -> float:
+    """Highest end-stop stiffness without sustained oscillation, N/m (grid, then bisection in log)."""
+    grid = np.geomspace(1e3, PROTOCOL_MAX_STIFFNESS_N_PER_M, 13)
+    stable = None
+    for k in grid:
+        if oscillates(end_stop_trace(k, mode, damping)):
+            break
+        stable = k
+    else:
+        return float(grid[-1])  # stable up to what the protocol can carry
+    if stable is None:
+        return 0.0
+    lo, hi = math.log(stable), math.log(k)
+    for _ in range(8):
+        mid = 0.5 * (lo + hi)
+        if oscillates(end_stop_trace(math.exp(mid), mode, damping)):
+            hi = mid
+        else:
+            lo = mid
+    return float(round(math.exp(lo)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="seconds of the bare and the runtime loop")
+    parser.add_argument("--rate-hz", type=float, default=1000.0)
+    args = parser.parse_args(argv)
+    cfg = load_config(None, {"loop.rate_hz": args.rate_hz})
+    bare = measure_bare_loop(cfg, args.seconds)
+    runtime = measure_runtime(cfg, args.seconds)
+    k_imp = max_stable_stiffness(DriveMode.IMPEDANCE)
+    k_force = max_stable_stiffness(DriveMode.FORCE)
+    render = runtime["render_us"]
+    out = {
+        "seconds": args.seconds,
+        "rate_hz": args.rate_hz,
+        "tick_compute_us": {k: render[k] for k in ("physical", "behavioural")},
+        "loop_tick_compute_us": runtime["tick_compute_us"],
+        "lateness_us": runtime["lateness_us"],
+        "bare_lateness_us": {k: bare["lateness_us"][k] for k in ("p50", "p99")},
+        "missed_deadlines": runtime["overruns"],
+        "bare_missed_deadlines": bare["missed_deadlines"],
+        "ticks": runtime["ticks"],
+        "bare_ticks": bare["ticks"],
+        "faults": runtime["faults"],
+        "clamped_ticks": runtime["clamped_ticks"],
+        "max_stiffness_impedance_N_per_m": k_imp,
+        "max_stiffness_force_only_N_per_m": k_force,
+        "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None,
+        "realtime": runtime["realtime"],
+    }
+    bare_p99 = max(bare["lateness_us"]["p99"], 1.0)
+    out["goals"] = {
+        "physical_tick_p99_le_150_us": render["physical"]["p99"] <= 150.0,
+        "lateness_p99_le_1.5x_bare": runtime["lateness_us"]["p99"] <= 1.5 * bare_p99,
+        "impedance_ge_10x_force_only": bool(k_force and k_imp >= 10.0 * k_force),
+    }
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

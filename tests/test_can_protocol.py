@@ -1,0 +1,324 @@
+"""The actuator protocol: DBC round trips, end-to-end checks, bad frames, bus opening and raw recording."""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+
+import can
+import crccheck
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from runtime.can_codec import (
+    COMMAND_SET,
+    DRIVE,
+    FEEDBACK_SET,
+    HOST,
+    ActuatorCodec,
+    DriveMode,
+    FaultCode,
+    ProtocolError,
+    crc8_sae_j1850,
+)
+from runtime.can_link import ActuatorLink, BusOpenError, CanRecorder, RecordingError, open_bus
+from runtime.interfaces import AxisCommand, DriveStatus
+
+HOST_CODEC = ActuatorCodec(HOST)
+DB = HOST_CODEC.db
+
+
+def _bus_pair() -> tuple[can.BusABC, can.BusABC]:
+    channel = f"test-{uuid.uuid4().hex}"
+    return (
+        can.Bus(interface="virtual", channel=channel, ignore_config=True),
+        can.Bus(interface="virtual", channel=channel, ignore_config=True),
+    )
+
+
+def _values_for(message, fraction: float) -> dict[str, float]:
+    """Signal values across each signal's range (fraction 0 = minimum, 1 = maximum), CRC and counter aside."""
+    values = {}
+    for signal in message.signals:
+        if signal.name in ("CRC", "AliveCounter"):
+            continue
+        value = signal.minimum + fraction * (signal.maximum - signal.minimum)
+        values[signal.name] = round(value) if signal.conversion.scale == 1 else value
+    return values
+
+
+def _sender_and_receiver(name: str) -> tuple[ActuatorCodec, ActuatorCodec]:
+    host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
+    return (host, drive) if HOST in DB.get_message_by_name(name).senders else (drive, host)
+
+
+def test_crc8_is_sae_j1850() -> None:
+    assert crc8_sae_j1850(b"123456789") == 0x4B
+    reference = crccheck.crc.Crc8SaeJ1850
+    for data in (b"", b"\x00" * 9, bytes(range(9)), b"\xff" * 9):
+        assert crc8_sae_j1850(data) == reference.calc(data)
+
+
+def test_dbc_frames_are_protected_and_bus_load_is_below_60_percent() -> None:
+    data_ids = set()
+    for message in DB.messages:
+        assert message.length == 8 and not message.is_extended_frame
+        names = [s.name for s in message.signals]
+        assert names[:2] == ["CRC", "AliveCounter"], message.name
+        data_ids.add(message.dbc.attributes["E2E_DataID"].value)
+    assert len(data_ids) == len(DB.messages)
+    # Frames per ms at 1 kHz from the cycle times; event-only messages (Control) are rare.
+    per_ms = sum(1.0 / m.cycle_time for m in DB.messages if m.cycle_time)
+    nominal_bits = 111  # 8-byte classic frame, 11-bit id, with interframe space, no stuff bits
+    assert per_ms * nominal_bits / 1000.0 < 0.60
+
+
+@pytest.mark.parametrize("name", [m.name for m in DB.messages])
+@pytest.mark.parametrize("fraction", [0.0, 0.37, 1.0])
+def test_round_trip_of_every_frame(name: str, fraction: float) -> None:
+    sender, receiver = _sender_and_receiver(name)
+    message = DB.get_message_by_name(name)
+    values = _values_for(message, fraction)
+    for counter in range(3):
+        frame = receiver.decode(sender.encode(name, values))
+        assert frame is not None, receiver.bad_frames
+        assert frame.name == name and frame.counter == counter
+        for signal in message.signals:
+            if signal.name in values:
+                assert frame.values[signal.name] == pytest.approx(values[signal.name], abs=signal.conversion.scale / 2)
+    assert receiver.bad_frames.total == 0
+
+
+def test_sets_share_one_counter_and_a_bad_value_leaves_counters_alone() -> None:
+    host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
+    values = {name: _values_for(DB.get_message_by_name(name), 0.5) for name in COMMAND_SET}
+    bad = {**values, "Command_Select": {**values["Command_Select"], "Force": 1000.0}}
+    with pytest.raises(ProtocolError, match="Force"):
+        host.encode_set(bad)
+    with pytest.raises(ProtocolError, match="not a finite"):
+        host.encode_set({**values, "Command_Damping": {**values["Command_Damping"], "Damping_Shift": math.nan}})
+    for expected in (0, 1):
+        frames = [drive.decode(msg) for msg in host.encode_set(values)]
+        assert [f.counter for f in frames] == [expected] * 3
+    assert drive.bad_frames.total == 0
+
+
+def _valid_feedback_frame(codec: ActuatorCodec) -> can.Message:
+    return codec.encode(FEEDBACK_SET[0], _values_for(DB.get_message_by_name(FEEDBACK_SET[0]), 0.5))
+
+
+def test_bad_frames_are_counted_and_dropped() -> None:
+    drive, host = ActuatorCodec(DRIVE), ActuatorCodec(HOST)
+    assert host.decode(_valid_feedback_frame(drive)) is not None  # counter 0, in sync
+
+    corrupt = _valid_feedback_frame(drive)  # counter 1, one bit flipped
+    corrupt.data[4] ^= 0x10
+    assert host.decode(corrupt) is None and host.bad_frames.crc == 1
+
+    _valid_feedback_frame(drive)  # counter 2: lost on the way
+    assert host.decode(_valid_feedback_frame(drive)) is None and host.bad_frames.counter == 1  # 3 after 0
+    assert host.decode(_valid_feedback_frame(drive)) is not None  # resynchronised: 4 after 3
+    repeated = _valid_feedback_frame(drive)
+    assert host.decode(repeated) is not None
+    assert host.decode(repeated) is None and host.bad_frames.counter == 2  # same counter again
+
+    unknown = can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False)
+    assert host.decode(unknown) is None
+    extended = can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=True)
+    assert host.decode(extended) is None
+    own = ActuatorCodec(HOST).encode("Heartbeat", {})  # a host frame is not for the host
+    assert host.decode(own) is None and host.bad_frames.unknown_id == 3
+
+    short = _valid_feedback_frame(drive)
+    short.data, short.dlc = short.data[:6], 6
+    assert host.decode(short) is None and host.bad_frames.length == 1
+
+    # A frame with a valid CRC and counter but a value outside the DBC range (DriveState 3).
+    message = DB.get_message_by_name(FEEDBACK_SET[0])
+    # Counter 6: the length-checked frame above (6) was dropped before its counter was looked at.
+    values = {"CRC": 0, "AliveCounter": 6, **_values_for(message, 0.5), "DriveState": 3}
+    data = bytearray(message.encode(values, strict=False))
+    data_id = message.dbc.attributes["E2E_DataID"].value.to_bytes(2, "little")
+    values["CRC"] = crc8_sae_j1850(data_id + bytes(data[1:]))
+    out_of_range = can.Message(
+        arbitration_id=message.frame_id, is_extended_id=False, data=message.encode(values, strict=False)
+    )
+    assert host.decode(out_of_range) is None and host.bad_frames.decode == 1
+
+    error = can.Message(is_error_frame=True)
+    assert host.decode(error) is None and host.bad_frames.extra == {"error_frame": 1}
+    assert host.bad_frames.total == 9
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    ident=st.one_of(st.sampled_from([0x181, 0x182, 0x201]), st.integers(0, 0x1FFFFFFF)),
+    extended=st.booleans(),
+    data=st.binary(min_size=0, max_size=8),
+)
+def test_random_frames_never_raise_and_are_counted(ident: int, extended: bool, data: bytes) -> None:
+    before = HOST_CODEC.bad_frames.total
+    msg = can.Message(arbitration_id=ident, is_extended_id=extended, data=data, dlc=len(data), check=False)
+    frame = HOST_CODEC.decode(msg)
+    assert (frame is None) == (HOST_CODEC.bad_frames.total == before + 1)
+
+
+# --- the link ----------------------------------------------------------------------------------------------
+
+
+def _feedback_values(x: float, y: float, state: DriveStatus = DriveStatus.ENABLED) -> dict[str, dict[str, float]]:
+    return {
+        FEEDBACK_SET[0]: {"Position": x, "Velocity": 0.25, "LoadCellForce": 12.5, "DriveState": int(state)},
+        FEEDBACK_SET[1]: {"Position": y, "Velocity": -0.5, "LoadCellForce": -3.0, "DriveState": int(state)},
+    }
+
+
+def test_link_round_trip_commands_and_feedback() -> None:
+    host_bus, drive_bus = _bus_pair()
+    drive = ActuatorCodec(DRIVE)
+    with host_bus, drive_bus, ActuatorLink(host_bus) as link:
+        assert link.poll() is None
+        commands = (
+            AxisCommand(12.34, 40000.0, 25.5, 0.0123, -0.2),
+            AxisCommand(-5.0, 900.0, 3.0, -0.022, 1.5),
+        )
+        link.send(commands)
+        link.send_control(True, fault_reset=True, mode=DriveMode.FORCE)
+        link.send_heartbeat()
+        frames = [drive.decode(drive_bus.recv(1.0)) for _ in range(5)]
+        assert [f.name for f in frames] == [*COMMAND_SET, "Control", "Heartbeat"]
+        shift, select, damping = (f.values for f in frames[:3])
+        assert shift["Force"] == pytest.approx(12.34, abs=0.01) and shift["Stiffness"] == pytest.approx(40000.0)
+        assert shift["RefPosition"] == pytest.approx(0.0123, abs=1e-6)
+        assert select["Stiffness"] == pytest.approx(900.0) and select["RefPosition"] == pytest.approx(-0.022, abs=1e-6)
+        assert damping["Damping_Shift"] == pytest.approx(25.5, abs=0.05)
+        assert damping["RefVelocity_Select"] == pytest.approx(1.5, abs=1e-4)
+        assert frames[3].values == {"CRC": frames[3].values["CRC"], "AliveCounter": 0, "Enable": 1, "FaultReset": 1,
+                                    "Mode": 1}  # fmt: skip
+
+        # Two samples queued: poll returns the newest complete one, once.
+        drive_bus.send(drive.encode("DriveStatus", {"DriveState": 2, "Mode": 0, "FaultCode": 1, "RxErrorCount": 3}))
+        for x in (0.01, 0.02):
+            for msg in drive.encode_set(_feedback_values(x, -0.01, DriveStatus.FAULT)):
+                drive_bus.send(msg)
+        fb = link.poll(timeout_s=1.0)
+        assert fb is not None and fb.position_m == pytest.approx([0.02, -0.01], abs=1e-6)
+        assert fb.velocity_m_s == pytest.approx([0.25, -0.5], abs=1e-4)
+        assert fb.load_cell_N == pytest.approx([12.5, -3.0], abs=0.01)
+        assert fb.status == DriveStatus.FAULT and fb.fault_code == FaultCode.COMMAND_TIMEOUT
+        assert fb.position_m.dtype == np.float64
+        assert link.drive_report.rx_errors == 3
+        assert link.poll() is None
+        assert link.bad_frames.total == 0
+
+
+def test_link_pairs_axes_by_counter_and_drops_bad_frames() -> None:
+    host_bus, drive_bus = _bus_pair()
+    drive = ActuatorCodec(DRIVE)
+    with host_bus, drive_bus, ActuatorLink(host_bus) as link:
+        shift, select = drive.encode_set(_feedback_values(0.01, 0.0))
+        drive_bus.send(shift)
+        assert link.poll(timeout_s=0.05) is None  # the select frame of that sample never came: incomplete
+        garbage = [
+            can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False),  # CRC
+            can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False),  # unknown id
+            can.Message(arbitration_id=0x182, data=bytes(3), is_extended_id=False),  # length
+        ]
+        for msg in garbage:
+            drive_bus.send(msg)
+        for msg in drive.encode_set(_feedback_values(0.03, 0.02)):
+            drive_bus.send(msg)
+        fb = link.poll(timeout_s=1.0)
+        assert fb is not None and fb.position_m == pytest.approx([0.03, 0.02], abs=1e-6)
+        bad = link.bad_frames
+        # The select frame of the first sample was never sent: the first select frame seen sets the counter.
+        assert (bad.crc, bad.unknown_id, bad.length, bad.counter) == (1, 1, 1, 0)
+
+
+def test_link_send_rejects_what_the_protocol_cannot_carry() -> None:
+    host_bus, drive_bus = _bus_pair()
+    with host_bus, drive_bus, ActuatorLink(host_bus) as link:
+        with pytest.raises(ProtocolError, match="Stiffness"):
+            link.send((AxisCommand(stiffness_N_per_m=1e7), AxisCommand()))
+        with pytest.raises(ProtocolError, match="finite"):
+            link.send((AxisCommand(force_N=math.inf), AxisCommand()))
+        assert drive_bus.recv(0.0) is None  # nothing half-sent
+
+
+def test_open_bus_is_explicit_and_fails_with_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    # python-can would merge these into the configuration without ignore_config.
+    monkeypatch.setenv("CAN_CONFIG", '{"receive_own_messages": true}')
+    monkeypatch.setenv("CAN_INTERFACE", "socketcand")
+    channel = f"test-{uuid.uuid4().hex}"
+    with open_bus("virtual", channel, None) as bus:
+        bus.send(can.Message(arbitration_id=1, data=b"\x01"))
+        assert bus.recv(0.05) is None  # own message not echoed: CAN_CONFIG was ignored
+
+    with pytest.raises(BusOpenError, match="unknown CAN interface 'nosuchbus'") as info:
+        open_bus("nosuchbus", "can0", 500000)
+    assert "\n" not in str(info.value)
+
+    with socket_free_port() as port:
+        start = time.monotonic()
+        with pytest.raises(BusOpenError, match=f"no socketcand server at 127.0.0.1:{port}"):
+            open_bus("socketcand", "can0", None, host="127.0.0.1", port=port)
+        assert time.monotonic() - start < 3.0
+    with pytest.raises(BusOpenError, match="needs host"):
+        open_bus("socketcand", "can0", None)
+
+
+class socket_free_port:  # noqa: N801 - used as a context manager like a function
+    """A TCP port on 127.0.0.1 that nothing listens on (bound, not listening, while in use)."""
+
+    def __enter__(self) -> int:
+        import socket
+
+        self._sock = socket.socket()
+        self._sock.bind(("127.0.0.1", 0))
+        return self._sock.getsockname()[1]
+
+    def __exit__(self, *exc: object) -> None:
+        self._sock.close()
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_raw_recording_has_every_frame(tmp_path, suffix: str) -> None:
+    path = tmp_path / f"raw{suffix}"
+    host_bus, drive_bus = _bus_pair()
+    drive = ActuatorCodec(DRIVE)
+    with host_bus, drive_bus:
+        with ActuatorLink(host_bus, log_path=str(path)) as link:
+            for i in range(20):
+                for msg in drive.encode_set(_feedback_values(0.001 * i, 0.0)):
+                    drive_bus.send(msg)
+                # Bad frames are recorded too.
+                drive_bus.send(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
+                assert link.poll(timeout_s=1.0) is not None
+                link.send((AxisCommand(force_N=float(i)), AxisCommand()))
+            link.send_heartbeat()
+        recorded = list(can.LogReader(str(path)))
+    ids = [m.arbitration_id for m in recorded]
+    assert len(recorded) == 20 * (3 + 3) + 1
+    assert ids.count(0x555) == 20 and ids.count(0x101) == 20 and ids.count(0x701) == 1
+    assert sum(m.is_rx for m in recorded) == 60
+
+
+def test_recording_to_an_unknown_format_is_a_user_error(tmp_path) -> None:
+    host_bus, drive_bus = _bus_pair()
+    with host_bus, drive_bus, pytest.raises(RecordingError, match="raw.xyz"):
+        ActuatorLink(host_bus, log_path=str(tmp_path / "raw.xyz"))
+
+
+def test_recorder_never_blocks_and_counts_what_it_drops(tmp_path) -> None:
+    path = tmp_path / "flood.asc"
+    recorder = CanRecorder(str(path))
+    flood = [can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False) for _ in range(100_000)]
+    start = time.monotonic()
+    recorder.write(flood)  # 2.2 MB at once: more than the pipe holds
+    assert time.monotonic() - start < 2.0
+    assert recorder.dropped > 0
+    recorder.close()
+    assert len(list(can.LogReader(str(path)))) == len(flood) - recorder.dropped

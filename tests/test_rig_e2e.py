@@ -1,0 +1,317 @@
+"""The whole rig with real processes: the 1 kHz loop process, the socketcand hub and the virtual actuator with
+its scripted driver hand, talking CAN frames of runtime/actuator.dbc.
+
+Every wait is on a condition of the rig's status or telemetry with a bound; nothing sleeps to synchronise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import pytest
+
+from profiles import resolve_profile
+from runtime import rig_cli
+from runtime.can_codec import DRIVE, ActuatorCodec
+from runtime.can_link import open_bus
+from runtime.config import load_config
+from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS
+from runtime.states import FaultCode, State
+from runtime.supervisor import Rig, VirtualOptions
+
+pytestmark = pytest.mark.slow
+
+C = TELEMETRY_COLUMNS
+TIMEOUT_S = 0.05
+FAULT_RAMP_S = 0.1
+PERIOD_S = 1e-3
+DRIVER_FORCE_N = 100.0
+POLL_S = 0.02  # poll interval of the waits below (each bounded by its own timeout)
+
+
+def rig_config():
+    # the rig's defaults, with the feedback timeout and fault ramp these tests check against
+    return load_config(None, {"safety.feedback_timeout_s": TIMEOUT_S, "safety.fault_ramp_s": FAULT_RAMP_S})
+
+
+class Trace:
+    """Telemetry collected from a running rig into one array (the ring holds only the last seconds)."""
+
+    def __init__(self, rig: Rig):
+        self.rig = rig
+        self.cursor = 0
+        self.chunks: list[np.ndarray] = []
+        self.lost = 0
+
+    def pull(self) -> np.ndarray:
+        recs, self.cursor, lost = self.rig.shm.telemetry.read(self.cursor)
+        self.lost += lost
+        if len(recs):
+            self.chunks.append(recs["data"].copy())
+        return recs["data"]
+
+    @property
+    def data(self) -> np.ndarray:
+        return np.concatenate(self.chunks) if self.chunks else np.zeros((0, 1))
+
+    def wait(self, predicate, timeout_s: float, what: str) -> np.ndarray:
+        """Pull until `predicate(new rows)` holds for some pulled chunk; the rows where it first held."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            rows = self.pull()
+            self.rig.poll()
+            if len(rows) and predicate(rows):
+                return rows
+            time.sleep(POLL_S)
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def run_driver(rig: Rig, trace: Trace | None, timeout_s: float, what: str) -> None:
+    """Until the driver hand has finished its sequence; the rig must not fault meanwhile."""
+    deadline = time.monotonic() + timeout_s
+    while not rig.actuator.snapshot().driver_finished:
+        if trace is not None:
+            trace.pull()
+        rig.poll()
+        st = rig.read_status()
+        assert st["state_name"] != "FAULT", st["fault_text"]
+        assert time.monotonic() < deadline, f"the driver did not finish {what} within {timeout_s} s"
+        time.sleep(POLL_S)
+
+
+def wait_state(rig: Rig, state: State, timeout_s: float = 30.0) -> dict:
+    return rig.wait_for(lambda st: st["state_name"] == state.name, timeout_s, f"state {state.name}")
+
+
+def offline_hand_force(r, profile, data: np.ndarray) -> np.ndarray:
+    """The model's hand force on the shift axis for the recorded knob states: the same renderer `r`, ticked
+    offline with the lever states of the recording, from its initial state at the entry of INIT (catch-up
+    ticks as the loop ran them)."""
+    packed = r.pack(profile)
+    state = r.initial_state(packed)
+    col = list(r.signal_names).index("hand_force_x_N")
+    lever_cols = [C["x_m"], C["y_m"], C["vx_m_s"], C["vy_m_s"]]
+    out = np.full(len(data), np.nan)
+    prev = data[0, lever_cols]
+    signals = None
+    for i, row in enumerate(data):
+        lever = row[lever_cols]
+        n = int(row[C["model_ticks"]])
+        for k in range(1, n + 1):
+            lv = lever if n == 1 else prev + (lever - prev) * k / n
+            state, _, signals = r.tick(packed, state, lv)
+        if signals is not None:
+            out[i] = signals[col]
+        prev = lever
+    return out
+
+
+def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_model(physical_renderer):
+    profile = resolve_profile("fwd-midsize")
+    virtual = VirtualOptions(driver="N-1-2", driver_force_N=DRIVER_FORCE_N)
+    with Rig(rig_config(), profile, virtual=virtual, kinds=("physical",)) as rig:
+        trace = Trace(rig)
+        run_driver(rig, trace, 90.0, "N-1-2")
+        st = rig.wait_for(lambda st: st["gear"] == 2, 5.0, "gear 2")
+        trace.pull()
+        assert st["faults"] == 0 and st["shifts_completed"] >= 2
+    data = trace.data
+    live = data[np.isin(data[:, C["state"]], (State.INIT, State.RUNNING))]
+    init_start = np.nonzero(live[:, C["state"]] == State.INIT)[0][0]
+    live = live[init_start:]
+    assert np.all(np.diff(live[:, C["tick"]]) == 1), "telemetry records were lost"
+    model = offline_hand_force(physical_renderer, profile, live)
+    running = live[:, C["state"]] == State.RUNNING
+    measured = live[running, C["load_x_N"]]
+    expected = model[running]
+    peak = np.max(np.abs(measured))
+    rms = float(np.sqrt(np.mean((measured - expected) ** 2)))
+    assert peak > 10.0, "the shift produced no force to compare"
+    rendered = -live[running, C["cmd_shift_force_N"]]  # what the drive was told to hold against the hand
+    rms_render = float(np.sqrt(np.mean((measured - rendered) ** 2)))
+    rms_safety = float(np.sqrt(np.mean((expected - rendered) ** 2)))
+    assert rms <= 0.05 * peak, (
+        f"load cell vs offline model: RMS {rms:.2f} N is over 5 % of the peak {peak:.1f} N "
+        f"(load cell vs command: {rms_render:.2f} N; model vs command after the safety layer: {rms_safety:.2f} N)"
+    )
+
+
+def test_full_sequence_completes_with_no_fault():
+    virtual = VirtualOptions(driver="N-1-2-3-4-5-4-3", driver_force_N=DRIVER_FORCE_N)
+    with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, kinds=("physical",)) as rig:
+        run_driver(rig, None, 180.0, "N-1-2-3-4-5-4-3")
+        st = rig.wait_for(lambda st: st["gear"] == 3, 5.0, "gear 3")
+        assert st["faults"] == 0 and st["shifts_completed"] >= 7
+
+
+@pytest.fixture(scope="module")
+def fault_rig():
+    """One rig for the fault tests, with the test hook that lets a renderer return NaN; each test leaves it
+    RUNNING again (the fault reset is part of what they check)."""
+    virtual = VirtualOptions(driver="N-1-2-1-2-1-2-1-2-1-2-1-2-1-2", driver_force_N=DRIVER_FORCE_N)
+    with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, test_hooks=True,
+             kinds=("physical",)) as rig:  # fmt: skip
+        wait_state(rig, State.RUNNING, 60.0)
+        yield rig
+
+
+def _reset_to_running(rig: Rig) -> dict:
+    rig.fault_reset()
+    return wait_state(rig, State.RUNNING, 20.0)
+
+
+def test_live_parameter_change_is_acknowledged_and_crossfades(fault_rig):
+    rig = fault_rig
+    trace = Trace(rig)
+    trace.cursor = rig.shm.telemetry.head
+    before = rig.active_profile()
+    after = rig.set_params({"limits.max_force": 80.0})
+    assert after.content_hash != before.content_hash and rig.active_profile() is after
+    st = rig.read_status()
+    assert st["active_hash"] == after.content_hash[:64] and st["state_name"] == "RUNNING"
+
+    def fade_of(data: np.ndarray) -> np.ndarray | None:
+        """The crossfade weights from the first tick below 1 to the first tick back at 1 (None: not yet)."""
+        w = data[:, C["crossfade"]]
+        start = np.nonzero(w < 1.0)[0]
+        if not len(start):
+            return None
+        end = np.nonzero(w[start[0] :] == 1.0)[0]
+        return w[start[0] : start[0] + end[0] + 1] if len(end) else None
+
+    trace.wait(lambda rows: fade_of(trace.data) is not None, 5.0, "a complete crossfade")
+    fade = fade_of(trace.data)
+    assert np.all(np.diff(fade) > 0), "the crossfade weight must rise monotonically"
+    assert fade[0] <= 0.05 and 2 <= len(fade) <= 201  # from ~0 to 1 in 0.2 s: 200 ticks, fewer if some skipped
+    t_start = trace.data[np.argmax(trace.data[:, C["crossfade"]] < 1.0), C["t_s"]]
+    trace.wait(lambda rows: rows[-1, C["t_s"]] > t_start + 0.35, 5.0, "0.35 s after the change")
+    data = trace.data
+    settled = data[data[:, C["t_s"]] > t_start + 0.25]
+    assert len(settled) > 50
+    assert np.all(np.abs(settled[:, C["cmd_shift_force_N"]]) <= 80.0 + 1e-9), "the new profile's limit holds"
+    assert rig.read_status()["faults"] == st["faults"]
+    rig.load_profile(before)
+
+
+def test_corrupted_frames_are_counted_and_ignored(fault_rig):
+    rig = fault_rig
+    before = rig.read_status()
+    codec = ActuatorCodec(DRIVE)
+    good = codec.encode("Feedback_Shift", {"Position": 0.0, "Velocity": 0.0, "LoadCellForce": 0.0,
+                                           "DriveState": 1})  # fmt: skip
+    import can
+
+    bad_crc = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False,
+                          data=bytes([good.data[0] ^ 0x5A]) + bytes(good.data[1:]))  # fmt: skip
+    unknown = can.Message(arbitration_id=0x555, is_extended_id=False, data=bytes(8))
+    short = can.Message(arbitration_id=0x182, is_extended_id=False, data=bytes(4))
+    with open_bus("socketcand", "can0", None, host="127.0.0.1", port=rig.hub_port) as bus:
+        for msg in (bad_crc, bad_crc, bad_crc, unknown, unknown, short, short):
+            bus.send(msg)
+        st = rig.wait_for(
+            lambda st: (
+                st["bad_crc"] >= before["bad_crc"] + 3
+                and st["bad_unknown_id"] >= before["bad_unknown_id"] + 2
+                and st["bad_length"] >= before["bad_length"] + 2
+            ),
+            10.0,
+            "the bad frames to be counted",
+        )
+    assert st["state_name"] == "RUNNING" and st["faults"] == before["faults"]
+    assert st["bad_crc"] - before["bad_crc"] == 3
+    assert st["bad_unknown_id"] - before["bad_unknown_id"] == 2
+    assert st["bad_length"] - before["bad_length"] == 2
+
+
+def test_a_renderer_returning_nan_faults_and_does_not_crash(fault_rig):
+    rig = fault_rig
+    trace = Trace(rig)
+    trace.cursor = rig.shm.telemetry.head
+    faults = rig.read_status()["faults"]
+    rig.inject_nan()
+    st = wait_state(rig, State.FAULT, 5.0)
+    assert st["fault_code"] == FaultCode.NON_FINITE_OUTPUT and "non-finite" in st["fault_text"]
+    assert st["faults"] == faults + 1
+    # the force ramps to zero from the last good command; the loop keeps running
+    rows = trace.wait(lambda rows: np.any((rows[:, C["state"]] == State.FAULT)
+                                          & (np.abs(rows[:, C["cmd_shift_force_N"]]) == 0.0)), 5.0,
+                      "the commanded force to reach zero")  # fmt: skip
+    assert np.all(np.isfinite(trace.data[:, C["cmd_shift_force_N"]]))
+    assert rig.loop_alive and len(rows)
+    _reset_to_running(rig)
+
+
+def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_not_re_enable(fault_rig):
+    rig = fault_rig
+    trace = Trace(rig)
+    trace.cursor = rig.shm.telemetry.head
+    # mid-shift: the knob moving along the shift axis in the running state
+    trace.wait(lambda rows: np.any((rows[:, C["state"]] == State.RUNNING) & (np.abs(rows[:, C["vx_m_s"]]) > 0.05)),
+               60.0, "the hand to move the knob along the shift axis")  # fmt: skip
+    t_kill = time.perf_counter()
+    rig.actuator.kill()
+    st = wait_state(rig, State.FAULT, 5.0)
+    assert st["fault_code"] == FaultCode.FEEDBACK_STALE, st["fault_text"]
+    fault = [e for e in rig.events if e["event"] == "state" and e["to"] == "FAULT"][-1]
+    t_fault = fault["t_s"]
+    trace.wait(lambda rows: rows[-1, C["t_s"]] > t_fault + FAULT_RAMP_S + 0.05, 5.0, "the fault ramp")
+    data = trace.data
+    window = data[(data[:, C["t_s"]] >= t_kill) & (data[:, C["t_s"]] <= t_fault)]
+    # the loop's own stalls (a virtual machine that does not run) count neither as feedback nor as ticks
+    stalled_s = float(np.sum(window[:, C["elapsed_ticks"]] - 1)) * PERIOD_S
+    assert t_fault - t_kill <= TIMEOUT_S + stalled_s + 3 * PERIOD_S, (t_fault - t_kill, stalled_s)
+    after = data[data[:, C["t_s"]] >= t_fault]
+    force = np.abs(after[:, C["cmd_shift_force_N"]]) + np.abs(after[:, C["cmd_select_force_N"]])
+    zero = np.nonzero(force == 0.0)[0]
+    assert len(zero), "the commanded force never reached zero"
+    assert after[zero[0], C["t_s"]] - t_fault <= FAULT_RAMP_S + 2 * PERIOD_S + stalled_s + 0.05
+    assert np.all(force[zero[0] :] == 0.0)
+    # the actuator comes back: feedback is valid again, but the rig stays in FAULT with the drive disabled
+    t_restart = time.perf_counter()
+    rig.restart_actuator()
+    st = rig.wait_for(lambda st: st["feedback_age_s"] < 0.02, 30.0, "feedback to return")
+    ticks = st["ticks"]
+    st = rig.wait_for(lambda st: st["ticks"] > ticks + 500, 10.0, "500 ticks with feedback")
+    assert st["state_name"] == "FAULT" and st["feedback_age_s"] < 0.02
+    trace.pull()
+    data = trace.data
+    assert np.all(data[data[:, C["t_s"]] >= t_fault, C["state"]] == State.FAULT)
+    back = data[(data[:, C["t_s"]] >= t_restart) & (data[:, C["feedback_age_s"]] < 0.02)]
+    assert len(back) > 400
+    assert np.all(back[:, C["drive_status"]] == 0), "the drive was enabled again without a fault reset"
+    st = _reset_to_running(rig)
+    assert st["faults"] >= 1
+
+
+def test_cli_duration_json_prints_one_summary(capsys):
+    p = argparse.ArgumentParser()
+    rig_cli.add_parser(p.add_subparsers(dest="command"), "rig")
+    args = p.parse_args(["rig", "--virtual", "--duration", "3", "--json"])
+    code = rig_cli.run(args)
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1
+    summary = json.loads(out[0])
+    for key in ("ticks", "overruns", "faults", "state_changes", "shifts_completed", "gear", "max_command_force_N",
+                "bad_frames"):  # fmt: skip
+        assert key in summary
+    assert set(summary["tick_compute_us"]) == {"p50", "p99"} and set(summary["lateness_us"]) == {"p50", "p99"}
+    assert summary["ticks"] > 1000 and summary["gear"] == "N"
+    assert code == (3 if summary["faults"] else 0)
+
+
+def test_signals_and_raw_can_are_recorded(tmp_path):
+    signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
+    with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
+             logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
+        st = wait_state(rig, State.RUNNING, 60.0)
+        rig.wait_for(lambda s: s["ticks"] > st["ticks"] + 500, 10.0, "500 running ticks")
+    data = np.genfromtxt(signals, delimiter=",", names=True)
+    assert len(data) > 500
+    assert set(TELEMETRY_BASE) <= set(data.dtype.names) and "sleeve_position_m" in data.dtype.names
+    assert np.all(np.diff(data["tick"]) >= 1)
+    text = frames.read_text()
+    for frame_id in ("101", "102", "103", "181", "182"):  # the command set and the feedback set
+        assert f" {frame_id} " in text or f" {frame_id}x " in text, frame_id

@@ -1,0 +1,140 @@
+"""The scheduler: absolute deadlines, skipped (never bursting) overruns, statistics, real-time settings."""
+
+from __future__ import annotations
+
+import gc
+import time
+
+import numpy as np
+import pytest
+
+from runtime.rt_loop import GcControl, LatencyHistogram, Scheduler, apply_realtime
+
+
+class FakeClock:
+    """A clock that only moves when the scheduler sleeps or spins, or when the test says so."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+        self.sleeps: list[float] = []
+
+    def clock(self) -> float:
+        self.now += 1e-6  # every reading costs a microsecond, so spinning terminates
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.now += s
+
+
+def test_deadlines_are_absolute_and_do_not_drift():
+    fc = FakeClock()
+    s = Scheduler(1e-3, spin_s=2e-4, clock=fc.clock, sleep=fc.sleep)
+    s.start()
+    t0 = s.deadline_s
+    for k in range(1, 1001):
+        fc.now += 3e-4  # work of the tick
+        assert s.wait() == 1
+        assert s.deadline_s == pytest.approx(t0 + k * 1e-3, abs=1e-9)
+        assert 0.0 <= s.lateness_s < 5e-6
+    assert s.overruns == 0
+    # it slept until the spin window and spun the rest
+    assert all(x == pytest.approx(1e-3 - 3e-4 - 2e-4, abs=1e-5) for x in fc.sleeps[1:])
+
+
+def test_overrun_is_skipped_counted_and_reported_as_elapsed_periods():
+    fc = FakeClock()
+    s = Scheduler(1e-3, spin_s=2e-4, clock=fc.clock, sleep=fc.sleep)
+    s.start()
+    t0 = s.deadline_s
+    assert s.wait() == 1
+    fc.now += 3.5e-3  # a 3.5 ms stall inside tick 1: deadlines 2, 3 and 4 have passed
+    elapsed = s.wait()
+    assert elapsed == 3  # ticks at deadline 1 and 4; deadlines 2 and 3 skipped
+    assert s.overruns == 2
+    assert s.deadline_s == pytest.approx(t0 + 4e-3, abs=1e-9)
+    assert s.lateness_s == pytest.approx(0.5e-3, abs=1e-5)
+    # no burst: the next tick waits for the next deadline again
+    before = fc.now
+    assert s.wait() == 1
+    assert fc.now - before > 4e-4
+    assert s.deadline_s == pytest.approx(t0 + 5e-3, abs=1e-9)
+
+
+def test_stall_while_sleeping_is_skipped_too():
+    fc = FakeClock()
+    s = Scheduler(1e-3, spin_s=2e-4, clock=fc.clock, sleep=lambda x: setattr(fc, "now", fc.now + x + 2.2e-3))
+    s.start()
+    t0 = s.deadline_s
+    assert s.wait() == 3  # woke 2.2 ms late: the deadline it slept for and the next are behind it
+    assert s.overruns == 2
+    assert s.deadline_s == pytest.approx(t0 + 3e-3, abs=1e-9)
+
+
+def test_real_clock_holds_a_short_run():
+    s = Scheduler(1e-3, spin_s=3e-4)
+    h = LatencyHistogram()
+    s.start()
+    t0 = time.perf_counter()
+    for _ in range(50):
+        s.wait()
+        h.add(s.lateness_s)
+    took = time.perf_counter() - t0
+    assert s.ticks == 50
+    # 50 periods plus whatever this (shared, stalling) machine skipped
+    assert took == pytest.approx((50 + s.overruns) * 1e-3, abs=2e-3)
+
+
+def test_histogram_percentiles_and_overflow():
+    h = LatencyHistogram(max_us=1000)
+    for us in range(1, 101):
+        h.add(us * 1e-6 - 1e-9)
+    assert h.percentile_us(50) == 50.0
+    assert h.percentile_us(99) == 99.0
+    h.add(0.5)  # 500 ms lands in the overflow bin, the maximum stays exact
+    s = h.summary()
+    assert s["count"] == 101
+    assert s["max"] == pytest.approx(5e5)
+    assert h.percentile_us(100) == pytest.approx(5e5)
+    h.reset()
+    assert h.summary()["count"] == 0 and h.percentile_us(99) == 0.0
+
+
+def test_histogram_add_does_not_grow_memory():
+    h = LatencyHistogram()
+    h.add(1e-5)
+    before = h.counts.nbytes
+    for v in np.random.default_rng(0).uniform(0, 0.05, 10_000):
+        h.add(float(v))
+    assert h.counts.nbytes == before and h.count == 10_001
+
+
+def test_gc_control_collects_only_in_slack():
+    g = GcControl(threshold=10, budget_s=4e-4)
+    try:
+        g.freeze()
+        assert not gc.isenabled()
+        junk = [[i] for i in range(100)]
+        g.in_slack(1e-4)  # not enough slack
+        assert g.collections == 0
+        g.in_slack(8e-4)
+        assert g.collections == 1
+        del junk
+    finally:
+        GcControl.restore()
+    assert gc.isenabled()
+
+
+def test_apply_realtime_reports_every_setting():
+    # priority 0 and no memory lock: nothing that would change how this test process is scheduled
+    report = apply_realtime(0, False, None)
+    assert not any("SCHED_FIFO" in x for x in report.applied + report.refused)
+    assert report.as_dict().keys() == {"applied", "refused"}
+    assert len(report.applied) + len(report.refused) == 1  # timer slack, applied or refused with a reason
+    bad = apply_realtime(0, False, 10_000)
+    assert any("CPU 10000 is not in the allowed set" in r for r in bad.refused)
+
+
+def test_period_must_be_positive():
+    with pytest.raises(ValueError, match="period_s"):
+        Scheduler(0.0)

@@ -1,0 +1,433 @@
+"""The authoring studio in a real browser: headless Debian chromium driven by playwright.
+
+One studio serves every test of the module (in this process, so tests can read each client's state);
+a rig node with an in-memory backend answers pushes over real Zenoh on 127.0.0.1. Waits are bounded and
+on DOM conditions; every browser test saves a screenshot under `test-artifacts/`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import profiles
+from author.rig_client import RigClient
+from author.studio.layout import LAYOUTS, all_names, laid_out
+from author.studio.state import EditorState
+from author.studio.worker import LatestWorker
+from profiles import Profile, ProfileError, UserError, wire
+
+ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
+RIG = "studio-rig"
+FIRST_RESULT_S = 240.0  # the first simulation compiles the physical model (tens of seconds on a loaded machine)
+UI_S = 20.0  # anything the UI must show without a new compile
+
+
+# ---------------------------------------------------------------------------------------------------- no browser
+
+
+@pytest.mark.parametrize("kind", sorted(LAYOUTS))
+def test_every_value_of_a_kind_has_exactly_one_place_in_its_layout(kind):
+    placed = laid_out(kind)
+    assert sorted(placed) == sorted(set(placed)), "a name is placed twice"
+    assert set(placed) == set(all_names(kind))
+
+
+def test_an_invalid_edit_changes_nothing_and_names_the_field():
+    state = EditorState(profiles.resolve_profile("fwd-midsize"), "library fwd-midsize")
+    before = state.profile
+    with pytest.raises(ProfileError) as e:
+        state.edit({"linkage.ratio": 50.0})
+    assert "linkage.ratio" in str(e.value) and "outside [3, 10]" in str(e.value)
+    assert state.profile is before and state.revision == 0
+    state.edit({"linkage.ratio": 7.0})
+    assert state.edited() == {"linkage.ratio": 7.0} and state.revision == 1
+
+
+def test_stale_results_are_dropped():
+    state = EditorState(profiles.resolve_profile("fwd-midsize"), "x")
+    old = state.snapshot()
+    state.edit({"linkage.ratio": 7.0})
+    new = state.snapshot()
+    assert state.accept_result(new.revision, new.epoch)
+    assert not state.accept_result(old.revision, old.epoch)  # arrived late: older than what is shown
+    state.replace_profile(profiles.resolve_profile("crisp-sport"), "library crisp-sport")
+    assert not state.accept_result(new.revision + 5, new.epoch)  # a result of the profile closed since
+
+
+def test_latest_worker_runs_the_newest_job_and_drops_the_backlog():
+    started, release, done = threading.Event(), threading.Event(), []
+
+    def job(n: int) -> None:
+        if n == 0:
+            started.set()
+            assert release.wait(5.0)
+        done.append(n)
+
+    worker: LatestWorker[int] = LatestWorker("test-worker", job)
+    worker.submit(0)
+    assert started.wait(5.0)
+    for n in range(1, 6):
+        worker.submit(n)  # 1..4 are replaced while 0 runs
+    release.set()
+    assert worker.wait_idle(5.0)
+    worker.close()
+    assert done == [0, 5]
+
+
+# ---------------------------------------------------------------------------------------------------- fixtures
+
+
+class MemoryRig:
+    """A `runtime.zenoh_rig.RigBackend` that keeps the active profile in memory and makes telemetry."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.active: Profile | None = None
+        self.state = "RUNNING"
+        self.faults: list[str] = []
+        self._t0 = time.monotonic()
+        self._next = 0
+
+    def load_profile(self, profile: Profile) -> None:
+        with self._lock:
+            self.active = profile
+
+    def set_params(self, updates: dict[str, object]) -> Profile:
+        with self._lock:
+            if self.active is None:
+                raise UserError("no active profile to change")
+            self.active = self.active.with_values(updates, where="params")
+            return self.active
+
+    def active_profile(self) -> Profile | None:
+        with self._lock:
+            return self.active
+
+    def status(self) -> dict:
+        with self._lock:
+            active = None if self.active is None else wire.ActiveProfile.of(self.active).to_dict()
+            return {"state": self.state, "active": active, "faults": list(self.faults), "loop": {"ticks": self._next}}
+
+    def read_telemetry(self) -> np.ndarray:
+        with self._lock:
+            end = int((time.monotonic() - self._t0) * 1000.0)
+            seq = np.arange(self._next, max(end, self._next), dtype=np.uint64)
+            self._next = max(end, self._next)
+        rec = wire.empty_telemetry(len(seq))
+        rec["seq"] = seq
+        rec["time_s"] = seq * 1e-3
+        rec["x_m"] = 0.05 * np.sin(2.0 * rec["time_s"])
+        rec["force_x_N"] = 30.0 * np.sin(2.0 * rec["time_s"])
+        rec["state"] = wire.RIG_STATES.index("RUNNING")
+        return rec
+
+    def estop(self, reason: str) -> None:
+        with self._lock:
+            self.state = "FAULT"
+            self.faults.append(reason)
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from runtime.zenoh_rig import RigNode
+
+    endpoint = free_endpoint()
+    backend = MemoryRig()
+    session = wire.open_session(wire.zenoh_config(listen=[endpoint]))
+    with RigNode(session, RIG, backend, status_period_s=0.5) as node:
+        yield endpoint, backend, node
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def studio(rig, tmp_path_factory):
+    from author.studio import Studio
+
+    endpoint, _, _ = rig
+    s = Studio(
+        host="127.0.0.1",
+        port=0,
+        zenoh_config=wire.zenoh_config(connect=[endpoint]),
+        save_dir=tmp_path_factory.mktemp("saved"),
+        warm_up=(("fwd-midsize", "robot"),),
+    )
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"no chromium at {CHROMIUM} (Debian: apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, url: str):
+    context = browser.new_context(viewport={"width": 1600, "height": 1000}, accept_downloads=True)
+    page = context.new_page()
+    page.set_default_timeout(UI_S * 1000)
+    page.goto(url)
+    page.locator(".sf-profile").wait_for(timeout=60_000)
+    return page
+
+
+def open_client(browser, studio):
+    """A new page on the studio and its server-side session."""
+    known = studio.client_ids()
+    page = open_page(browser, studio.url)
+    return page, studio.wait_session(known, UI_S)
+
+
+@pytest.fixture
+def client(browser, studio):
+    page, session = open_client(browser, studio)
+    yield page, session
+    page.context.close()
+
+
+def until(page, condition, what: str, timeout_s: float = UI_S) -> None:
+    """Wait for a condition of the studio's server-side state (bounded; the page keeps running meanwhile)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"{what}: not within {timeout_s} s"
+        page.wait_for_timeout(20)
+
+
+def wait_drawn(page, session, timeout_s: float = FIRST_RESULT_S) -> None:
+    """Until the newest revision of `session` is simulated and its status is on the page."""
+    until(page, lambda: session.state.shown_revision == session.state.revision, "the newest edit drawn", timeout_s)
+    page.wait_for_function(
+        "(rev) => document.querySelector('.sf-plot-status')?.textContent.includes('revision ' + rev + ':')",
+        arg=session.state.revision,
+    )
+
+
+def screenshot(page, name: str) -> None:
+    """Save the page for the test log, after closing the software-rendering notice of headless chromium."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    notice = page.locator(".mantine-Notification-root", has_text="Software WebGL")
+    for i in range(notice.count()):
+        notice.nth(i).locator("button").click()
+    page.wait_for_function("() => document.getAnimations().every(a => a.playState !== 'running')")
+    page.screenshot(path=str(ARTIFACTS / f"studio_{name}.png"))
+
+
+def tab(page, name: str) -> None:
+    page.get_by_role("tab", name=name, exact=True).click()
+
+
+def _target(page, label: str) -> str:
+    return page.locator(f"label:text-is({label!r})").first.get_attribute("for")
+
+
+def slider(page, label: str):
+    """The thumb of the slider labelled `label`."""
+    return page.locator(f"[id='{_target(page, label)}'] [role=slider]")
+
+
+def slider_box(page, label: str):
+    """The number box next to the slider labelled `label`."""
+    return page.locator(f"[id='{_target(page, label)}'] + div input")
+
+
+def field(page, label: str):
+    """The input of the text field or dropdown labelled `label`."""
+    return page.locator(f"[id='{_target(page, label)}']")
+
+
+JS_PLOT_SIGNATURE = """(title) => {
+    const plot = [...document.querySelectorAll('.uplot')].find(p => p.querySelector('.u-title')?.textContent === title);
+    if (!plot) return null;
+    const c = plot.querySelector('canvas');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let h = 0;
+    for (let i = 0; i < d.length; i += 4) h = (h * 31 + d[i] + 7 * d[i + 1] + 13 * d[i + 2]) % 1000000007;
+    return h;
+}"""
+
+
+def metric(page, key: str) -> str:
+    return page.locator(f".sf-metrics tr[data-metric='{key}'] .sf-value").inner_text()
+
+
+# ---------------------------------------------------------------------------------------------------- browser
+
+
+@pytest.mark.slow
+def test_cli_serves_the_studio_on_the_port_it_reports(browser, tmp_path):
+    """`shiftfeel author --port 0` prints the port it got; the page loads from it with every tab."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "author.cli", "author", "--port", "0", "--no-warm-up", "--connect", free_endpoint(),
+         "--save-dir", str(tmp_path)],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        url = None
+        deadline = time.monotonic() + 120.0
+        lines = []
+        while url is None:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, "studio exited:\n" + "".join(lines)
+            lines.append(line)
+            found = re.search(r"shiftfeel studio at (http://127\.0\.0\.1:(\d+)) \(port (\d+)\)", line)
+            if found:
+                assert found.group(2) == found.group(3) != "0"
+                url = found.group(1)
+            assert time.monotonic() < deadline, "no URL within 120 s:\n" + "".join(lines)
+        page = open_page(browser, url)
+        for name in ("Profile", "Parameters", "Simulate", "Fit", "Rigs"):
+            assert page.get_by_role("tab", name=name, exact=True).is_visible()
+        assert page.locator(".sf-profile-id").inner_text() == "fwd-midsize"
+        for title in ("Knob force and position", "Idler gear and countershaft speeds", "Force over knob travel"):
+            assert page.locator(".u-title", has_text=title).count() == 1
+        screenshot(page, "cli_page_loads")
+        page.context.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def test_moving_a_slider_changes_the_force_curve_and_the_metrics(client):
+    page, session = client
+    wait_drawn(page, session)
+    before_plot = page.evaluate(JS_PLOT_SIGNATURE, "Force over knob travel")
+    before = {key: metric(page, key) for key in ("knob_travel_m", "peak_sync_force_N")}
+    tab(page, "Parameters")
+    thumb = slider(page, "linkage ratio")
+    thumb.focus()
+    for _ in range(8):
+        thumb.press("ArrowRight")
+    shown = float(thumb.get_attribute("aria-valuenow"))
+    assert shown == pytest.approx(6.4)
+    until(page, lambda: float(session.state.profile.parameters["linkage.ratio"]) == pytest.approx(shown),
+          "the slider's value in the client's state")
+    wait_drawn(page, session, UI_S)
+    page.wait_for_function(
+        "([sig, title]) => (" + JS_PLOT_SIGNATURE + ")(title) !== sig", arg=[before_plot, "Force over knob travel"]
+    )
+    after = {key: metric(page, key) for key in before}
+    assert float(after["knob_travel_m"]) > float(before["knob_travel_m"])  # a longer lever throws further
+    assert after["peak_sync_force_N"] != before["peak_sync_force_N"]
+    tab(page, "Profile")
+    assert page.locator(".sf-profile-hash").get_attribute("title") == session.state.profile.content_hash
+    screenshot(page, "slider_moves_curve")
+
+
+def test_push_to_a_rig_shows_the_ack_and_the_rig_carries_the_hash(client, rig):
+    page, session = client
+    endpoint, backend, _ = rig
+    tab(page, "Parameters")
+    thumb = slider(page, "linkage efficiency")
+    thumb.focus()
+    thumb.press("ArrowLeft")
+    until(page, lambda: "linkage.efficiency" in session.state.edited(), "the edit in the client's state")
+    expected = session.state.profile.content_hash
+    tab(page, "Rigs")
+    page.locator(".sf-rigs", has_text=RIG).wait_for()
+    assert field(page, "rig").input_value() == RIG
+    page.get_by_role("button", name="Push this profile").click()
+    ack = page.locator(".mantine-Notification-root", has_text=f"{RIG}: accepted profile")
+    ack.wait_for()
+    assert expected[:12] in ack.inner_text()
+    with RigClient.open(wire.zenoh_config(connect=[endpoint])) as rigs:
+        status = rigs.wait_status([RIG], lambda s: s.active is not None and s.active.hash == expected, UI_S)
+    assert status[RIG].active.hash == expected == backend.active_profile().content_hash
+    page.locator(f".sf-rig-hash[data-rig='{RIG}']", has_text=expected[:12]).wait_for()
+    screenshot(page, "push_ack")
+
+
+def test_an_invalid_edit_shows_the_validators_message(client):
+    page, session = client
+    before = session.state.profile
+    tab(page, "Parameters")
+    page.get_by_text("Outer detent (knob travel)", exact=True).first.click()
+    knots = field(page, "knots [mm]")
+    original = knots.input_value()
+    values = original.split(", ")
+    values[3], values[4] = values[4], values[3]  # knots out of order
+    knots.fill(", ".join(values))
+    knots.press("Enter")
+    expected = "parameters.linkage.outer_detent_position: knots must strictly increase"
+    page.locator(".sf-problems", has_text=expected).wait_for()
+    page.locator(".mantine-Notification-root", has_text="knots must strictly increase").wait_for()
+    assert session.state.profile is before
+    page.wait_for_function("([el, text]) => el.value === text", arg=[knots.element_handle(), original])
+    screenshot(page, "invalid_edit")
+
+
+def test_two_clients_at_once_keep_their_own_state(browser, studio):
+    first, a = open_client(browser, studio)
+    second, b = open_client(browser, studio)
+    try:
+        assert a is not b and a.state is not b.state
+        for page, label, key in ((first, "linkage ratio", "ArrowRight"), (second, "linkage efficiency", "ArrowLeft")):
+            tab(page, "Parameters")
+            thumb = slider(page, label)
+            thumb.focus()
+            for _ in range(3):
+                thumb.press(key)
+        until(first, lambda: a.state.edited() and b.state.edited(), "both edits in their states")
+        assert list(a.state.edited()) == ["linkage.ratio"] and list(b.state.edited()) == ["linkage.efficiency"]
+        assert slider(second, "linkage ratio").get_attribute("aria-valuenow") == "6"
+        assert slider(first, "linkage efficiency").get_attribute("aria-valuenow") == "0.85"
+        for page, session in ((first, a), (second, b)):
+            wait_drawn(page, session)
+            tab(page, "Profile")
+            assert page.locator(".sf-profile-hash").get_attribute("title") == session.state.profile.content_hash
+        assert a.state.profile.content_hash != b.state.profile.content_hash
+        assert metric(first, "knob_travel_m") != metric(second, "knob_travel_m")
+        screenshot(first, "two_clients_first")
+        screenshot(second, "two_clients_second")
+    finally:
+        first.context.close()
+        second.context.close()
+
+
+def test_sliders_stay_responsive_while_a_long_simulation_runs(client):
+    """A tooth-phase Monte Carlo (a new compile, then 8 shifts) runs; an edit still shows at once."""
+    page, session = client
+    wait_drawn(page, session)
+    tab(page, "Simulate")
+    box = slider_box(page, "tooth phases")
+    box.fill("8")
+    box.press("Enter")
+    until(page, lambda: session.state.settings.phases == 8 and session.simulating, "the Monte Carlo started")
+    tab(page, "Parameters")
+    thumb = slider(page, "linkage ratio")
+    thumb.focus()
+    t0 = time.monotonic()
+    thumb.press("ArrowLeft")
+    tab(page, "Profile")
+    page.locator(".sf-edited[data-count='1']").wait_for(timeout=5_000)
+    responded_s = time.monotonic() - t0
+    assert session.simulating, "the long simulation ended before the check"
+    assert responded_s < 5.0
+    wait_drawn(page, session)
+    page.locator(".sf-metrics th", has_text="over 8 phases").wait_for()
+    screenshot(page, "responsive_during_monte_carlo")

@@ -1,0 +1,415 @@
+"""The virtual actuator: its plant in-process, the real process over socketcand, and the driver hand."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import replace
+
+import can
+import numpy as np
+import pytest
+
+from runtime.can_codec import DriveMode, FaultCode
+from runtime.can_link import ActuatorLink, LinkError, open_bus
+from runtime.driver_hand import DriverError, DriverHand, DriverParams, gate_positions, parse_sequence
+from runtime.interfaces import AxisCommand, DriveStatus, Feedback
+from runtime.virtual_actuator import (
+    AxisPlant,
+    VirtualActuator,
+    VirtualActuatorConfig,
+    VirtualActuatorError,
+    VirtualActuatorProcess,
+)
+
+# Planes at y = -0.022, 0, +0.022 m for (1,2), (3,4), (5,R); gears at x = -0.055 (1,3,5) and +0.055 (2,4,R).
+TEST_GATE = {
+    "1": (-0.055, -0.022), "2": (0.055, -0.022),
+    "3": (-0.055, 0.0), "4": (0.055, 0.0),
+    "5": (-0.055, 0.022), "R": (0.055, 0.022),
+}  # fmt: skip
+# Open-loop force control (no load-cell force loop): the lever is a bare mass.
+FRICTIONLESS = (
+    AxisPlant(mass_kg=0.5, viscous_Ns_per_m=0.0, coulomb_N=0.0, load_cell_noise_N=0.0, force_loop_gain=0.0),
+    AxisPlant(mass_kg=0.4, viscous_Ns_per_m=0.0, coulomb_N=0.0, load_cell_noise_N=0.0, stop_low_m=-0.05,
+              stop_high_m=0.05, force_loop_gain=0.0),
+)  # fmt: skip
+OPEN_LOOP = (AxisPlant(force_loop_gain=0.0), AxisPlant(mass_kg=0.4, stop_low_m=-0.05, stop_high_m=0.05,
+                                                       force_loop_gain=0.0))  # fmt: skip
+ZERO = (AxisCommand(), AxisCommand())
+WAIT_S = 10.0  # bound of every wait on the actuator process
+
+
+# --- the plant, in-process ---------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def plant():
+    """A `VirtualActuator` on an in-process bus, driven by calling `advance()` (no clock involved)."""
+
+    def make(**config) -> VirtualActuator:
+        bus = can.Bus(interface="virtual", channel=uuid.uuid4().hex, ignore_config=True)
+        buses.append(bus)
+        actuator = VirtualActuator(VirtualActuatorConfig(**config), bus)
+        actuator.state = DriveStatus.ENABLED
+        return actuator
+
+    buses: list[can.BusABC] = []
+    yield make
+    for bus in buses:
+        bus.shutdown()
+
+
+def test_plant_force_gives_f_over_m_and_the_end_stop_holds(plant) -> None:
+    act = plant(axes=FRICTIONLESS)
+    shift = act.axes[0]
+    shift.command = AxisCommand(force_N=3.0)
+    act.advance(0.1)
+    assert shift.v == pytest.approx(6.0 * 0.1, rel=2e-3)
+    assert shift.x == pytest.approx(0.5 * 6.0 * 0.1**2, rel=2e-3)
+    act.advance(0.6)
+    assert shift.x == pytest.approx(0.075 + 3.0 / 1e6, abs=2e-5) and abs(shift.v) < 1e-3
+    assert act.axes[1].x == 0.0
+
+
+def test_plant_coulomb_friction_sticks_below_its_force(plant) -> None:
+    act = plant(axes=OPEN_LOOP)  # 1 N Coulomb friction, 2 N s/m viscous
+    shift = act.axes[0]
+    shift.command = AxisCommand(force_N=0.8)
+    act.advance(0.2)
+    assert shift.x == 0.0 and shift.v == 0.0
+    shift.command = AxisCommand(force_N=1.5)
+    act.advance(0.05)
+    # m dv/dt = 0.5 N - 2 N s/m v: v = 0.25 (1 - exp(-4 t)) m/s.
+    assert shift.v == pytest.approx(0.25 * (1.0 - math.exp(-4.0 * 0.05)), rel=0.01)
+
+
+def test_plant_force_loop_hides_the_mechanism_from_the_hand(plant) -> None:
+    act = plant()  # default: force loop gain 9, so mass and friction appear divided by 10
+    shift = act.axes[0]
+    shift.command = AxisCommand(force_N=0.5)  # below the 1 N Coulomb friction, which now appears as 0.1 N
+    act.advance(0.02)
+    assert shift.v > 0.0
+    free = plant(axes=FRICTIONLESS)
+    loop = plant(axes=(replace(FRICTIONLESS[0], force_loop_gain=9.0), FRICTIONLESS[1]))
+    for act in (free, loop):
+        act.axes[0].command = AxisCommand(force_N=1.0)
+        act.advance(0.02)
+    assert loop.axes[0].v == pytest.approx(10.0 * free.axes[0].v, rel=0.01)
+
+
+def test_plant_renders_a_stiff_wall_through_the_local_impedance_only_in_impedance_mode(plant) -> None:
+    act = plant(axes=FRICTIONLESS)
+    shift = act.axes[0]
+    shift.command = AxisCommand(force_N=-50.0, stiffness_N_per_m=1.0e5, damping_Ns_per_m=60.0, ref_position_m=0.01)
+    act.advance(0.3)
+    assert shift.x == pytest.approx(0.01 - 50.0 / 1e5, abs=2e-6) and abs(shift.v) < 1e-4
+    act.mode = DriveMode.FORCE
+    act.advance(0.02)
+    assert shift.v < -1.0  # only the -50 N remain
+
+
+def test_plant_motor_force_follows_with_its_bandwidth_and_drops_when_disabled(plant) -> None:
+    act = plant(axes=FRICTIONLESS)
+    shift = act.axes[0]
+    shift.command = AxisCommand(force_N=100.0)
+    act.advance(1e-4 * 3)
+    tau = 1.0 / (2.0 * math.pi * 1000.0)
+    assert shift.motor == pytest.approx(100.0 * (1.0 - math.exp(-3e-4 / tau)), rel=1e-9)
+    act.state = DriveStatus.DISABLED
+    act.advance(0.005)
+    assert abs(shift.motor) < 1e-6
+
+
+def test_watchdogs_latch_faults(plant) -> None:
+    act = plant(command_timeout_s=0.05, heartbeat_timeout_s=0.5)
+    act.axes[0].command = AxisCommand(force_N=5.0)
+    act._last_command_at, act._last_heartbeat_at = 10.0, 10.0
+    act.check_watchdogs(10.04)
+    assert act.state == DriveStatus.ENABLED
+    act.check_watchdogs(10.06)
+    assert (act.state, act.fault) == (DriveStatus.FAULT, FaultCode.COMMAND_TIMEOUT)
+    assert act.axes[0].command == AxisCommand()
+
+
+# --- the real process --------------------------------------------------------------------------------------
+
+
+class Host:
+    """The runtime's side for these tests: polls feedback (bounded) and answers each sample."""
+
+    def __init__(self, port: int):
+        self.bus = open_bus("socketcand", "can0", None, host="127.0.0.1", port=port)
+        self.link = ActuatorLink(self.bus)
+        self.heartbeats = True
+        self._heartbeat_due = 0.0
+
+    def step(self, commands: tuple[AxisCommand, AxisCommand] | None) -> Feedback:
+        fb = self.link.poll(timeout_s=1.0)
+        assert fb is not None, "no feedback from the virtual actuator within 1 s"
+        now = time.monotonic()
+        if self.heartbeats and now >= self._heartbeat_due:
+            self.link.send_heartbeat()
+            self._heartbeat_due = now + 0.1
+        if commands is not None:
+            self.link.send(commands)
+        return fb
+
+    def until(
+        self,
+        done: Callable[[Feedback], bool],
+        commands: tuple[AxisCommand, AxisCommand] | None,
+        timeout_s: float = WAIT_S,
+    ) -> Feedback:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            fb = self.step(commands)
+            if done(fb):
+                return fb
+        raise AssertionError(f"condition not met within {timeout_s} s")
+
+    def enable(self) -> Feedback:
+        self.link.send_heartbeat()
+        self.link.send_control(True)
+        return self.until(lambda fb: fb.status == DriveStatus.ENABLED, ZERO)
+
+    def close(self) -> None:
+        self.link.close()
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def rig():
+    """Start a virtual actuator process with a config and connect a `Host` to it; both end at teardown."""
+    started: list[tuple[VirtualActuatorProcess, Host]] = []
+
+    def start(**config) -> tuple[VirtualActuatorProcess, Host]:
+        process = VirtualActuatorProcess(VirtualActuatorConfig(**config))
+        process.start(timeout_s=WAIT_S)
+        host = Host(process.port)
+        started.append((process, host))
+        return process, host
+
+    yield start
+    for process, host in started:
+        host.close()
+        alive = process.is_alive()
+        code = process.stop()
+        assert code == 0 or not alive
+
+
+def test_process_constant_force_accelerates_by_f_over_m(rig) -> None:
+    process, host = rig(axes=FRICTIONLESS, command_timeout_s=0.5)
+    fb0 = host.enable()
+    x0 = fb0.position_m[0]
+    assert fb0.velocity_m_s[0] == 0.0
+    push = (AxisCommand(force_N=3.0), AxisCommand())
+    fb = host.until(lambda fb: fb.position_m[0] - x0 > 0.02, push)
+    # From rest under a constant force, v^2 = 2 a dx, whatever the timing of the frames.
+    acceleration = fb.velocity_m_s[0] ** 2 / (2.0 * (fb.position_m[0] - x0))
+    assert acceleration == pytest.approx(3.0 / 0.5, rel=0.03)
+    assert fb.position_m[1] == 0.0 and host.link.bad_frames.total == 0
+    assert process.snapshot().bad_frames == 0
+
+
+def test_process_impedance_command_holds_a_position(rig) -> None:
+    process, host = rig(command_timeout_s=0.5)  # default plant: friction, load-cell noise
+    host.enable()
+    hold = (
+        AxisCommand(stiffness_N_per_m=3000.0, damping_Ns_per_m=40.0, ref_position_m=0.02),
+        AxisCommand(stiffness_N_per_m=3000.0, damping_Ns_per_m=30.0, ref_position_m=-0.01),
+    )
+    start = process.snapshot().sim_time_s
+    host.until(lambda fb: process.snapshot().sim_time_s > start + 0.6, hold)
+    fb = host.step(hold)
+    # Coulomb friction of 1 N leaves a dead band of 1 N / 3000 N/m = 0.33 mm.
+    assert fb.position_m == pytest.approx([0.02, -0.01], abs=5e-4)
+    assert np.abs(fb.velocity_m_s).max() < 1e-3
+    assert np.abs(fb.load_cell_N).max() < 0.5  # noise only: nobody holds the knob
+
+
+def test_process_command_timeout_faults_and_needs_reset_and_enable(rig) -> None:
+    # Timeouts well above the stalls of this shared machine (up to about 100 ms), so only ours trip them.
+    process, host = rig(command_timeout_s=0.3, heartbeat_timeout_s=0.6)
+    host.enable()
+    push = (AxisCommand(force_N=2.0), AxisCommand())
+    for _ in range(30):
+        assert host.step(push).status == DriveStatus.ENABLED
+    last_command = time.monotonic()
+    host.until(lambda fb: fb.status == DriveStatus.FAULT, None)
+    assert time.monotonic() - last_command >= 0.3
+    host.until(lambda fb: host.link.drive_report.fault_code == FaultCode.COMMAND_TIMEOUT, None)
+    assert process.snapshot().fault_code == FaultCode.COMMAND_TIMEOUT
+    host.until(lambda fb: abs(process.snapshot().motor_force_N[0]) < 1e-3, None)  # the force is dropped
+
+    host.link.send_control(True)  # enable alone does not clear a latched fault
+    for _ in range(30):
+        assert host.step(ZERO).status == DriveStatus.FAULT
+    host.link.send_control(True, fault_reset=True)
+    host.until(lambda fb: fb.status == DriveStatus.ENABLED, ZERO)
+    assert host.link.poll(timeout_s=1.0).status == DriveStatus.ENABLED
+
+    host.heartbeats = False  # commands keep coming, the heartbeat stops
+    host.until(lambda fb: fb.status == DriveStatus.FAULT, ZERO)
+    host.until(lambda fb: host.link.drive_report.fault_code == FaultCode.HEARTBEAT_TIMEOUT, None)
+
+
+def test_process_driver_hand_walks_n_1_2_and_reaches_the_gears(rig) -> None:
+    driver = DriverParams(dwell_s=0.1, speed_m_s=0.5)
+    process, host = rig(
+        driver_sequence="N-1-2", driver=driver, driver_start_s=0.2, gate=TEST_GATE, command_timeout_s=0.5
+    )
+    for _ in range(100):  # nobody touches the knob before the drive is enabled
+        fb = host.step(None)
+        assert np.abs(fb.load_cell_N).max() < 0.5 and process.snapshot().steps_done == 0
+    host.enable()
+    positions, forces = [], []
+
+    def finished(fb: Feedback) -> bool:
+        positions.append(fb.position_m)
+        forces.append(fb.load_cell_N)
+        return process.snapshot().driver_finished
+
+    host.until(finished, ZERO)
+    snap = process.snapshot()
+    assert (snap.steps_done, snap.shifts_completed, snap.target) == (3, 2, None)
+    path = np.array(positions)
+    assert np.linalg.norm(path - TEST_GATE["1"], axis=1).min() < 0.002
+    assert np.linalg.norm(path[-1] - TEST_GATE["2"]) < 0.002
+    assert np.abs(forces).max() > 5.0  # the load cell measured the hand
+
+
+def test_killed_actuator_makes_the_link_fail_with_one_line(rig) -> None:
+    process, host = rig(command_timeout_s=0.5)
+    host.enable()
+    process.kill()
+    with pytest.raises(LinkError, match="CAN (send|receive) failed") as info:
+        for _ in range(100):  # the first writes after the peer is gone may still be buffered locally
+            host.link.poll(timeout_s=0.01)
+            host.link.send(ZERO)
+    assert "\n" not in str(info.value)
+
+
+def test_process_ignores_sigint_and_stops_cleanly_on_sigterm(rig) -> None:
+    process, host = rig(command_timeout_s=0.5)
+    os.kill(process.pid, signal.SIGINT)  # Ctrl-C: the parent decides when the drive goes
+    for _ in range(50):
+        host.step(None)
+    assert process.is_alive()
+    os.kill(process.pid, signal.SIGTERM)
+    assert process.join(WAIT_S) == 0
+
+
+def test_process_that_cannot_start_says_so() -> None:
+    with SocketBlocker() as port:
+        process = VirtualActuatorProcess(VirtualActuatorConfig(port=port))
+        with pytest.raises(VirtualActuatorError, match="exited with code 2"):
+            process.start(timeout_s=WAIT_S)
+
+
+class SocketBlocker:
+    """A port on 127.0.0.1 held by a listening socket, so a second listener fails."""
+
+    def __enter__(self) -> int:
+        import socket
+
+        self._sock = socket.socket()
+        self._sock.bind(("127.0.0.1", 0))
+        self._sock.listen(1)
+        return self._sock.getsockname()[1]
+
+    def __exit__(self, *exc: object) -> None:
+        self._sock.close()
+
+
+# --- the driver hand ---------------------------------------------------------------------------------------
+
+
+def test_gate_positions_from_the_default_gate_parameters() -> None:
+    assert gate_positions() == {"N": (0.0, 0.0), **TEST_GATE}
+
+
+def test_parse_sequence() -> None:
+    assert parse_sequence("N-1-2-3-4-5-4-3") == ("N", "1", "2", "3", "4", "5", "4", "3")
+    assert parse_sequence("n-5-r", TEST_GATE) == ("N", "5", "R")
+    for text, message in (
+        ("N-1-x", "token 3 'x' is not a gear"),
+        ("N--1", "token 2 '' is not a gear"),
+        ("1-1", "token 2 '1' repeats"),
+        ("", "is empty"),
+    ):
+        with pytest.raises(DriverError, match=message):
+            parse_sequence(text)
+    with pytest.raises(DriverError, match="token 3 '6': the gate has no gear 6"):
+        parse_sequence("N-5-6", TEST_GATE)
+    with pytest.raises(DriverError, match="force_limit_N"):
+        DriverParams(force_limit_N=-1.0)
+
+
+def _walk(
+    hand: DriverHand,
+    seconds: float,
+    resist: Callable[[np.ndarray], np.ndarray] | None = None,
+    mass: float = 0.5,
+    dt: float = 1e-3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The hand on a point mass, free or with a `resist(position)` force (semi-implicit 1 kHz Euler)."""
+    p, v = np.zeros(2), np.zeros(2)
+    path, force = [], []
+    for i in range(int(seconds / dt)):
+        f = np.array(hand.force(i * dt, (p[0], p[1]), (v[0], v[1])))
+        v += (f + (resist(p) if resist is not None else 0.0) - 20.0 * v) / mass * dt
+        p += v * dt
+        path.append(p.copy())
+        force.append(f)
+        if hand.finished:
+            break
+    return np.array(path), np.array(force)
+
+
+def test_hand_shifts_through_neutral_in_order() -> None:
+    sequence = "N-1-2-3-4-5-R-N-3"
+    hand = DriverHand(TEST_GATE, sequence, DriverParams(dwell_s=0.05))
+    path, force = _walk(hand, 20.0)
+    assert hand.finished and hand.steps_done == 9 and hand.shifts_completed == 7
+    assert np.linalg.norm(force, axis=1).max() <= 60.0 + 1e-9
+    # The knob changes plane only in the neutral lane.
+    between_planes = np.min(np.abs(path[:, 1:2] - np.array([-0.022, 0.0, 0.022])), axis=1) > 0.004
+    assert np.abs(path[between_planes, 0]).max() < 0.004
+    # It visits the gears in the order of the sequence.
+    visits = [g for g in sequence.split("-") if g != "N"]
+    first_visit = [int(np.argmax(np.linalg.norm(path - TEST_GATE[g], axis=1) < 0.002)) for g in visits[:6]]
+    assert first_visit == sorted(first_visit) and min(first_visit) > 0
+
+
+def test_human_hand_is_seeded_and_varies() -> None:
+    params = DriverParams(dwell_s=0.05, human=True, seed=3)
+    a, fa = _walk(DriverHand(TEST_GATE, "N-1-2-3", params), 10.0)
+    b, _ = _walk(DriverHand(TEST_GATE, "N-1-2-3", params), 10.0)
+    c, _ = _walk(DriverHand(TEST_GATE, "N-1-2-3", DriverParams(dwell_s=0.05, human=True, seed=4)), 10.0)
+    assert np.array_equal(a, b)
+    assert len(a) != len(c) or not np.array_equal(a, c)
+    assert np.linalg.norm(a[-1] - TEST_GATE["3"]) < 0.002
+    assert np.linalg.norm(fa, axis=1).max() <= 1.5 * 60.0 + 1e-9
+
+
+def test_hand_pushes_harder_when_held_up_but_never_beyond_its_limit() -> None:
+    def lane_spring(strength_N: float) -> Callable[[np.ndarray], np.ndarray]:
+        # pushes the knob back towards the home plane once it leaves it, like a preloaded lane spring
+        return lambda p: np.array([0.0, strength_N if p[1] < -0.002 else 0.0])
+
+    params = DriverParams(force_limit_N=100.0, dwell_s=0.05)
+    hand = DriverHand(TEST_GATE, "N-1", params)
+    path, force = _walk(hand, 10.0, lane_spring(60.0))  # 60 N: 20 mm of hand spring, past the 2 mm tolerance
+    assert hand.finished and np.linalg.norm(path[-1] - TEST_GATE["1"]) < 0.002
+    assert np.abs(force[:, 1]).max() > 60.0
+
+    blocked = DriverHand(TEST_GATE, "N-1", params)
+    _, force = _walk(blocked, 3.0, lane_spring(150.0))
+    assert not blocked.finished and blocked.target == "1"
+    assert np.linalg.norm(force, axis=1).max() <= 100.0 + 1e-9
+    assert np.linalg.norm(force[-1]) == pytest.approx(100.0)
