@@ -56,3 +56,67 @@ def read_csv_trace(path: str | Path, required: tuple[str, ...] = REQUIRED) -> di
         i = int(np.argmax(step <= 0))
         raise TraceError(f"{path}: time_s is not increasing at row {i + 3} ({t[i + 1]} after {t[i]})")
     return columns
+
+
+# Units an MDF channel may carry, per trace column: unit text -> factor to the column's SI unit.
+_TAU = 2.0 * math.pi
+MDF_UNITS: dict[str, dict[str, float]] = {
+    "knob_position_m": {"m": 1.0, "mm": 1.0e-3},
+    "knob_force_N": {"N": 1.0, "kN": 1.0e3},
+    "input_speed_rad_s": {"rad/s": 1.0, "rpm": _TAU / 60.0, "1/min": _TAU / 60.0},
+    "vehicle_speed_m_s": {"m/s": 1.0, "km/h": 1.0 / 3.6},
+}
+
+
+def read_mdf_trace(path: str | Path, channels: dict[str, str]) -> dict[str, np.ndarray]:
+    """Columns of an MDF4 recording (asammdf), aligned on one time base, in SI units.
+
+    `channels` maps trace columns (`knob_position_m`, `knob_force_N`, optionally `input_speed_rad_s`,
+    `vehicle_speed_m_s`) to channel names in the file. Each channel is read with its own time stamps and
+    converted by its unit (`MDF_UNITS`; no unit means SI); all are resampled linearly onto the time stamps of
+    the knob position channel inside the span every channel covers. Returns the columns plus `time_s`,
+    starting at 0.
+    """
+    from asammdf import MDF
+    from asammdf.blocks.utils import MdfException
+
+    p = Path(path)
+    if not p.exists():
+        raise TraceError(f"{path}: no such file")
+    try:
+        mdf = MDF(p)
+    except MdfException as e:
+        raise TraceError(f"{path}: not an MDF file ({e})") from None
+    read: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    with mdf:
+        for column, name in channels.items():
+            try:
+                signal = mdf.get(name)
+            except MdfException:
+                raise TraceError(f"{path}: no channel {name!r} (for {column})") from None
+            unit = (signal.unit or "").strip()
+            scales = MDF_UNITS.get(column, {})
+            if unit and unit not in scales:
+                raise TraceError(f"{path}: channel {name!r} has unit {unit!r}; {column} takes {', '.join(scales)}")
+            t = np.asarray(signal.timestamps, np.float64)
+            v = np.asarray(signal.samples, np.float64) * scales.get(unit, 1.0)
+            if t.size < 2:
+                raise TraceError(f"{path}: channel {name!r} has fewer than two samples")
+            bad = np.flatnonzero(~np.isfinite(v) | ~np.isfinite(t))
+            if bad.size:
+                raise TraceError(f"{path}: channel {name!r} has a non-finite sample at index {bad[0]}")
+            step = np.diff(t)
+            if np.any(step <= 0):
+                i = int(np.argmax(step <= 0))
+                raise TraceError(f"{path}: channel {name!r}: time is not increasing at index {i + 1}")
+            read[column] = (t, v)
+    start = max(t[0] for t, _ in read.values())
+    stop = min(t[-1] for t, _ in read.values())
+    base_t = read["knob_position_m"][0]
+    base = base_t[(base_t >= start) & (base_t <= stop)]
+    if base.size < 2:
+        raise TraceError(f"{path}: the channels share no common time span")
+    out = {"time_s": base - base[0]}
+    for column, (t, v) in read.items():
+        out[column] = np.interp(base, t, v)
+    return out

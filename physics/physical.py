@@ -55,8 +55,6 @@ SIGNAL_NAMES = (
     "hand_force_x_N",
 )
 
-RING_LUG_HZ = 1400.0  # index-stop (lug) contact frequency on the ring inertia: stiff, below the step bound
-RING_LUG_DAMPING_RATIO = 0.9  # a brass lug on steel hardly rebounds (explicit limit: 2 zeta w h < 2)
 CONE_SLIP_EPS = 0.05  # rad/s, regularisation of the cone friction sign
 CONTACT_FORCE_THRESHOLD = 5.0  # N, a tooth contact counts as loaded above this
 SYNC_SLIP_THRESHOLD = 1.0  # rad/s, synchronization counts as reached below this slip
@@ -93,9 +91,6 @@ def prepare(p):
     c["_radius"] = jnp.concatenate([two * radius, two * dradius])
     c["_travel"] = jnp.concatenate([two * p["sync.blocker_travel"], two * p["sync.dog_travel"]])
     c["_cone_gain"] = p["sync.cone_mu"] * p["sync.cone_radius"] / jnp.sin(p["sync.cone_half_angle"])
-    lug_k = p["sync.ring_inertia"] * (2.0 * jnp.pi * RING_LUG_HZ) ** 2
-    c["_lug_k"] = lug_k
-    c["_lug_c"] = 2.0 * RING_LUG_DAMPING_RATIO * jnp.sqrt(lug_k * p["sync.ring_inertia"])
     j1, k1, j3 = driveline_constants(p)
     c["_j1"], c["_k1"], c["_j3"] = j1, k1, j3
     c["_j_cs"] = p["gearbox.primary_inertia"] * p["gearbox.constant_mesh_ratio"] ** 2
@@ -197,13 +192,18 @@ def derivatives(c, operating, state, lever):
     mu_blend = 1.0 + (c["sync.cone_mu_static_ratio"] - 1.0) / (1.0 + (slip / c["sync.cone_stick_speed"]) ** 2)
     cone_torque = cones * c["_cone_gain"] * mu_blend * ring_press * smooth_sign(slip / CONE_SLIP_EPS) * present
 
-    # Ring index stops (lugs in the hub) and drag.
-    gap = c["sync.index_travel"]
-    lug = -c["_lug_k"] * dead_zone(th_r, gap) - c["_lug_c"] * w_r * dead_zone_weight(th_r, gap)
+    # Ring index stops (lugs in the hub) as ideal stops: while a ring is at a stop and pushed outwards the lug
+    # takes the whole torque (the ring does not accelerate, the hub gets the reaction); arriving at a stop the
+    # ring's outward speed is reset by `_ring_stops` after the step (an inelastic stop: no stiff lug mode, and
+    # no energy stored in a lug spring that could fling the ring back).
     ring_drag = -c["sync.ring_damping"] * w_r
     # `tooth_contact` returns the tangential force on the sleeve along +offset (+u in the hub frame);
     # the ring's and the gear's teeth get the reaction.
-    ring_torque = (cone_torque - ring_tan * r_b + lug + ring_drag) * present
+    net = cone_torque - ring_tan * r_b + ring_drag
+    outward = jnp.sign(th_r)
+    at_stop = (jnp.abs(th_r) >= c["sync.index_travel"]) & (net * outward > 0.0)
+    lug = jnp.where(at_stop, -net, 0.0)
+    ring_torque = (net + lug) * present
     gear_torque = (-cone_torque - dog_tan * r_b) * present
     hub_torque = jnp.sum((-(lug + ring_drag) + (ring_tan + dog_tan) * r_b) * present)
     sync_axial = jnp.sum(side * (ring_ax + dog_ax - presync) * present)
@@ -286,6 +286,17 @@ def state_derivative(p, operating, state, lever):
     return acc + jnp.concatenate([_rates(state), jnp.zeros(STATE_SIZE - 14)])
 
 
+def _ring_stops(c, state):
+    """Project the rings back onto their index stops after a step, zeroing outward speed (inelastic stop)."""
+    limit = c["sync.index_travel"]
+    for th, w in ((TH_RA, W_RA), (TH_RB, W_RB)):
+        over = jnp.abs(state[th]) > limit
+        outward = state[w] * jnp.sign(state[th]) > 0.0
+        state = state.at[th].set(jnp.clip(state[th], -limit, limit))
+        state = state.at[w].set(jnp.where(over & outward, 0.0, state[w]))
+    return state
+
+
 def step(c, gate, operating, state, lever, dt):
     """One fixed step of the plane model. `c` = `prepare(params)`.
 
@@ -293,7 +304,7 @@ def step(c, gate, operating, state, lever, dt):
     """
     del gate  # the select axis is added by the H-gate wrapper
     acc, hand_x, signals = derivatives(c, operating, state, lever)
-    return integrate(state, acc, dt), jnp.stack([hand_x, 0.0]), signals
+    return _ring_stops(c, integrate(state, acc, dt)), jnp.stack([hand_x, 0.0]), signals
 
 
 def initial_state(p, operating, gear_a, gear_b, engaged_side, input_speed, vehicle_speed, phase_b):
