@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "record": "author.commands.record",
     "estop": "author.commands.estop",
     "rig": "runtime.rig_cli",
+    "demo": "author.commands.demo",
 }
 
 

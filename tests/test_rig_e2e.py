@@ -308,7 +308,8 @@ def test_cli_duration_json_prints_one_summary(capsys):
 
 def test_signals_and_raw_can_are_recorded(tmp_path):
     signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
-    with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
+    # The rig's default feedback timeout: this test is about recording, not about the watchdog.
+    with Rig(load_config(None, {}), resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
              logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
         st = wait_state(rig, State.RUNNING, 60.0)
         rig.wait_for(lambda s: s["ticks"] > st["ticks"] + 500, 10.0, "500 running ticks")

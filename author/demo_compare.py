@@ -1,0 +1,154 @@
+"""Rig against model: replay the knob motion a rig recorded through the offline model and compare metrics.
+
+The offline prediction is the model itself (`physics.render.Renderer`, the same JAX code the rig renders)
+run on the knob positions and velocities the rig recorded, tick by tick at the rig's rate, from the
+model's initial state (neutral, idle input speed, the vehicle at the profile's `operating.vehicle_speed`).
+It is like for like when the rig started the profile from that initial state too: the loop does so when
+the new profile is of another kind than the one before (a profile of the same kind continues the model
+state), so a demo alternates kinds. The first tick of the new profile is found in the telemetry: the
+physical model has a sleeve signal (`sleeve_m`), the behavioural one has none (NaN).
+
+After an overrun the loop advances the model by the elapsed periods in one tick (lever interpolated from
+the previous sample, at most `MAX_CATCHUP_TICKS`); the replay does the same, with the elapsed periods taken
+from the telemetry's tick times and lateness. Model time the loop dropped beyond its own time budget is
+not visible in the telemetry; it is rare and shows up as a small difference.
+
+**Metrics compared** (per synchronization, then averaged over the synchronizations of a profile's turn).
+A position-driven replay reproduces the motion, so metrics of the motion itself (shift time, travel) would
+agree trivially; what the model predicts is the force the hand needs along that motion, so the comparison
+uses the force metrics of the blocking phase (phase 4 of both kinds, definitions of `physics.metrics`):
+
+- `sync_impulse_Ns`: integral of the knob force towards the target gear over the blocking phase;
+- `sync_time_s`: duration of the blocking phase;
+- `mean_sync_force_N`: their ratio, the force the hand holds against the blocker.
+
+`peak_sync_force_N` (largest force while blocking) is reported but not compared: the model's peak is the
+impact of the chamfers at the start of blocking, a spike of a few ms whose impulse the model preserves but
+which the lever's mass and the drive's force bandwidth filter, so the load cell does not see its height
+(with the scripted hand the measured peak is about the hand's force limit).
+
+The rig's force is its load cell (the hand's force on the knob, `load_x_N`), the model's is its hand
+force (`hand_force_x_N`); each side uses its own phase signal. The direction towards the target gear is
+the sign of the knob position during blocking (synchronization happens on the target's side of neutral).
+A synchronization that starts within `SETTLE_S` of the profile change (the crossfade from the previous
+profile) or is cut off by the end of the turn is left out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from profiles import Profile
+
+COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N")
+REPORTED_METRICS = (*COMPARED_METRICS, "peak_sync_force_N")
+BLOCKING_PHASE = 4
+MAX_CATCHUP_TICKS = 4  # the loop's default `loop.max_catchup_ticks`
+SETTLE_S = 0.25  # the rig's default crossfade (0.2 s) and a margin
+
+
+def activation_index(records: np.ndarray, kind: str) -> int | None:
+    """Index of the first record rendered by a model of `kind` (NaN `sleeve_m` = behavioural), or None."""
+    physical = np.isfinite(records["sleeve_m"])
+    hit = np.flatnonzero(physical if kind == "physical" else ~physical)
+    return int(hit[0]) if len(hit) else None
+
+
+def elapsed_periods(records: np.ndarray, period_s: float) -> np.ndarray:
+    """(n,) periods each tick advanced the model by: tick start minus lateness is the deadline (first: 1)."""
+    deadline = records["time_s"] - records["lateness_us"].astype(np.float64) * 1e-6
+    out = np.ones(len(records), np.int64)
+    if len(records) > 1:
+        out[1:] = np.maximum(np.rint(np.diff(deadline) / period_s).astype(np.int64), 1)
+    return out
+
+
+@dataclass(frozen=True)
+class Replay:
+    """The model run on a recorded knob trace: (n,) hand force along x (N) and phase per record."""
+
+    hand_force_x_N: np.ndarray
+    phase: np.ndarray
+
+
+def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
+    """Run `renderer` (a `physics.render.Renderer` of the profile's kind) on the recorded lever, from the
+    model's initial state, as the rig's loop does (catch-up ticks included)."""
+    packed = renderer.pack(profile)
+    state = renderer.initial_state(packed)
+    names = renderer.signal_names
+    i_force, i_phase = names.index("hand_force_x_N"), names.index("phase")
+    lever = np.column_stack([records["x_m"], records["y_m"], records["vx_m_s"], records["vy_m_s"]])
+    elapsed = np.minimum(elapsed_periods(records, renderer.tick_s), MAX_CATCHUP_TICKS)
+    force = np.empty(len(records))
+    phase = np.empty(len(records))
+    prev = lever[0]
+    for k in range(len(records)):
+        n = int(elapsed[k]) if k else 1
+        if n == 1:
+            state, _, signals = renderer.tick(packed, state, lever[k])
+        else:
+            step = (lever[k] - prev) / n
+            for i in range(1, n + 1):
+                state, _, signals = renderer.tick(packed, state, prev + step * i)
+        force[k] = signals[i_force]
+        phase[k] = signals[i_phase]
+        prev = lever[k]
+    return Replay(force, phase)
+
+
+def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.ndarray) -> list[dict[str, float]]:
+    """Per synchronization (a run of blocking-phase samples that ends inside the trace and starts at least
+    `SETTLE_S` after its start): the `COMPARED_METRICS`. Arrays (n,), SI."""
+    blocking = np.rint(phase) == BLOCKING_PHASE
+    edges = np.diff(np.concatenate([[0], blocking.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    dt = np.diff(t, append=t[-1])
+    out = []
+    for a, b in zip(starts, ends, strict=True):
+        if b >= len(t) or t[a] - t[0] < SETTLE_S:
+            continue
+        towards = np.sign(np.mean(x[a:b]))
+        f = force[a:b] * towards
+        impulse, duration = float(np.sum(f * dt[a:b])), float(t[b] - t[a])
+        out.append({"sync_impulse_Ns": impulse, "sync_time_s": duration, "mean_sync_force_N": impulse / duration,
+                    "peak_sync_force_N": float(np.max(f))})  # fmt: skip
+    return out
+
+
+def mean_metrics(episodes: list[dict[str, float]]) -> dict[str, float | None]:
+    """Mean of each reported metric over synchronizations (None without one), plus their count `syncs`."""
+    out = {k: float(np.mean([e[k] for e in episodes])) if episodes else None for k in REPORTED_METRICS}
+    out["syncs"] = len(episodes)
+    return out
+
+
+def max_rel_error(rig: dict[str, float | None], offline: dict[str, float | None]) -> float | None:
+    """Largest |rig - offline| / |offline| over `COMPARED_METRICS` (None when a side had no synchronization)."""
+    errors = []
+    for k in COMPARED_METRICS:
+        a, b = rig[k], offline[k]
+        if a is None or b is None or b == 0.0:
+            return None
+        errors.append(abs(a - b) / abs(b))
+    return float(max(errors))
+
+
+def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object]:
+    """Rig metrics (load cell, rig phase) and offline metrics (replay) of one profile's turn.
+
+    `records`: the turn's telemetry (`wire.TELEMETRY_DTYPE`) from the profile's first tick on.
+    """
+    t = records["time_s"]
+    x = records["x_m"]
+    rep = replay(renderer, profile, records)
+    rig = mean_metrics(blocking_metrics(t, x, records["load_x_N"], records["phase"].astype(np.float64)))
+    offline = mean_metrics(blocking_metrics(t, x, rep.hand_force_x_N, rep.phase))
+    return {"rig_metrics": _rounded(rig), "offline_metrics": _rounded(offline),
+            "max_rel_error": None if (err := max_rel_error(rig, offline)) is None else round(err, 5)}  # fmt: skip
+
+
+def _rounded(m: dict[str, float | None]) -> dict[str, float | None]:
+    return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in m.items()}
