@@ -19,6 +19,8 @@ COMMANDS: dict[str, str] = {
     "simulate": "author.commands.simulate",
     "params": "author.commands.params",
     "validate": "author.commands.validate",
+    "diff": "author.commands.diff",
+    "new": "author.commands.new",
     "push": "author.commands.push",
     "rigs": "author.commands.rigs",
     "set": "author.commands.set",
