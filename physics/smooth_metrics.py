@@ -40,7 +40,9 @@ Metrics (`SMOOTH_METRIC_KEYS`; NaN when an event they need does not happen):
   teeth; compare `physics.metrics.second_load_N`);
 - `shift_time_s`: `t_end - t_move`;
 - `detent_out_peak_N`: soft peak of the force from the start to `t_neutral` (leaving the old gear; NaN
-  for a shift from neutral).
+  for a shift from neutral);
+- `sync_position_m`: knob position at `t_contact` (where the blocking wall stands, as the hand feels it);
+- `end_position_m`: knob position at the last sample (where the knob comes to rest in gear).
 """
 
 from __future__ import annotations
@@ -65,6 +67,8 @@ SMOOTH_METRIC_KEYS = (
     "second_load_N",
     "shift_time_s",
     "detent_out_peak_N",
+    "sync_position_m",
+    "end_position_m",
 )
 
 
@@ -176,6 +180,8 @@ def smooth_metrics(t, x, force, slip, ring, knob_end):
         "second_load_N": jnp.where(ok_release & ok_end, jnp.maximum(engage - dip, 0.0), nan),
         "shift_time_s": jnp.where(ok_end & ok_move, t_end - t_move, nan),
         "detent_out_peak_N": jnp.where(ok_neutral, detent, nan),
+        "sync_position_m": jnp.where(ok_contact, jnp.interp(t_contact, t, x), nan),
+        "end_position_m": x[-1],
     }
 
 

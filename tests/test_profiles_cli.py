@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from author.cli import main
-from profiles import ProfileError, library_names, library_path, parse_profile, resolve_profile
+from profiles import ProfileError, library_names, parse_profile, resolve_profile
 
 
 def test_every_library_profile_validates_from_the_cli(capsys):

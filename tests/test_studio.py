@@ -7,6 +7,7 @@ on DOM conditions; every browser test saves a screenshot under `test-artifacts/`
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -66,6 +67,32 @@ def test_stale_results_are_dropped():
     assert not state.accept_result(old.revision, old.epoch)  # arrived late: older than what is shown
     state.replace_profile(profiles.resolve_profile("crisp-sport"), "library crisp-sport")
     assert not state.accept_result(new.revision + 5, new.epoch)  # a result of the profile closed since
+
+
+def test_metrics_table_is_in_shift_quality_terms_with_the_spread_over_tooth_phases():
+    from author.studio.plots import metrics_html
+    from author.studio.simulation import SimResult, SimSettings
+    from physics.metrics import METRIC_KEYS
+
+    per_phase = {k: np.array([0.5, 1.0, 1.5]) for k in METRIC_KEYS}
+    result = SimResult("hash", SimSettings(phases=3), "1-2", {}, {k: 1.0 for k in METRIC_KEYS}, per_phase,
+                       np.zeros((2, 2)), 0.1)
+    table = metrics_html(result)
+    assert table.count("<tr data-metric=") == len(METRIC_KEYS)
+    assert "mean over 3 tooth phases" in table and "min &ndash; max over 3 phases" in table
+    sync_time = re.search(r'<tr data-metric="sync_time_s">(.*?)</tr>', table).group(1)
+    assert "sync time" in sync_time and "1000" in sync_time and "500 &ndash; 1500" in sync_time and ">ms<" in sync_time
+
+
+def test_sensitivity_table_names_the_parameters_that_matter_most():
+    from author.fit.studies import Sensitivity
+    from author.studio.fit_panel import _sensitivity_html
+
+    result = Sensitivity(("sync_time_s",), ["sync.cone_mu", "linkage.ratio", "inner.mass"], np.array([0.2]),
+                         np.array([[-0.3, 0.1, 0.0]]))
+    table = _sensitivity_html(result, profiles.resolve_profile("fwd-midsize"), 1.0)
+    row = re.search(r"<td[^>]*>sync_time_s</td>(.*?)</tr>", table).group(1)
+    assert row.index("sync.cone_mu -1.50") < row.index("linkage.ratio +0.50") < row.index("inner.mass +0.00")
 
 
 def test_latest_worker_runs_the_newest_job_and_drops_the_backlog():
@@ -139,6 +166,11 @@ class MemoryRig:
         with self._lock:
             self.state = "FAULT"
             self.faults.append(reason)
+
+
+    def reset(self) -> None:
+        with self._lock:
+            self.state, self.faults = "RUNNING", []
 
 
 def free_endpoint() -> str:
@@ -241,23 +273,26 @@ def tab(page, name: str) -> None:
     page.get_by_role("tab", name=name, exact=True).click()
 
 
-def _target(page, label: str) -> str:
-    return page.locator(f"label:text-is({label!r})").first.get_attribute("for")
+def row(page, label: str):
+    """The row of the control labelled `label` (viser puts the label and its input in one flex row)."""
+    return page.locator(f"xpath=//label[normalize-space(.)={label!r}]").first.locator(
+        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
+    )
 
 
 def slider(page, label: str):
     """The thumb of the slider labelled `label`."""
-    return page.locator(f"[id='{_target(page, label)}'] [role=slider]")
+    return row(page, label).locator("[role=slider]")
 
 
 def slider_box(page, label: str):
     """The number box next to the slider labelled `label`."""
-    return page.locator(f"[id='{_target(page, label)}'] + div input")
+    return row(page, label).locator("input[inputmode=decimal]")
 
 
 def field(page, label: str):
     """The input of the text field or dropdown labelled `label`."""
-    return page.locator(f"[id='{_target(page, label)}']")
+    return row(page, label).locator("input").first
 
 
 JS_PLOT_SIGNATURE = """(title) => {
@@ -269,6 +304,24 @@ JS_PLOT_SIGNATURE = """(title) => {
     for (let i = 0; i < d.length; i += 4) h = (h * 31 + d[i] + 7 * d[i + 1] + 13 * d[i + 2]) % 1000000007;
     return h;
 }"""
+
+
+def open_folder(page, title: str) -> None:
+    """Expand the folder titled `title` (the header, not a tab or a chart of the same name)."""
+    page.locator(
+        f"xpath=//*[contains(@class, 'mantine-Paper-root') and normalize-space(text())={title!r}]"
+    ).first.click()
+
+
+def wait_value(locator, value: str) -> None:
+    """Until the input `locator` shows `value`."""
+    locator.page.wait_for_function("([el, v]) => el.value === v", arg=[locator.element_handle(), value])
+
+
+def choose(page, label: str, option: str) -> None:
+    """Pick `option` in the dropdown labelled `label`."""
+    field(page, label).click()
+    page.get_by_role("option", name=option, exact=True).click()
 
 
 def metric(page, key: str) -> str:
@@ -319,7 +372,7 @@ def test_moving_a_slider_changes_the_force_curve_and_the_metrics(client):
     before_plot = page.evaluate(JS_PLOT_SIGNATURE, "Force over knob travel")
     before = {key: metric(page, key) for key in ("knob_travel_m", "peak_sync_force_N")}
     tab(page, "Parameters")
-    thumb = slider(page, "linkage ratio")
+    thumb = slider(page, "ratio")
     thumb.focus()
     for _ in range(8):
         thumb.press("ArrowRight")
@@ -343,14 +396,14 @@ def test_push_to_a_rig_shows_the_ack_and_the_rig_carries_the_hash(client, rig):
     page, session = client
     endpoint, backend, _ = rig
     tab(page, "Parameters")
-    thumb = slider(page, "linkage efficiency")
+    thumb = slider(page, "efficiency")
     thumb.focus()
     thumb.press("ArrowLeft")
     until(page, lambda: "linkage.efficiency" in session.state.edited(), "the edit in the client's state")
     expected = session.state.profile.content_hash
     tab(page, "Rigs")
     page.locator(".sf-rigs", has_text=RIG).wait_for()
-    assert field(page, "rig").input_value() == RIG
+    wait_value(field(page, "rig"), RIG)
     page.get_by_role("button", name="Push this profile").click()
     ack = page.locator(".mantine-Notification-root", has_text=f"{RIG}: accepted profile")
     ack.wait_for()
@@ -366,7 +419,7 @@ def test_an_invalid_edit_shows_the_validators_message(client):
     page, session = client
     before = session.state.profile
     tab(page, "Parameters")
-    page.get_by_text("Outer detent (knob travel)", exact=True).first.click()
+    open_folder(page, "Outer detent (knob travel)")
     knots = field(page, "knots [mm]")
     original = knots.input_value()
     values = original.split(", ")
@@ -386,7 +439,7 @@ def test_two_clients_at_once_keep_their_own_state(browser, studio):
     second, b = open_client(browser, studio)
     try:
         assert a is not b and a.state is not b.state
-        for page, label, key in ((first, "linkage ratio", "ArrowRight"), (second, "linkage efficiency", "ArrowLeft")):
+        for page, label, key in ((first, "ratio", "ArrowRight"), (second, "efficiency", "ArrowLeft")):
             tab(page, "Parameters")
             thumb = slider(page, label)
             thumb.focus()
@@ -394,8 +447,8 @@ def test_two_clients_at_once_keep_their_own_state(browser, studio):
                 thumb.press(key)
         until(first, lambda: a.state.edited() and b.state.edited(), "both edits in their states")
         assert list(a.state.edited()) == ["linkage.ratio"] and list(b.state.edited()) == ["linkage.efficiency"]
-        assert slider(second, "linkage ratio").get_attribute("aria-valuenow") == "6"
-        assert slider(first, "linkage efficiency").get_attribute("aria-valuenow") == "0.85"
+        assert slider(second, "ratio").get_attribute("aria-valuenow") == "6"
+        assert slider(first, "efficiency").get_attribute("aria-valuenow") == "0.85"
         for page, session in ((first, a), (second, b)):
             wait_drawn(page, session)
             tab(page, "Profile")
@@ -409,25 +462,106 @@ def test_two_clients_at_once_keep_their_own_state(browser, studio):
         second.context.close()
 
 
-def test_sliders_stay_responsive_while_a_long_simulation_runs(client):
-    """A tooth-phase Monte Carlo (a new compile, then 8 shifts) runs; an edit still shows at once."""
+def test_a_running_fit_leaves_sliders_and_plots_responsive(client):
+    """While a fit compiles and runs on its thread, an edit shows at once and its simulation is drawn; Stop keeps
+    the best point, and accepting it keeps the edit made during the fit."""
     page, session = client
     wait_drawn(page, session)
-    tab(page, "Simulate")
-    box = slider_box(page, "tooth phases")
-    box.fill("8")
-    box.press("Enter")
-    until(page, lambda: session.state.settings.phases == 8 and session.simulating, "the Monte Carlo started")
+    tab(page, "Fit")
+    choose(page, "target", "rwd-sports")
+    open_folder(page, "Free parameters")
+    page.get_by_role("button", name="Free none").click()
+    for name in ("linkage.efficiency", "sync.cone_mu"):
+        row(page, name).locator("input[type=checkbox]").set_checked(True, force=True)
+    page.get_by_role("button", name="Run fit").click()
+    until(page, lambda: session.fit_panel.running, "the fit started")
     tab(page, "Parameters")
-    thumb = slider(page, "linkage ratio")
+    thumb = slider(page, "ratio")
     thumb.focus()
     t0 = time.monotonic()
-    thumb.press("ArrowLeft")
+    thumb.press("ArrowRight")
     tab(page, "Profile")
     page.locator(".sf-edited[data-count='1']").wait_for(timeout=5_000)
     responded_s = time.monotonic() - t0
-    assert session.simulating, "the long simulation ended before the check"
+    wait_drawn(page, session, UI_S)
+    assert session.fit_panel.running, "the fit ended before the check"
     assert responded_s < 5.0
+    tab(page, "Fit")
+    page.get_by_role("button", name="Stop").click()
+    page.locator(".sf-fit-result").wait_for(timeout=FIRST_RESULT_S * 1000)
+    assert "linkage.efficiency" in page.locator(".sf-fit-result").inner_text()
+    screenshot(page, "fit_stopped")
+    page.get_by_role("button", name="Accept fitted values").click()
+    page.locator(".mantine-Notification-root", has_text="Fit accepted").wait_for()
+    assert "linkage.ratio" in session.state.edited()
+
+
+def test_compare_shows_two_profiles_side_by_side(client):
+    page, session = client
     wait_drawn(page, session)
-    page.locator(".sf-metrics th", has_text="over 8 phases").wait_for()
-    screenshot(page, "responsive_during_monte_carlo")
+    open_folder(page, "Compare")
+    choose(page, "compare with", "rwd-sports")
+    page.get_by_role("button", name="Compare with library profile").click()
+    tab(page, "Compare")
+    metrics = page.locator(".sf-compare-metrics")
+    metrics.wait_for(timeout=FIRST_RESULT_S * 1000)
+    assert metrics.locator("th", has_text="rwd-sports").count() == 1
+    assert page.locator(".sf-compare-params tr").count() > 2  # the header and the values that differ
+    page.locator(".sf-metrics th", has_text="rwd-sports").wait_for(state="attached")  # in the Shift tab
+    screenshot(page, "compare")
+    tab(page, "Simulate")
+    page.get_by_role("button", name="Replay in 3D").click()
+    until(page, lambda: session.scene.knob[0] > 0.01, "the 3D lever moving into the new gear")
+
+
+def test_open_a_profile_file_download_it_and_a_bad_file_is_refused(client, tmp_path):
+    page, session = client
+    data = profiles.resolve_profile("fwd-midsize").to_dict()
+    data["id"], data["name"] = "my-shift", "My shift"
+    data["parameters"]["linkage.ratio"] = 7.0
+    good = tmp_path / "my-shift.json"
+    good.write_text(json.dumps(data))
+    page.locator("input[type=file]").first.set_input_files(str(good))
+    page.locator(".sf-profile-id", has_text="my-shift").wait_for()
+    assert session.state.profile.parameters["linkage.ratio"] == 7.0
+    open_folder(page, "New, rename, save")
+    with page.expect_download() as download:
+        page.get_by_role("button", name="Download JSON").click()
+    assert download.value.suggested_filename == "my-shift.json"
+    assert profiles.parse_profile(Path(download.value.path()).read_bytes()).content_hash == session.state.profile.content_hash
+    data["parameters"]["linkage.ratio"] = 50.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    page.locator("input[type=file]").first.set_input_files(str(bad))
+    page.locator(".mantine-Notification-root", has_text="parameters.linkage.ratio: value 50 is outside [3, 10]").wait_for()
+    assert session.state.profile.parameters["linkage.ratio"] == 7.0
+    screenshot(page, "open_file")
+
+
+def test_live_tweaks_telemetry_and_estop(client, rig):
+    page, session = client
+    endpoint, backend, node = rig
+    tab(page, "Rigs")
+    page.locator(".sf-rigs", has_text=RIG).wait_for()
+    wait_value(field(page, "rig"), RIG)
+    page.get_by_role("button", name="Push this profile").click()
+    page.locator(".mantine-Notification-root", has_text=f"{RIG}: accepted profile").wait_for()
+    row(page, "live parameter tweaks").locator("input[type=checkbox]").set_checked(True, force=True)
+    row(page, "live telemetry (plots and 3D)").locator("input[type=checkbox]").set_checked(True, force=True)
+    tab(page, "Parameters")
+    thumb = slider(page, "ratio")
+    thumb.focus()
+    thumb.press("ArrowRight")
+    thumb.press("ArrowRight")
+    until(page, lambda: backend.active_profile().content_hash == session.state.profile.content_hash
+          and "linkage.ratio" in session.state.edited(), "the rig follows the edits")
+    tab(page, "Rig live")
+    page.locator(".sf-live", has_text="records in the window").wait_for()
+    until(page, lambda: abs(session.scene.knob[0]) > 1e-3, "the 3D lever follows the rig's lever")
+    tab(page, "Rigs")
+    page.get_by_role("button", name="E-STOP").click()
+    page.locator(".mantine-Notification-root", has_text=f"{RIG} is in FAULT").wait_for()
+    assert backend.state == "FAULT"
+    screenshot(page, "estop")
+    backend.reset()
+    node.status_changed()
