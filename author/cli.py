@@ -28,6 +28,9 @@ COMMANDS: dict[str, str] = {
     "estop": "author.commands.estop",
     "rig": "runtime.rig_cli",
     "demo": "author.commands.demo",
+    "fit": "author.commands.fit",
+    "study": "author.commands.study",
+    "author": "author.commands.author",
 }
 
 

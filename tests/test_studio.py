@@ -75,8 +75,9 @@ def test_metrics_table_is_in_shift_quality_terms_with_the_spread_over_tooth_phas
     from physics.metrics import METRIC_KEYS
 
     per_phase = {k: np.array([0.5, 1.0, 1.5]) for k in METRIC_KEYS}
-    result = SimResult("hash", SimSettings(phases=3), "1-2", {}, {k: 1.0 for k in METRIC_KEYS}, per_phase,
-                       np.zeros((2, 2)), 0.1)
+    result = SimResult(
+        SimSettings(phases=3), "1-2", {}, {k: 1.0 for k in METRIC_KEYS}, per_phase, np.zeros((2, 2)), 0.1
+    )
     table = metrics_html(result)
     assert table.count("<tr data-metric=") == len(METRIC_KEYS)
     assert "mean over 3 tooth phases" in table and "min &ndash; max over 3 phases" in table
@@ -88,8 +89,9 @@ def test_sensitivity_table_names_the_parameters_that_matter_most():
     from author.fit.studies import Sensitivity
     from author.studio.fit_panel import _sensitivity_html
 
-    result = Sensitivity(("sync_time_s",), ["sync.cone_mu", "linkage.ratio", "inner.mass"], np.array([0.2]),
-                         np.array([[-0.3, 0.1, 0.0]]))
+    result = Sensitivity(
+        ("sync_time_s",), ["sync.cone_mu", "linkage.ratio", "inner.mass"], np.array([0.2]), np.array([[-0.3, 0.1, 0.0]])
+    )
     table = _sensitivity_html(result, profiles.resolve_profile("fwd-midsize"), 1.0)
     row = re.search(r"<td[^>]*>sync_time_s</td>(.*?)</tr>", table).group(1)
     assert row.index("sync.cone_mu -1.50") < row.index("linkage.ratio +0.50") < row.index("inner.mass +0.00")
@@ -130,6 +132,8 @@ class MemoryRig:
         self._next = 0
 
     def load_profile(self, profile: Profile) -> None:
+        if profile.id == "refuse-me":
+            raise UserError("this rig has not compiled that kind (restart the rig to add it)")
         with self._lock:
             self.active = profile
 
@@ -166,7 +170,6 @@ class MemoryRig:
         with self._lock:
             self.state = "FAULT"
             self.faults.append(reason)
-
 
     def reset(self) -> None:
         with self._lock:
@@ -220,7 +223,7 @@ def browser():
 
 
 def open_page(browser, url: str):
-    context = browser.new_context(viewport={"width": 1600, "height": 1000}, accept_downloads=True)
+    context = browser.new_context(viewport={"width": 1280, "height": 860}, accept_downloads=True)
     page = context.new_page()
     page.set_default_timeout(UI_S * 1000)
     page.goto(url)
@@ -285,6 +288,18 @@ def slider(page, label: str):
     return row(page, label).locator("[role=slider]")
 
 
+def move_slider(page, label: str, fraction: float) -> float:
+    """Click the track of the slider labelled `label` at `fraction` of its length (the thumb jumps there, as
+    when a user clicks or drags it) and return the value the slider shows. The mouse, not the arrow keys:
+    viser's 3D view takes arrow keys for its camera too."""
+    thumb = slider(page, label)
+    before = thumb.get_attribute("aria-valuenow")
+    box = row(page, label).locator(".mantine-Slider-root").bounding_box()
+    page.mouse.click(box["x"] + fraction * box["width"], box["y"] + 0.5 * box["height"])
+    page.wait_for_function("([el, v]) => el.getAttribute('aria-valuenow') !== v", arg=[thumb.element_handle(), before])
+    return float(thumb.get_attribute("aria-valuenow"))
+
+
 def slider_box(page, label: str):
     """The number box next to the slider labelled `label`."""
     return row(page, label).locator("input[inputmode=decimal]")
@@ -336,9 +351,24 @@ def test_cli_serves_the_studio_on_the_port_it_reports(browser, tmp_path):
     """`shiftfeel author --port 0` prints the port it got; the page loads from it with every tab."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "author.cli", "author", "--port", "0", "--no-warm-up", "--connect", free_endpoint(),
-         "--save-dir", str(tmp_path)],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "author.cli",
+            "author",
+            "--port",
+            "0",
+            "--no-warm-up",
+            "--connect",
+            free_endpoint(),
+            "--save-dir",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         url = None
@@ -372,14 +402,13 @@ def test_moving_a_slider_changes_the_force_curve_and_the_metrics(client):
     before_plot = page.evaluate(JS_PLOT_SIGNATURE, "Force over knob travel")
     before = {key: metric(page, key) for key in ("knob_travel_m", "peak_sync_force_N")}
     tab(page, "Parameters")
-    thumb = slider(page, "ratio")
-    thumb.focus()
-    for _ in range(8):
-        thumb.press("ArrowRight")
-    shown = float(thumb.get_attribute("aria-valuenow"))
-    assert shown == pytest.approx(6.4)
-    until(page, lambda: float(session.state.profile.parameters["linkage.ratio"]) == pytest.approx(shown),
-          "the slider's value in the client's state")
+    shown = move_slider(page, "ratio", 0.7)  # 3..10: about 7.9
+    assert 7.0 < shown < 9.0
+    until(
+        page,
+        lambda: float(session.state.profile.parameters["linkage.ratio"]) == pytest.approx(shown),
+        "the slider's value in the client's state",
+    )
     wait_drawn(page, session, UI_S)
     page.wait_for_function(
         "([sig, title]) => (" + JS_PLOT_SIGNATURE + ")(title) !== sig", arg=[before_plot, "Force over knob travel"]
@@ -396,9 +425,7 @@ def test_push_to_a_rig_shows_the_ack_and_the_rig_carries_the_hash(client, rig):
     page, session = client
     endpoint, backend, _ = rig
     tab(page, "Parameters")
-    thumb = slider(page, "efficiency")
-    thumb.focus()
-    thumb.press("ArrowLeft")
+    move_slider(page, "efficiency", 0.5)
     until(page, lambda: "linkage.efficiency" in session.state.edited(), "the edit in the client's state")
     expected = session.state.profile.content_hash
     tab(page, "Rigs")
@@ -413,6 +440,16 @@ def test_push_to_a_rig_shows_the_ack_and_the_rig_carries_the_hash(client, rig):
     assert status[RIG].active.hash == expected == backend.active_profile().content_hash
     page.locator(f".sf-rig-hash[data-rig='{RIG}']", has_text=expected[:12]).wait_for()
     screenshot(page, "push_ack")
+    tab(page, "Profile")
+    open_folder(page, "New, rename, save")
+    field(page, "id").fill("refuse-me")
+    page.get_by_role("button", name="Rename this profile").click()
+    page.locator(".sf-profile-id", has_text="refuse-me").wait_for()
+    tab(page, "Rigs")
+    page.get_by_role("button", name="Push this profile").click()
+    page.locator(".mantine-Notification-root", has_text="has not compiled that kind").wait_for()
+    page.locator(".sf-reply-err", has_text=f"{RIG}: rejected").wait_for()
+    assert backend.active_profile().id == "fwd-midsize"  # the rig kept what it had
 
 
 def test_an_invalid_edit_shows_the_validators_message(client):
@@ -439,12 +476,9 @@ def test_two_clients_at_once_keep_their_own_state(browser, studio):
     second, b = open_client(browser, studio)
     try:
         assert a is not b and a.state is not b.state
-        for page, label, key in ((first, "ratio", "ArrowRight"), (second, "efficiency", "ArrowLeft")):
+        for page, label in ((first, "ratio"), (second, "efficiency")):
             tab(page, "Parameters")
-            thumb = slider(page, label)
-            thumb.focus()
-            for _ in range(3):
-                thumb.press(key)
+            move_slider(page, label, 0.6)
         until(first, lambda: a.state.edited() and b.state.edited(), "both edits in their states")
         assert list(a.state.edited()) == ["linkage.ratio"] and list(b.state.edited()) == ["linkage.efficiency"]
         assert slider(second, "ratio").get_attribute("aria-valuenow") == "6"
@@ -471,15 +505,15 @@ def test_a_running_fit_leaves_sliders_and_plots_responsive(client):
     choose(page, "target", "rwd-sports")
     open_folder(page, "Free parameters")
     page.get_by_role("button", name="Free none").click()
+    page.wait_for_function("(el) => !el.checked", arg=row(page, "linkage.ratio").locator("input").element_handle())
     for name in ("linkage.efficiency", "sync.cone_mu"):
         row(page, name).locator("input[type=checkbox]").set_checked(True, force=True)
+    until(page, lambda: session.fit_panel.free_names() == ("linkage.efficiency", "sync.cone_mu"), "the free set")
     page.get_by_role("button", name="Run fit").click()
     until(page, lambda: session.fit_panel.running, "the fit started")
     tab(page, "Parameters")
-    thumb = slider(page, "ratio")
-    thumb.focus()
     t0 = time.monotonic()
-    thumb.press("ArrowRight")
+    move_slider(page, "ratio", 0.6)
     tab(page, "Profile")
     page.locator(".sf-edited[data-count='1']").wait_for(timeout=5_000)
     responded_s = time.monotonic() - t0
@@ -528,12 +562,17 @@ def test_open_a_profile_file_download_it_and_a_bad_file_is_refused(client, tmp_p
     with page.expect_download() as download:
         page.get_by_role("button", name="Download JSON").click()
     assert download.value.suggested_filename == "my-shift.json"
-    assert profiles.parse_profile(Path(download.value.path()).read_bytes()).content_hash == session.state.profile.content_hash
+    assert (
+        profiles.parse_profile(Path(download.value.path()).read_bytes()).content_hash
+        == session.state.profile.content_hash
+    )
     data["parameters"]["linkage.ratio"] = 50.0
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(data))
     page.locator("input[type=file]").first.set_input_files(str(bad))
-    page.locator(".mantine-Notification-root", has_text="parameters.linkage.ratio: value 50 is outside [3, 10]").wait_for()
+    page.locator(
+        ".mantine-Notification-root", has_text="parameters.linkage.ratio: value 50 is outside [3, 10]"
+    ).wait_for()
     assert session.state.profile.parameters["linkage.ratio"] == 7.0
     screenshot(page, "open_file")
 
@@ -549,12 +588,16 @@ def test_live_tweaks_telemetry_and_estop(client, rig):
     row(page, "live parameter tweaks").locator("input[type=checkbox]").set_checked(True, force=True)
     row(page, "live telemetry (plots and 3D)").locator("input[type=checkbox]").set_checked(True, force=True)
     tab(page, "Parameters")
-    thumb = slider(page, "ratio")
-    thumb.focus()
-    thumb.press("ArrowRight")
-    thumb.press("ArrowRight")
-    until(page, lambda: backend.active_profile().content_hash == session.state.profile.content_hash
-          and "linkage.ratio" in session.state.edited(), "the rig follows the edits")
+    move_slider(page, "ratio", 0.6)
+    move_slider(page, "ratio", 0.65)
+    until(
+        page,
+        lambda: (
+            backend.active_profile().content_hash == session.state.profile.content_hash
+            and "linkage.ratio" in session.state.edited()
+        ),
+        "the rig follows the edits",
+    )
     tab(page, "Rig live")
     page.locator(".sf-live", has_text="records in the window").wait_for()
     until(page, lambda: abs(session.scene.knob[0]) > 1e-3, "the 3D lever follows the rig's lever")
