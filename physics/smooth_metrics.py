@@ -42,7 +42,8 @@ Metrics (`SMOOTH_METRIC_KEYS`; NaN when an event they need does not happen):
 - `detent_out_peak_N`: soft peak of the force from the start to `t_neutral` (leaving the old gear; NaN
   for a shift from neutral);
 - `sync_position_m`: knob position at `t_contact` (where the blocking wall stands, as the hand feels it);
-- `end_position_m`: knob position at the last sample (where the knob comes to rest in gear).
+- `end_position_m`: the knob's nominal position in gear, `knob_end` (the travel into gear; a parameter of the
+  model rather than of the trace, so that it stays smooth where the trace after engagement is not).
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ def window(t, start, stop):
 def _soft_weights(values, weights, tau):
     top = jax.lax.stop_gradient(jnp.max(jnp.where(weights > 0.0, values, -jnp.inf)))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
-    e = weights * jnp.exp(jnp.minimum((values - top) / tau, 0.0))
+    inside = weights > 0.0
+    e = weights * jnp.exp(jnp.where(inside, (values - jnp.where(inside, top, values)) / tau, -jnp.inf))
     total = jnp.sum(e)
     return e / jnp.where(total > 0.0, total, 1.0), total > 0.0
 
@@ -181,7 +183,7 @@ def smooth_metrics(t, x, force, slip, ring, knob_end):
         "shift_time_s": jnp.where(ok_end & ok_move, t_end - t_move, nan),
         "detent_out_peak_N": jnp.where(ok_neutral, detent, nan),
         "sync_position_m": jnp.where(ok_contact, jnp.interp(t_contact, t, x), nan),
-        "end_position_m": x[-1],
+        "end_position_m": knob_end + 0.0 * x[0],
     }
 
 

@@ -1,0 +1,114 @@
+"""`shiftfeel fit`: fit a profile's parameters to target shifts (traces or profiles) with JAX gradients.
+
+The fitted profile is the start profile with the free parameters changed; everything else stays. The fit
+minimises the knob force error over time and over travel (and optional metric terms), averaged over tooth
+phases with `--phases`, by Levenberg-Marquardt with forward-mode Jacobians of the whole shift. Ctrl-C stops
+it and writes the best parameters found so far.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from profiles.errors import UserError
+
+FIT_MANEUVER_HELP = ("robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "
+                     "motion; default for trace targets)")
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(name, help="fit a profile's parameters to target shifts", description=__doc__)
+    p.add_argument("targets", nargs="+", metavar="TARGET",
+                   help="a CSV or MF4 trace, or a profile (file or library name); SOURCE@operating.NAME=VALUE sets "
+                        "an operating value for that target's shift")
+    p.add_argument("--start", required=True, metavar="PROFILE", help="the profile whose parameters are fitted")
+    p.add_argument("--free", metavar="NAME,NAME...",
+                   help="parameters to fit (default: a set that one shift's knob force identifies; see "
+                        "author/fit/transforms.py DEFAULT_FREE)")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a value of the start profile first")
+    p.add_argument("--shift", help="shift A-B simulated for every target (default: the start profile's)")
+    p.add_argument("--maneuver", help=FIT_MANEUVER_HELP)
+    p.add_argument("--push-force", type=float, default=80.0, metavar="N", help="knob force of --maneuver force, N")
+    p.add_argument("--phases", type=int, metavar="N", help="average the loss over N initial tooth phases (vmapped)")
+    p.add_argument("--weights", metavar="W,W...", help="weight of each target in the joint loss (default 1 each)")
+    p.add_argument("--terms", metavar="TERM=W,...",
+                   help="loss terms and weights: time, travel, impulse, work, and smooth metrics such as "
+                        "peak_sync_force_N, sync_time_s, second_load_N (default time=1,travel=1)")
+    p.add_argument("--huber", type=float, metavar="N", help="Huber loss with this threshold (N) for measured outliers")
+    p.add_argument("--channels", metavar="ROLE=NAME,...",
+                   help="MF4 channel names: position=..., force=... [input_speed=..., vehicle_speed=...] "
+                        "(default position=x_m,force=load_x_N, the rig recorder's)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="simulated time per shift, s (default 0.7, or a trace's length)")
+    p.add_argument("--max-iterations", type=int, default=50, metavar="N", help="optimiser steps (default 50)")
+    p.add_argument("--no-align", action="store_true",
+                   help="skip the first stage that matches the smooth metrics of profile targets")
+    p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
+    p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _check(args: argparse.Namespace) -> None:
+    if args.phases is not None and not 1 <= args.phases <= 256:
+        raise UserError(f"--phases {args.phases}: must be between 1 and 256")
+    if args.duration is not None and not 0 < args.duration <= 10:
+        raise UserError(f"--duration {args.duration}: must be in (0, 10] s")
+    if not 1 <= args.max_iterations <= 10000:
+        raise UserError(f"--max-iterations {args.max_iterations}: must be between 1 and 10000")
+    if args.huber is not None and not args.huber > 0:
+        raise UserError(f"--huber {args.huber}: the threshold must be a positive force in N")
+    if not args.push_force > 0:
+        raise UserError(f"--push-force {args.push_force}: must be a positive number of newtons")
+
+
+def run(args: argparse.Namespace) -> int:
+    _check(args)
+    from author.fit.targets import parse_targets
+    from author.fit.transforms import resolve_free
+    from author.setargs import load_with_sets
+
+    start = load_with_sets(args.start, args.set)
+    names = None if args.free is None else [n.strip() for n in args.free.split(",") if n.strip()]
+    free = resolve_free(start.kind, names)  # bad names fail before anything is simulated
+    from author.fit.loss import parse_terms
+
+    terms = parse_terms(args.terms)
+    targets = parse_targets(args.targets, args.weights, args.channels)
+
+    import numpy as np
+
+    from author.fit.fitting import run_fit
+    from author.fit.loss import alignment_problem, build_problem
+    from author.fit.report import analyse, format_text, summary, write_report
+    from physics.simulate import phase_grid
+
+    phases = phase_grid(args.phases) if args.phases else None
+    problem = build_problem(start, targets, free, shift=args.shift, maneuver=args.maneuver,
+                            push_force=args.push_force, phases=phases, duration_s=args.duration, terms=terms,
+                            huber_N=args.huber)
+    align = None if args.no_align else alignment_problem(problem)
+    result = run_fit(problem, max_iterations=args.max_iterations, progress=not args.no_progress, align=align)
+    with open(args.out, "w") as f:
+        f.write(result.profile.to_json())
+    fit_sims = start_sims = None
+    if args.report or any(t.is_profile for t in targets):
+        fit_sims = problem.simulate(result.lm.z)
+        start_sims = problem.simulate(np.asarray(result.z0))
+    analysis = analyse(result, fit_sims, start_sims)
+    if args.report:
+        write_report(args.report, result, analysis, fit_sims, start_sims)
+    if args.json:
+        out = summary(result, analysis)
+        out["out"] = args.out
+        json.dump(out, sys.stdout, allow_nan=False)
+        print()
+    else:
+        print(format_text(result, analysis))
+        print(f"\nwrote {args.out}" + (f" and the report in {args.report}" if args.report else ""))
+    if result.lm.interrupted:
+        print("interrupted: wrote the best parameters so far", file=sys.stderr)
+        return 130
+    return 0

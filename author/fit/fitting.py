@@ -1,0 +1,111 @@
+"""One fit from start to end: the problem, the optimiser with a progress bar, the fitted profile."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from profiles import Profile
+
+from .loss import Problem
+from .optimizer import LMResult, levenberg_marquardt
+
+
+@dataclass
+class FitResult:
+    """A finished (or interrupted) fit. `seconds`: wall time of the optimisation, compilation included."""
+
+    problem: Problem
+    lm: LMResult
+    z0: np.ndarray
+    start_values: dict[str, np.ndarray]
+    fitted_values: dict[str, np.ndarray]
+    profile: Profile
+    seconds: float
+    jacobian: np.ndarray  # (m, n) with respect to z at the fitted point
+    residuals: np.ndarray  # (m,)
+
+    @property
+    def simulations(self) -> int:
+        """Shifts simulated: every residual and Jacobian evaluation simulates each target at each phase once."""
+        return (self.lm.residual_evaluations + self.lm.jacobian_evaluations) * self.problem.shifts_per_evaluation
+
+
+def _merge(pre: LMResult, lm: LMResult, initial: float) -> LMResult:
+    """One record of a two-stage fit: iterations and evaluations summed, the main stage's loss from `initial`."""
+    history = [(it, loss, lam) for it, loss, lam in lm.history]
+    return LMResult(lm.z, lm.loss, initial, pre.iterations + lm.iterations,
+                    pre.residual_evaluations + lm.residual_evaluations + 1,
+                    pre.jacobian_evaluations + lm.jacobian_evaluations, lm.stop_reason, pre.interrupted or lm.interrupted,
+                    lm.residuals, lm.jacobian, history, alignment_iterations=pre.iterations)
+
+
+def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.ndarray], note: str = "") -> Profile:
+    """The start profile with the fitted values, validated like a file, id `<start>-fit`."""
+    updates: dict[str, object] = {}
+    for p in problem.transform.free:
+        v = np.asarray(values[p.name], np.float64)
+        updates[p.name] = v.tolist() if p.shape else float(v)
+    profile = start.with_values(updates, "fit")
+    text = f"{start.description} Fitted to {note}." if note else start.description
+    return profile.renamed(f"{start.id}-fit"[:64], f"{start.name} (fitted)", text[:500])
+
+
+def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: bool, desc: str) -> LMResult:
+    bar = None
+    on_iteration = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max_iterations, desc=desc, unit="step", file=sys.stderr, leave=False,
+                   bar_format="{desc} {n_fmt}/{total_fmt} steps |{bar}| {elapsed} {postfix}")
+        bar.set_postfix_str("compiling the simulation and its Jacobian")
+
+        def on_iteration(it: int, loss: float, lam: float) -> None:
+            bar.update(it - bar.n)
+            bar.set_postfix_str(f"loss {loss:.6g}, damping {lam:.2g}")
+
+    try:
+        return levenberg_marquardt(problem.residuals, problem.residuals_and_jacobian, z0,
+                                   max_iterations=max_iterations, on_iteration=on_iteration)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def run_fit(problem: Problem, *, max_iterations: int = 50, progress: bool = True,
+            align: Problem | None = None) -> FitResult:
+    """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
+
+    `align`: an optional first stage on the same free parameters (`loss.alignment_problem`: the smooth metrics
+    only), whose result starts the main fit. Far from the target, force curves whose features (blocking, end of
+    travel) stand at other times and places give a loss with many local minima; the metrics say directly where
+    and how strong each feature is, so matching them first brings the features into register.
+    """
+    z0 = problem.transform.to_z(problem.start.all_values())
+    t0 = time.perf_counter()
+    z_start, pre = z0, None
+    if align is not None:
+        pre = _optimise(align, z0, max_iterations, progress, "align")
+        z_start = pre.z
+    lm = _optimise(problem, z_start, max_iterations, progress, "fit") if not (pre and pre.interrupted) else None
+    if lm is None:  # interrupted while aligning: the aligned point is the best so far
+        r = problem.residuals(pre.z)
+        lm = LMResult(pre.z, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)
+    if pre is not None:
+        r0 = problem.residuals(z0)
+        lm = _merge(pre, lm, float(r0 @ r0))
+    seconds = time.perf_counter() - t0
+    if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
+        r, jac = problem.residuals_and_jacobian(lm.z)
+    else:
+        r, jac = lm.residuals, lm.jacobian
+    start_values = {p.name: np.asarray(problem.start.all_values()[p.name], np.float64) for p in problem.transform.free}
+    fitted = problem.values(lm.z)
+    labels = ", ".join(s.target.label for s in problem.setups)
+    profile = fitted_profile(problem.start, problem, fitted, labels)
+    return FitResult(problem, lm, z0, start_values, fitted, profile, seconds, jac, r)

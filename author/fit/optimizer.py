@@ -1,0 +1,152 @@
+"""Damped Gauss-Newton (Levenberg-Marquardt) on a residual vector with exact Jacobians.
+
+Each iteration solves `(J^T J + lam D) step = -J^T r` (as the least-squares problem `[J; sqrt(lam D)] step =
+[-r; 0]`, which stays accurate when `J^T J` is ill-conditioned), with Marquardt's scaling `D` = the largest
+diagonal of `J^T J` seen so far (Moré), so the damping does not depend on the units of the variables. A step
+is taken when the loss falls by some part of what the linear model predicts; the damping then follows
+Nielsen's rule (`lam *= max(1/3, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth), which takes
+Gauss-Newton steps near a solution and gradient-like steps far from it. A step is also kept inside a trust
+region (`max_step` in z) by raising the damping, so a far-off start does not leap to the bounds. A trial point whose simulation is not
+finite is a rejected step.
+
+Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, the step is
+below `xtol` of the variables' size, the gradient `|J^T r|_inf` is below `gtol` times the loss, the loss is 0,
+the damping passed `MAX_DAMPING` (no step lowers the loss), or `max_iterations` steps were tried. Ctrl-C
+stops the loop and returns the best point so far (`interrupted` True).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MAX_DAMPING = 1.0e16
+MIN_GAIN = 1.0e-4
+
+
+@dataclass
+class LMResult:
+    """Outcome of `levenberg_marquardt`. `history`: (iteration, loss, damping) after each tried step."""
+
+    z: np.ndarray
+    loss: float
+    initial_loss: float
+    iterations: int
+    residual_evaluations: int
+    jacobian_evaluations: int
+    stop_reason: str
+    interrupted: bool
+    residuals: np.ndarray
+    jacobian: np.ndarray | None  # at z; None when interrupted before it was computed
+    history: list[tuple[int, float, float]] = field(default_factory=list)
+    alignment_iterations: int = 0  # of `iterations`, those of an alignment stage before this fit (fitting.run_fit)
+
+
+def _damped_step(jac: np.ndarray, r: np.ndarray, lam: float, scale: np.ndarray) -> np.ndarray:
+    a = np.vstack([jac, np.diag(np.sqrt(lam) * scale)])
+    b = np.concatenate([-r, np.zeros(jac.shape[1])])
+    return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def _loss(r: np.ndarray) -> float:
+    value = float(r @ r)
+    return value if np.isfinite(value) else np.inf
+
+
+def levenberg_marquardt(
+    residuals: Callable[[np.ndarray], np.ndarray],
+    residuals_and_jacobian: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    z0: np.ndarray,
+    *,
+    max_iterations: int = 100,
+    ftol: float = 1.0e-8,
+    xtol: float = 1.0e-8,
+    gtol: float = 1.0e-10,
+    damping: float = 1.0e-3,
+    max_step: float = 1.0,
+    on_iteration: Callable[[int, float, float], None] | None = None,
+) -> LMResult:
+    """Minimise `sum(residuals(z)**2)` from `z0` (n,).
+
+    **Arguments:**
+
+    - `residuals(z) -> r (m,)`; `residuals_and_jacobian(z) -> (r, J (m, n))`, evaluated once per taken step.
+    - `max_iterations`: tried steps (taken or not). Each costs one residual evaluation, each taken step one
+      Jacobian.
+    - `ftol`, `xtol`, `gtol`: stopping tolerances (relative loss decrease, relative step, gradient over loss);
+      the defaults stop where float64 simulations stop improving.
+    - `damping`: initial damping relative to the scaled curvature; 1e-3 starts close to Gauss-Newton (raise it
+      when the start is far off and the first steps are rejected).
+    - `max_step`: largest change of any z in one step (a trust region; z is the logit of the position in the
+      range, so 1 moves a value from the middle of its range to 73 % of it). Larger steps raise the damping.
+    - `on_iteration(iteration, loss, damping)`: called after every tried step (a progress bar).
+    """
+    z = np.asarray(z0, np.float64).copy()
+    r, jac = residuals_and_jacobian(z)
+    n_res, n_jac = 0, 1
+    loss = _loss(r)
+    if not np.isfinite(loss):
+        return LMResult(z, loss, loss, 0, n_res, n_jac, "the start point does not simulate (non-finite force)", False,
+                        r, jac)
+    initial = loss
+    history: list[tuple[int, float, float]] = []
+    lam, grow = damping, 2.0
+    diag = np.zeros(z.size)
+    reason = f"{max_iterations} iterations"
+    interrupted = False
+    it = 0
+    try:
+        while it < max_iterations:
+            if loss == 0.0:
+                reason = "zero loss"
+                break
+            g = jac.T @ r
+            if np.max(np.abs(g)) <= gtol * loss:
+                reason = "gradient below gtol"
+                break
+            diag = np.maximum(diag, np.einsum("ij,ij->j", jac, jac))
+            scale = np.sqrt(np.where(diag > 0.0, diag, 1.0))
+            it += 1
+            step = _damped_step(jac, r, lam, scale)
+            while np.max(np.abs(step)) > max_step and lam < MAX_DAMPING:
+                lam *= 4.0  # a trust region in z: raise the damping until the step fits
+                step = _damped_step(jac, r, lam, scale)
+            predicted = loss - float(np.sum((r + jac @ step) ** 2))
+            z_new = z + step
+            r_new = residuals(z_new)
+            n_res += 1
+            loss_new = _loss(r_new)
+            gain = (loss - loss_new) / predicted if predicted > 0 else -1.0
+            if gain > MIN_GAIN and loss_new < loss:
+                decrease = loss - loss_new
+                small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(z) + xtol)
+                z, loss, r = z_new, loss_new, r_new
+                jac = None  # until the Jacobian at the new point is in (Ctrl-C may come first)
+                r, jac = residuals_and_jacobian(z)
+                n_jac += 1
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+                grow = 2.0
+                history.append((it, loss, lam))
+                if on_iteration is not None:
+                    on_iteration(it, loss, lam)
+                if decrease <= ftol * (loss + decrease):
+                    reason = "loss decrease below ftol"
+                    break
+                if small_step:
+                    reason = "step below xtol"
+                    break
+            else:
+                lam *= grow
+                grow *= 2.0
+                history.append((it, loss, lam))
+                if on_iteration is not None:
+                    on_iteration(it, loss, lam)
+                if lam > MAX_DAMPING:
+                    reason = "no step lowers the loss"
+                    break
+    except KeyboardInterrupt:
+        interrupted = True
+        reason = "interrupted"
+    return LMResult(z, loss, initial, it, n_res, n_jac, reason, interrupted, r, jac, history)

@@ -1,0 +1,350 @@
+"""What a fit found: standard errors, correlations, identifiability, features out of reach, overlay plots.
+
+**Standard errors** come from the Gauss-Newton covariance at the optimum, in the parameters' own units:
+with `J` the Jacobian of the residuals with respect to the values (chain rule through the transform) and
+`c_i` each residual's weight (`Problem.residual_weights`), the residuals are `r_i = c_i e_i` for force errors
+`e_i` of a common variance `s^2 = sum (r_i / c_i)^2 / (m - n)`, so
+`Cov = s^2 A^-1 (J^T diag(c^2) J) A^-1` with `A = J^T J` (the sandwich form: exact for weighted least
+squares with mixed weights). It assumes independent errors; a measured trace compared against several tooth
+phases reuses its noise once per phase, which makes the errors optimistic by up to the square root of the
+phase count.
+
+**Identifiability** does not depend on the noise the fit happened to see: a parameter is flagged when, with
+`IDENT_NOISE_N` of force noise (or the estimated noise if larger), its standard error would exceed `IDENT_REL`
+of its value (of 1 % of its range for a value near 0), or when it lies in a direction of the Jacobian the
+target does not see at all (singular value below `RANK_RCOND` of the largest, columns scaled). Pairs whose
+correlation exceeds `CORRELATION_WARN` in magnitude are flagged: the target constrains their combination.
+
+**Out of reach** (for profile targets): smooth metrics whose fitted value misses the target's by more than
+`REACH_REL` (and two units of `loss.METRIC_UNITS`), shift phases (of the target's phase signal) whose RMS
+force error stays above `REACH_PHASE_N` and `REACH_REL` of the target's RMS force there, and effects of a
+behavioural target that the physical model has no counterpart for.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from physics.smooth_metrics import SMOOTH_METRIC_KEYS
+
+from .fitting import FitResult
+from .loss import METRIC_UNITS
+
+IDENT_NOISE_N = 0.1
+IDENT_REL = 0.1
+CORRELATION_WARN = 0.95
+RANK_RCOND = 1.0e-9
+REACH_REL = 0.1
+REACH_PHASE_N = 2.0
+PHASE_NAMES = {1: "leaving the old gear", 2: "neutral and free travel", 3: "pre-synchronization", 4: "blocking",
+               5: "ring turn-back", 6: "free fly", 7: "engagement", 8: "final travel and in gear"}
+# Effects of the behavioural model with no counterpart in the physical one: (amplitude parameter, what it is).
+BEHAVIOURAL_ONLY = (
+    ("engine.vibration_force", "engine-order vibration at the knob"),
+    ("click.force", "the end-of-slot click (a decaying buzz at the end stop)"),
+    ("latch.force", "the gate-entry latch notch"),
+    ("grind.force", "the grind of a clashing shift"),
+)
+
+
+@dataclass
+class ParamReport:
+    """One free parameter (a scalar, or a table with one entry per knot)."""
+
+    name: str
+    unit: str
+    start: float | list[float]
+    fitted: float | list[float]
+    lower: float
+    upper: float
+    stderr: float | list[float]
+
+
+@dataclass
+class Analysis:
+    """Everything `write_report` and `summary` print. Element arrays follow `labels` (tables one per knot)."""
+
+    labels: list[str]
+    params: list[ParamReport]
+    stderr: np.ndarray
+    correlation: np.ndarray
+    noise_N: float
+    warnings: list[str] = field(default_factory=list)
+    unidentified: list[str] = field(default_factory=list)
+    out_of_reach: list[str] = field(default_factory=list)
+    metrics: list[dict[str, dict[str, float]]] = field(default_factory=list)  # per target: metric -> target/start/fit
+
+
+def _nanmean(v) -> float:
+    v = np.asarray(v, np.float64)
+    return float(np.mean(v[np.isfinite(v)])) if np.any(np.isfinite(v)) else math.nan
+
+
+def covariance(result: FitResult) -> tuple[np.ndarray, float, np.ndarray]:
+    """`(cov_unit (n, n), noise_N, weak (n,) bool)`: the covariance for 1 N of force noise, the estimated noise,
+    and the elements in directions the target does not see. Multiply `cov_unit` by noise^2."""
+    tr = result.problem.transform
+    dtheta = tr.dtheta_dz(result.lm.z)
+    jac = result.jacobian / dtheta[None, :]
+    c = result.problem.residual_weights()
+    m, n = jac.shape
+    norms = np.linalg.norm(jac, axis=0)
+    scale = np.where(norms > 0, norms, 1.0)
+    js = jac / scale
+    u, s, vt = np.linalg.svd(js, full_matrices=False)
+    keep = s > RANK_RCOND * (s[0] if s.size else 1.0)
+    weak = (norms == 0) | np.any((np.abs(vt[~keep]) > 0.3), axis=0)
+    inv_s = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+    a_inv_s = (vt.T * inv_s**2) @ vt  # (Js^T Js)^+
+    b = (js * (c**2)[:, None]).T @ js
+    cov_s = a_inv_s @ b @ a_inv_s
+    cov = cov_s / scale[:, None] / scale[None, :]
+    e = result.residuals / np.where(c > 0, c, 1.0)
+    dof = max(int(np.count_nonzero(c)) - n, 1)
+    noise = math.sqrt(float(np.sum(e[c > 0] ** 2)) / dof)
+    return cov, noise, weak
+
+
+def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
+    """Standard errors, correlations, warnings and (with the simulations) what stays out of reach."""
+    problem = result.problem
+    tr = problem.transform
+    labels = tr.labels()
+    cov, noise, weak = covariance(result)
+    diag = np.clip(np.diag(cov), 0.0, None)
+    stderr = noise * np.sqrt(diag)
+    stderr = np.where(weak, np.inf, stderr)
+    d = np.sqrt(np.where(diag > 0, diag, 1.0))
+    corr = cov / d[:, None] / d[None, :]
+    corr = np.where(np.outer(diag > 0, diag > 0), corr, np.nan)
+    np.fill_diagonal(corr, 1.0)
+    theta = tr.flatten(result.fitted_values)
+    warnings: list[str] = []
+    unidentified: list[str] = []
+    noise_id = max(noise, IDENT_NOISE_N)
+    ref = np.maximum(np.abs(theta), 0.01 * (tr.upper - tr.lower))
+    for i, label in enumerate(labels):
+        rel = noise_id * math.sqrt(diag[i]) / ref[i]
+        if weak[i]:
+            unidentified.append(label)
+            warnings.append(f"{label}: the target cannot identify it (the fit does not change in its direction)")
+        elif rel > IDENT_REL:
+            unidentified.append(label)
+            warnings.append(f"{label}: the target cannot identify it (with {noise_id:.2g} N of force noise its "
+                            f"standard error would be {rel:.0%} of its value)")
+        span = tr.upper[i] - tr.lower[i]
+        if theta[i] - tr.lower[i] < 1e-3 * span or tr.upper[i] - theta[i] < 1e-3 * span:
+            side = "lower" if theta[i] - tr.lower[i] < 1e-3 * span else "upper"
+            warnings.append(f"{label}: ended at its {side} bound; the target wants it beyond its range")
+    n = len(labels)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > CORRELATION_WARN:
+                warnings.append(f"{labels[i]} and {labels[j]} are correlated (r = {corr[i, j]:+.3f}): the target "
+                                f"constrains a combination of them, not each")
+    params = []
+    i = 0
+    start_flat = tr.flatten(result.start_values)
+    for p in tr.free:
+        sl = slice(i, i + p.size)
+
+        def pick(v, sl=sl, scalar=not p.shape):
+            return float(v[sl][0]) if scalar else [float(x) for x in v[sl]]
+
+        params.append(ParamReport(p.name, p.spec.unit, pick(start_flat), pick(theta), p.spec.lower, p.spec.upper,
+                                  pick(stderr)))
+        i += p.size
+    analysis = Analysis(labels, params, stderr, corr, noise, warnings, unidentified)
+    if fit_sims is not None:
+        _reach(result, analysis, fit_sims, start_sims)
+    return analysis
+
+
+def _reach(result: FitResult, analysis: Analysis, fit_sims, start_sims) -> None:
+    problem = result.problem
+    for k, setup in enumerate(problem.setups):
+        cols, metrics = fit_sims[k]
+        entry: dict[str, dict[str, float]] = {}
+        if setup.metrics is not None:
+            for key in SMOOTH_METRIC_KEYS:
+                target = _nanmean(setup.metrics[key])
+                fit = _nanmean(metrics[key])
+                start = _nanmean(start_sims[k][1][key]) if start_sims is not None else math.nan
+                entry[key] = {"target": target, "start": start, "fit": fit}
+                if not math.isfinite(target):
+                    continue
+                unit = METRIC_UNITS[key]
+                if not math.isfinite(fit):
+                    analysis.out_of_reach.append(f"{setup.target.label}: {key}: target {target:.4g}, the fit has no "
+                                                 f"such event")
+                elif abs(fit - target) > max(REACH_REL * abs(target), 2.0 * unit):
+                    analysis.out_of_reach.append(f"{setup.target.label}: {key}: target {target:.4g}, fit {fit:.4g}")
+            phase = setup.columns.get("phase")
+            if phase is not None:
+                t_fit = setup.sim.dt * np.arange(setup.n_steps)
+                f_target = setup.columns["force"][0]
+                f_fit = np.interp(setup.columns["time_s"], t_fit, cols["force"][0])
+                for code, name in PHASE_NAMES.items():
+                    sel = phase[0] == code
+                    if np.count_nonzero(sel) < 20:
+                        continue
+                    err = float(np.sqrt(np.mean((f_fit[sel] - f_target[sel]) ** 2)))
+                    ref = float(np.sqrt(np.mean(f_target[sel] ** 2)))
+                    if err > max(REACH_PHASE_N, REACH_REL * ref):
+                        analysis.out_of_reach.append(f"{setup.target.label}: {name} (phase {code}): RMS force error "
+                                                     f"{err:.3g} N against a target of {ref:.3g} N RMS")
+        analysis.metrics.append(entry)
+        target_profile = setup.target.profile
+        if target_profile is not None and target_profile.kind == "behavioural" and problem.start.kind == "physical":
+            for name, what in BEHAVIOURAL_ONLY:
+                amplitude = float(target_profile.parameters[name])
+                if amplitude > 0:
+                    analysis.out_of_reach.append(f"{setup.target.label}: {what} ({name} = {amplitude:g} N): the "
+                                                 f"physical model has no such effect")
+
+
+def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
+    """The `--json` object: initial_loss, final_loss, iterations, simulations, seconds, params, plus details
+    (non-finite numbers, such as the standard error of an unidentifiable parameter, as null)."""
+    lm = result.lm
+
+    def num(v):
+        if isinstance(v, list):
+            return [num(x) for x in v]
+        return v if math.isfinite(v) else None
+
+    return _clean({
+        "initial_loss": lm.initial_loss,
+        "final_loss": lm.loss,
+        "iterations": lm.iterations,
+        "simulations": result.simulations,
+        "seconds": result.seconds,
+        "params": {p.name: {"start": p.start, "fitted": p.fitted, "lower": p.lower, "upper": p.upper,
+                            "stderr": num(p.stderr)} for p in analysis.params},
+        "stop_reason": lm.stop_reason,
+        "interrupted": lm.interrupted,
+        "residual_evaluations": lm.residual_evaluations,
+        "jacobian_evaluations": lm.jacobian_evaluations,
+        "noise_N": analysis.noise_N,
+        "warnings": analysis.warnings,
+        "unidentified": analysis.unidentified,
+        "out_of_reach": analysis.out_of_reach,
+    })
+
+
+def _fmt(v, unit: str) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    return f"{v:.6g}" if math.isfinite(v) else "inf"
+
+
+def format_text(result: FitResult, analysis: Analysis) -> str:
+    """The human-readable report: loss, parameters with errors, warnings, what stays out of reach."""
+    lm = result.lm
+    lines = [
+        f"fit of {result.problem.start.id} to {', '.join(s.target.label for s in result.problem.setups)}",
+        f"  loss {lm.initial_loss:.6g} -> {lm.loss:.6g} N^2 (RMS force error {math.sqrt(lm.initial_loss):.4g} -> "
+        f"{math.sqrt(lm.loss):.4g} N)",
+        f"  {lm.iterations} iterations, {result.simulations} simulated shifts, {result.seconds:.1f} s; stopped: "
+        f"{lm.stop_reason}",
+        f"  estimated force noise {analysis.noise_N:.3g} N",
+        "",
+        f"  {'parameter':<34} {'start':>12} {'fitted':>12} {'stderr':>10} {'lower':>10} {'upper':>10}  unit",
+    ]
+    for p in analysis.params:
+        if isinstance(p.fitted, list):
+            lines.append(f"  {p.name:<34} {'':>12} {'':>12} {'':>10} {p.lower:>10.4g} {p.upper:>10.4g}  {p.unit}")
+            for k, (s, f, e) in enumerate(zip(p.start, p.fitted, p.stderr, strict=True)):
+                lines.append(f"    [{k}]{'':<28} {s:>12.6g} {f:>12.6g} {_fmt(e, ''):>10} {'':>10} {'':>10}")
+        else:
+            lines.append(f"  {p.name:<34} {p.start:>12.6g} {p.fitted:>12.6g} {_fmt(p.stderr, ''):>10} "
+                         f"{p.lower:>10.4g} {p.upper:>10.4g}  {p.unit}")
+    if analysis.warnings:
+        lines += ["", "warnings:"] + [f"  - {w}" for w in analysis.warnings]
+    if analysis.metrics and any(analysis.metrics):
+        lines += ["", f"  {'metric':<22} {'target':>10} {'start':>10} {'fit':>10}"]
+        for k, entry in enumerate(analysis.metrics):
+            if entry:
+                lines.append(f"  {result.problem.setups[k].target.label}")
+            for key, v in entry.items():
+                lines.append(f"    {key:<20} {v['target']:>10.4g} {v['start']:>10.4g} {v['fit']:>10.4g}")
+    if analysis.out_of_reach:
+        lines += ["", "out of reach (target features the fit does not reproduce):"]
+        lines += [f"  - {w}" for w in analysis.out_of_reach]
+    return "\n".join(lines)
+
+
+def plot_overlay(result: FitResult, fit_sims, start_sims, path: str | Path) -> None:
+    """PNG: per target, knob force over time and over knob travel: target, start and fit (first tooth phase)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    setups = result.problem.setups
+    fig, axes = plt.subplots(len(setups), 2, figsize=(12, 4 * len(setups)), squeeze=False, constrained_layout=True,
+                             gridspec_kw={"width_ratios": (3, 2)})
+    for k, setup in enumerate(setups):
+        ax_t, ax_x = axes[k]
+        t_fit = setup.sim.dt * np.arange(setup.n_steps) * 1e3
+        tc = setup.columns
+        ax_t.plot(tc["time_s"] * 1e3, tc["force"][0], "--", color="k", label="target")
+        ax_x.plot(tc["x"][0] * 1e3, tc["force"][0], "--", color="k", label="target")
+        if start_sims is not None:
+            ax_t.plot(t_fit, start_sims[k][0]["force"][0], color="0.6", lw=1, label="start")
+            ax_x.plot(start_sims[k][0]["x"][0] * 1e3, start_sims[k][0]["force"][0], color="0.6", lw=1, label="start")
+        ax_t.plot(t_fit, fit_sims[k][0]["force"][0], color="C3", label="fit")
+        ax_x.plot(fit_sims[k][0]["x"][0] * 1e3, fit_sims[k][0]["force"][0], color="C3", label="fit")
+        ax_t.set_xlabel("time [ms]")
+        ax_x.set_xlabel("knob travel [mm]")
+        for ax in (ax_t, ax_x):
+            ax.set_ylabel("knob force [N]")
+            ax.grid(alpha=0.3)
+            ax.legend(loc="best", fontsize=8)
+        ax_t.set_title(f"{setup.target.label}: force over time")
+        ax_x.set_title("force over travel")
+    fig.suptitle(f"fit of {result.problem.start.id}: loss {result.lm.initial_loss:.4g} -> {result.lm.loss:.4g} N^2")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(directory: str | Path, result: FitResult, analysis: Analysis, fit_sims, start_sims) -> list[Path]:
+    """Write `report.txt`, `report.json` (with the correlation matrix), `loss_history.csv`, `overlay.png`."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    text = out / "report.txt"
+    text.write_text(format_text(result, analysis) + "\n")
+    data = summary(result, analysis)
+    corr = np.where(np.isfinite(analysis.correlation), analysis.correlation, 0.0)
+    data["correlation"] = {"labels": analysis.labels, "matrix": corr.tolist()}
+    data["metrics"] = analysis.metrics
+    data["loss_history"] = [{"iteration": i, "loss": loss, "damping": lam} for i, loss, lam in result.lm.history]
+    data["param_table"] = [asdict(p) for p in analysis.params]
+    report = out / "report.json"
+    report.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    history = out / "loss_history.csv"
+    with history.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "loss_N2", "damping"])
+        w.writerow([0, result.lm.initial_loss, ""])
+        w.writerows(result.lm.history)
+    plot = out / "overlay.png"
+    plot_overlay(result, fit_sims, start_sims, plot)
+    return [text, report, history, plot]
+
+
+def _clean(v):
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+

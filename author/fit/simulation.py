@@ -1,0 +1,67 @@
+"""The simulation a fit and a study differentiate: one shift (or a batch over tooth phases) as trace columns.
+
+A thin layer over `physics.simulate._run` (the same jitted driver `shiftfeel simulate` uses), with scan
+unrolling 1 (it compiles several times faster under differentiation; measured: a forward-mode Jacobian of
+2500 steps compiled in 10 s instead of 65 s) and one rule for the robot driver: the robot starts where the
+simulated knob rests, so a parameter that moves the knob's rest position (lever ratio, sleeve travel) does
+not preload the robot's spring; its target position stays where the manoeuvre puts it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from physics.maneuvers import RobotManeuver
+from physics.models import model_kind
+from physics.simulate import _run
+from physics.smooth_metrics import smooth_metrics
+
+COLUMNS = ("x", "force", "slip", "ring", "dog", "phase")
+_SIGNALS = {"slip": "slip_speed_rad_s", "ring": "ring_axial_force_N", "dog": "dog_axial_force_N", "phase": "phase"}
+
+
+def shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position):
+    """One shift's trace columns (`COLUMNS`, each (n_steps,)): knob position m, knob force N, slip rad/s,
+    ring and dog axial forces N, phase code. `maneuver`: a manoeuvre pytree, or `(x, v, a)` arrays when
+    `position` (the knob follows them)."""
+    model = model_kind(kind)
+    if isinstance(maneuver, RobotManeuver):
+        maneuver = dataclasses.replace(maneuver, start_m=model.knob_start(params, gate, setup))
+    _, (rows, _), _ = _run(kind, params, gate, operating, setup, maneuver, n_steps, dt, True, position, 1)
+    names = model.signal_names
+    out = {"x": rows[:, 0], "force": rows[:, 2]}
+    for key, signal in _SIGNALS.items():
+        out[key] = rows[:, 4 + names.index(signal)]
+    return out
+
+
+def phase_columns(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position):
+    """`shift_columns` for each initial tooth phase of `phases` (P,) (vmapped): each column (P, n_steps)."""
+
+    def one(phase):
+        op = dict(operating)
+        op["operating.tooth_phase"] = phase
+        return shift_columns(kind, params, gate, op, setup, maneuver, n_steps, dt, position)
+
+    return jax.vmap(one)(phases)
+
+
+def columns_metrics(kind, params, gate, cols, dt):
+    """Smooth metrics (`physics.smooth_metrics`) of columns with a leading phase axis: each metric (P,)."""
+    knob_end = model_kind(kind).knob_end(params, gate)
+    n = cols["x"].shape[-1]
+    t = dt * jnp.arange(n)
+    return jax.vmap(lambda x, f, s, r: smooth_metrics(t, x, f, s, r, knob_end))(
+        cols["x"], cols["force"], cols["slip"], cols["ring"]
+    )
+
+
+@partial(jax.jit, static_argnames=("kind", "n_steps", "position"))
+def simulate_phases(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position):
+    """Jitted `phase_columns` plus their smooth metrics: `(columns, metrics)`."""
+    cols = phase_columns(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position)
+    return cols, columns_metrics(kind, params, gate, cols, dt)

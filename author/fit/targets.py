@@ -1,0 +1,157 @@
+"""Fit targets: what the fitted profile's knob force should look like.
+
+A target is one of
+
+- a **recorded or measured trace**: a CSV file with `time_s, knob_position_m, knob_force_N` (optional
+  `input_speed_rad_s`, `vehicle_speed_m_s`; `shiftfeel simulate --out` writes such a file), or an MDF4 file
+  (`.mf4`, `.mdf`) whose channels are named with `--channels` (default: the rig recorder's `x_m`, `load_x_N`);
+  the time base starts at the first sample and is resampled to the model step; the speed columns set the
+  operating point of the shift (the input speed when the clutch opens, the vehicle speed);
+- a **profile** of either kind (a file or a library name): its simulated trace under the same manoeuvre.
+
+On the command line a target may carry `@NAME=VALUE` operating values for its shift (seed 001 tests three
+force levels at three vehicle speeds): `fwd-midsize@operating.shift_speed=400` simulates both the target and
+the fitted profile at that input speed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from profiles import Profile
+from profiles.errors import UserError
+
+TRACE_COLUMNS = ("time_s", "knob_position_m", "knob_force_N")
+SPEED_COLUMNS = ("input_speed_rad_s", "vehicle_speed_m_s")
+MDF_SUFFIXES = (".mf4", ".mdf")
+CHANNEL_ROLES = {
+    "position": "knob_position_m",
+    "force": "knob_force_N",
+    "input_speed": "input_speed_rad_s",
+    "vehicle_speed": "vehicle_speed_m_s",
+}
+DEFAULT_CHANNELS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
+
+
+class TargetError(UserError):
+    """A target that cannot be used: names the target and the cause."""
+
+
+@dataclass(frozen=True)
+class Target:
+    """One fit target. Exactly one of `profile` and `trace` is set.
+
+    `trace`: columns (n,) float64, `time_s` from 0, SI. `operating`: operating values (dotted names) for this
+    target's shift. `weight`: its share of the joint loss.
+    """
+
+    label: str
+    weight: float = 1.0
+    operating: dict[str, object] = field(default_factory=dict)
+    profile: Profile | None = None
+    trace: dict[str, np.ndarray] | None = None
+
+    @property
+    def is_profile(self) -> bool:
+        return self.profile is not None
+
+
+def parse_channels(text: str | None) -> dict[str, str]:
+    """`position=x_m,force=load_x_N[,input_speed=NAME][,vehicle_speed=NAME]` -> column -> channel name."""
+    if text is None:
+        return dict(DEFAULT_CHANNELS)
+    out: dict[str, str] = {}
+    for item in text.split(","):
+        role, sep, name = item.partition("=")
+        role, name = role.strip(), name.strip()
+        if not sep or not name:
+            raise TargetError(f"--channels {item!r}: expected ROLE=CHANNEL ({', '.join(CHANNEL_ROLES)})")
+        if role not in CHANNEL_ROLES:
+            raise TargetError(f"--channels {role!r}: unknown role (roles: {', '.join(CHANNEL_ROLES)})")
+        out[CHANNEL_ROLES[role]] = name
+    for column in DEFAULT_CHANNELS:
+        out.setdefault(column, DEFAULT_CHANNELS[column])
+    return out
+
+
+def read_trace(path: str, channels: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+    """A trace target's columns from a CSV or MDF4 file, `time_s` starting at 0. Raises TraceError naming the cause."""
+    from author.traces import TraceError, read_csv_trace, read_mdf_trace
+
+    if Path(path).suffix.lower() in MDF_SUFFIXES:
+        cols = read_mdf_trace(path, channels or dict(DEFAULT_CHANNELS))
+    else:
+        cols = read_csv_trace(path, required=TRACE_COLUMNS)
+        for name in SPEED_COLUMNS:
+            if name in cols and not np.all(np.isfinite(cols[name])):
+                row = int(np.argmax(~np.isfinite(cols[name]))) + 2
+                raise TraceError(f"{path}: row {row} has a non-finite {name}")
+    out = {name: np.asarray(cols[name], np.float64) for name in (*TRACE_COLUMNS, *SPEED_COLUMNS) if name in cols}
+    out["time_s"] = out["time_s"] - out["time_s"][0]
+    return out
+
+
+def parse_target(spec: str, weight: float = 1.0, channels: dict[str, str] | None = None) -> Target:
+    """A target from its command-line spec `SOURCE[@NAME=VALUE...]` (a CSV or MDF4 file, a profile)."""
+    from author.setargs import parse_assignments
+    from profiles import resolve_profile
+
+    source, *sets = spec.split("@")
+    operating = parse_assignments(sets, f"target {source}")
+    for name in operating:
+        if not name.startswith("operating."):
+            raise TargetError(f"target {source}: @{name}: only operating values (operating.*) can be set per target")
+    if not math.isfinite(weight) or weight <= 0:
+        raise TargetError(f"target {source}: weight {weight} must be a positive number")
+    suffix = Path(source).suffix.lower()
+    if suffix == ".csv" or suffix in MDF_SUFFIXES:
+        return Target(spec, weight, operating, trace=read_trace(source, channels))
+    profile = resolve_profile(source)
+    if operating:
+        profile = profile.with_values(operating, f"target {source}")
+    return Target(spec, weight, operating, profile=profile)
+
+
+def parse_weights(text: str | None, count: int) -> list[float]:
+    """`--weights 1,2,0.5`: one positive weight per target (default 1 each)."""
+    if text is None:
+        return [1.0] * count
+    try:
+        weights = [float(w) for w in text.split(",")]
+    except ValueError:
+        raise TargetError(f"--weights {text!r}: expected numbers separated by commas") from None
+    if len(weights) != count:
+        raise TargetError(f"--weights {text!r}: {len(weights)} weights for {count} targets")
+    bad = [w for w in weights if not math.isfinite(w) or w <= 0]
+    if bad:
+        raise TargetError(f"--weights {text!r}: weight {bad[0]} must be a positive number")
+    return weights
+
+
+def parse_targets(specs: Sequence[str], weights: str | None = None, channels: str | None = None) -> list[Target]:
+    """Every target of the command line, with its weight."""
+    if not specs:
+        raise TargetError("fit: name at least one TARGET (a CSV or MDF4 trace, or a profile)")
+    w = parse_weights(weights, len(specs))
+    chans = parse_channels(channels)
+    return [parse_target(spec, wi, chans) for spec, wi in zip(specs, w, strict=True)]
+
+
+def resample(trace: dict[str, np.ndarray], dt: float, duration_s: float | None = None) -> dict[str, np.ndarray]:
+    """A trace on the model's time grid `dt * arange(n)` (linear interpolation), cut at `duration_s`."""
+    t = trace["time_s"]
+    end = t[-1] if duration_s is None else min(duration_s, t[-1])
+    n = int(math.floor(end / dt + 1e-9)) + 1
+    if n < 20:
+        raise TargetError(f"trace of {t[-1]:.4g} s is too short for a fit at a {dt:g} s model step")
+    grid = dt * np.arange(n)
+    out = {"time_s": grid}
+    for name, values in trace.items():
+        if name != "time_s":
+            out[name] = np.interp(grid, t, values)
+    return out
