@@ -66,13 +66,22 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     wire.add_zenoh_arguments(p)
 
 
+# The virtual drive runs on the same (possibly shared) machine as the loop: its feedback can pause for as long as
+# the machine stalls (50-120 ms measured on a shared 2-core VM), so without a rig file it gets a longer watchdog
+# than a real drive's default.
+VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
+
+
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
-    return {
+    out: dict[str, object] = {
         "loop.rate_hz": args.rate_hz,
         "can.interface": args.can_interface,
         "can.channel": args.can_channel,
         "can.bitrate": args.can_bitrate,
     }
+    if args.virtual and args.config is None:
+        out["safety.feedback_timeout_s"] = VIRTUAL_FEEDBACK_TIMEOUT_S
+    return out
 
 
 def run(args: argparse.Namespace) -> int:

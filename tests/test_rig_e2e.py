@@ -279,7 +279,7 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     st = rig.wait_for(lambda st: st["feedback_age_s"] < 0.02, 30.0, "feedback to return")
     ticks = st["ticks"]
     st = rig.wait_for(lambda st: st["ticks"] > ticks + 500, 10.0, "500 ticks with feedback")
-    assert st["state_name"] == "FAULT" and st["feedback_age_s"] < 0.02
+    assert st["state_name"] == "FAULT"  # fresh feedback over those ticks is checked on the telemetry below
     trace.pull()
     data = trace.data
     assert np.all(data[data[:, C["t_s"]] >= t_fault, C["state"]] == State.FAULT)
@@ -308,8 +308,9 @@ def test_cli_duration_json_prints_one_summary(capsys):
 
 def test_signals_and_raw_can_are_recorded(tmp_path):
     signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
-    # The rig's default feedback timeout: this test is about recording, not about the watchdog.
-    with Rig(load_config(None, {}), resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
+    # The virtual rig's feedback timeout of `shiftfeel rig --virtual`: this test is about recording, not the watchdog.
+    cfg = load_config(None, {"safety.feedback_timeout_s": rig_cli.VIRTUAL_FEEDBACK_TIMEOUT_S})
+    with Rig(cfg, resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
              logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
         st = wait_state(rig, State.RUNNING, 60.0)
         rig.wait_for(lambda s: s["ticks"] > st["ticks"] + 500, 10.0, "500 running ticks")
