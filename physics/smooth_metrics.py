@@ -30,8 +30,9 @@ Events (each the first crossing after the previous event):
 
 Metrics (`SMOOTH_METRIC_KEYS`; NaN when an event they need does not happen):
 
-- `peak_sync_force_N`: soft peak of the force from `t_contact` to `t_release + PEAK_MARGIN_S` (the peak
-  often comes just as the ring lets go);
+- `peak_sync_force_N`: soft peak of the force from `t_contact` to `t_synced + PEAK_MARGIN_S` (the peak often
+  comes just as the ring lets go, a few ms after synchronization; the slip falls steadily through its threshold,
+  while the ring force may flicker as the ring turns back);
 - `sync_time_s`: `t_synced - t_contact`;
 - `sync_impulse_Ns`: integral of the force from `t_contact` to `t_synced`;
 - `release_dip_N`: soft minimum of the force from `t_release` to `t_end` (the dip after release);
@@ -56,7 +57,7 @@ from . import jaxconfig  # noqa: F401  (float64)
 START_TRAVEL_M = 0.002
 CONTACT_FORCE_N = 5.0
 SYNC_SLIP_RAD_S = 1.0
-PEAK_MARGIN_S = 0.005
+PEAK_MARGIN_S = 0.010
 SOFT_FORCE_N = 0.5
 
 SMOOTH_METRIC_KEYS = (
@@ -166,7 +167,7 @@ def smooth_metrics(t, x, force, slip, ring, knob_end):
     t_move, ok_move = ev["t_move"]
     t_neutral, ok_neutral = ev["t_neutral"]
 
-    peak = soft_peak(force, window(t, t_contact, t_release + PEAK_MARGIN_S))
+    peak = soft_peak(force, window(t, t_contact, t_synced + PEAK_MARGIN_S))
     impulse = integral(t, force, window(t, t_contact, t_synced))
     after = window(t, t_release, t_end)
     dip = -soft_peak(-force, after)
@@ -174,7 +175,7 @@ def smooth_metrics(t, x, force, slip, ring, knob_end):
     engage = soft_peak(force, window(t, jnp.where(jnp.isfinite(t_dip), t_dip, t_release), t_end))
     detent = soft_peak(force, window(t, t[0], t_neutral))
     return {
-        "peak_sync_force_N": jnp.where(ok_release, peak, nan),
+        "peak_sync_force_N": jnp.where(ok_synced, peak, nan),
         "sync_time_s": jnp.where(ok_synced, t_synced - t_contact, nan),
         "sync_impulse_Ns": jnp.where(ok_synced, impulse, nan),
         "release_dip_N": jnp.where(ok_release & ok_end, dip, nan),

@@ -1,0 +1,25 @@
+"""Fitting profiles to target shifts, and parameter studies (issue 4).
+
+Imports JAX: command modules import this package inside `run`, never at module level.
+"""
+
+from .fitting import FitResult as FitResult
+from .fitting import fitted_profile as fitted_profile
+from .fitting import run_fit as run_fit
+from .loss import Problem as Problem
+from .loss import alignment_problem as alignment_problem
+from .loss import build_problem as build_problem
+from .loss import parse_terms as parse_terms
+from .optimizer import LMResult as LMResult
+from .optimizer import levenberg_marquardt as levenberg_marquardt
+from .report import Analysis as Analysis
+from .report import analyse as analyse
+from .report import summary as summary
+from .report import write_report as write_report
+from .studies import monte_carlo as monte_carlo
+from .studies import sensitivity as sensitivity
+from .studies import sweep as sweep
+from .targets import Target as Target
+from .targets import parse_targets as parse_targets
+from .transforms import DEFAULT_FREE as DEFAULT_FREE
+from .transforms import resolve_free as resolve_free

@@ -55,7 +55,8 @@ def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.nda
     return profile.renamed(f"{start.id}-fit"[:64], f"{start.name} (fitted)", text[:500])
 
 
-def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: bool, desc: str) -> LMResult:
+def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: bool, desc: str,
+              **options) -> LMResult:
     bar = None
     on_iteration = None
     if progress:
@@ -71,16 +72,17 @@ def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: b
 
     try:
         return levenberg_marquardt(problem.residuals, problem.residuals_and_jacobian, z0,
-                                   max_iterations=max_iterations, on_iteration=on_iteration)
+                                   max_iterations=max_iterations, on_iteration=on_iteration, **options)
     finally:
         if bar is not None:
             bar.close()
 
 
 def run_fit(problem: Problem, *, max_iterations: int = 50, progress: bool = True,
-            align: Problem | None = None) -> FitResult:
+            align: Problem | None = None, **options) -> FitResult:
     """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
 
+    `options` go to `optimizer.levenberg_marquardt` (`max_step`, `damping`, tolerances).
     `align`: an optional first stage on the same free parameters (`loss.alignment_problem`: the smooth metrics
     only), whose result starts the main fit. Far from the target, force curves whose features (blocking, end of
     travel) stand at other times and places give a loss with many local minima; the metrics say directly where
@@ -90,9 +92,9 @@ def run_fit(problem: Problem, *, max_iterations: int = 50, progress: bool = True
     t0 = time.perf_counter()
     z_start, pre = z0, None
     if align is not None:
-        pre = _optimise(align, z0, max_iterations, progress, "align")
+        pre = _optimise(align, z0, max_iterations, progress, "align", **options)
         z_start = pre.z
-    lm = _optimise(problem, z_start, max_iterations, progress, "fit") if not (pre and pre.interrupted) else None
+    lm = _optimise(problem, z_start, max_iterations, progress, "fit", **options) if not (pre and pre.interrupted) else None
     if lm is None:  # interrupted while aligning: the aligned point is the best so far
         r = problem.residuals(pre.z)
         lm = LMResult(pre.z, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)

@@ -1,12 +1,16 @@
 """The fit's residual vector: knob force over time and over travel, optional metric terms, per target and phase.
 
-For every target t (weight w_t, sum W) and tooth phase p (P of them) the residuals are
+For every target t (weight w_t, sum W) and tooth phase p (P of them), with term weights c (`--terms`):
 
 - **time**: the knob force every `TIME_STEP_S` (1 ms) minus the target's at the same time, each weighted
   `sqrt(w_t / W * c_time / (P m))` for m samples;
 - **travel**: the knob force where the knob first reaches each of `TRAVEL_POINTS` positions spread over the
   target's travel (`physics.smooth_metrics.force_at_travel`) minus the target's, weighted
   `sqrt(w_t / W * c_travel / (P K))`;
+- **impulse** (optional): the running integral of the knob force over time, divided by `IMPULSE_TIME_S`, at the
+  time samples; **work** (optional): the running integral of the force over the travel points, divided by
+  `WORK_TRAVEL_M`. A feature that stands at another time or place changes these over the whole span in between,
+  not only where it stands, which widens the basin of a far-off start;
 - **metrics** (optional, profile targets): each smooth metric minus the target's, divided by its unit in
   `METRIC_UNITS` (1 N, 1 ms, 0.1 N s, 1 mm) and weighted `sqrt(w_t / W * c_metric / P)`.
 
@@ -16,6 +20,12 @@ term of weight 1 counts an error of one unit like a force error of 1 N all along
 (d^2 inside delta, 2 delta |d| - delta^2 outside): a robust loss for outliers in measured data that
 Gauss-Newton handles as a plain sum of squares. A metric whose event is missing in the fit (e.g. no
 blocking at all) contributes 0; the force terms still see the difference.
+
+How to choose: `time` alone gives the best-founded standard errors (independent samples); `travel` reads the
+force at the sample where the knob first passes each position, which is piecewise linear at steep features
+(the blocking wall), so it helps a far-off start but kinks the loss near the optimum. Horizons (`duration_s`)
+that end before the dog teeth engage give the smoothest loss: where the sleeve meets a tooth tip the trace
+bifurcates with the flank it slides down.
 
 Parameters and targets are data (a pytree) and the structure is a hashable `Layout`, so the jitted residual
 and Jacobian compile once per structure and are shared by every fit of that structure.
@@ -266,8 +276,6 @@ def _maneuver(spec: str | None, target: Target, target_sim: SimInput | None, sim
     if spec is None:
         spec = "robot" if target.is_profile else "replay"
     if spec == "replay":
-        if target.is_profile:
-            raise LossError(f"--maneuver replay: target {target.label} is a profile; replay needs a recorded trace")
         tr = target.trace
         return PositionManeuver.from_samples(tr["time_s"], tr["knob_position_m"], sim.dt), True
     man = build_maneuver(target_sim if target_sim is not None else sim, spec, push_force)
@@ -305,8 +313,10 @@ def build_problem(
     - `start`: the profile whose free parameters are fitted (its other values stay as they are).
     - `targets`: from `targets.parse_targets`.
     - `shift`: the shift simulated for every target (default: the start profile's).
-    - `maneuver`: `robot`, `force`, `position:FILE.csv` or `replay` (the trace's own knob motion); default:
-      robot for profile targets, replay for trace targets.
+    - `maneuver`: `robot`, `force`, `position:FILE.csv` or `replay`; default: robot for profile targets, replay
+      for trace targets. `replay` drives the fitted profile along the target's own knob motion: a trace's, or a
+      profile target's under the robot (its first tooth phase), so both are where they are at the same time and
+      only the forces differ.
     - `phases`: initial tooth phases (P,) every target is simulated at (the loss is averaged over them);
       default: each profile's own `operating.tooth_phase`.
     - `duration_s`: simulated time per shift (default 0.7 s, or the trace's length).
@@ -329,10 +339,10 @@ def build_problem(
         candidate = start.with_values(operating, f"target {target.label}") if operating else start
         sim = sim_input(candidate, shift)
         tsim = sim_input(target.profile, shift) if target.is_profile else None
-        man, position = _maneuver(maneuver, target, tsim, sim, push_force)
-        man_data = _position_arrays(man, sim.dt, 0) if position else man
+        replay_profile = maneuver == "replay" and target.is_profile
+        man, position = _maneuver("robot" if replay_profile else maneuver, target, tsim, sim, push_force)
         if position:
-            n_steps = int(man_data[0].shape[0])
+            n_steps = int(_position_arrays(man, sim.dt, 0)[0].shape[0])
             if duration_s is not None:
                 n_steps = min(n_steps, int(round(duration_s / sim.dt)))
         else:
@@ -342,7 +352,6 @@ def build_problem(
             raise LossError(f"target {target.label}: {n_steps} model steps are too few for a fit")
         cand_phases = np.asarray(phases if phases is not None else [float(candidate.operating["operating.tooth_phase"])])
         stride = max(1, int(round(TIME_STEP_S / sim.dt)))
-        t_sample = sim.dt * np.arange(0, n_steps, stride)
 
         if target.is_profile:
             t_phases = np.asarray(phases if phases is not None else [float(target.profile.operating["operating.tooth_phase"])])
@@ -356,13 +365,17 @@ def build_problem(
             metrics = {k: np.asarray(v) for k, v in tm.items()}
             if len(t_phases) != len(cand_phases):
                 raise LossError("target and fit need the same number of tooth phases")
+            if replay_profile:  # the fitted profile follows the target's knob motion (its first tooth phase)
+                man, position = PositionManeuver.from_samples(t_time, cols["x"][0], sim.dt), True
+                n_steps = min(n_steps, int(man.positions_m.size))
         else:
             tr = resample(target.trace, sim.dt, n_steps * sim.dt)
             n_steps = min(n_steps, tr["time_s"].size)
-            t_sample = sim.dt * np.arange(0, n_steps, stride)
             columns = {"time_s": tr["time_s"][:n_steps], "x": tr["knob_position_m"][None, :n_steps],
                        "force": tr["knob_force_N"][None, :n_steps]}
             metrics = None
+        man_data = _position_arrays(man, sim.dt, 0) if position else man
+        t_sample = sim.dt * np.arange(0, n_steps, stride)
         time_target = np.stack([np.interp(t_sample, columns["time_s"], f) for f in columns["force"]])
         if time_target.shape[0] != len(cand_phases):
             time_target = np.repeat(time_target, len(cand_phases), axis=0)

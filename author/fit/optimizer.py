@@ -5,8 +5,8 @@ Each iteration solves `(J^T J + lam D) step = -J^T r` (as the least-squares prob
 diagonal of `J^T J` seen so far (Moré), so the damping does not depend on the units of the variables. A step
 is taken when the loss falls by some part of what the linear model predicts; the damping then follows
 Nielsen's rule (`lam *= max(1/3, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth), which takes
-Gauss-Newton steps near a solution and gradient-like steps far from it. A step is also kept inside a trust
-region (`max_step` in z) by raising the damping, so a far-off start does not leap to the bounds. A trial point whose simulation is not
+Gauss-Newton steps near a solution and gradient-like steps far from it. A step longer than `max_step` in z
+(a box trust region) is clipped component by component. A trial point whose simulation is not
 finite is a rejected step.
 
 Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, the step is
@@ -65,7 +65,7 @@ def levenberg_marquardt(
     xtol: float = 1.0e-8,
     gtol: float = 1.0e-10,
     damping: float = 1.0e-3,
-    max_step: float = 1.0,
+    max_step: float = 2.0,
     on_iteration: Callable[[int, float, float], None] | None = None,
 ) -> LMResult:
     """Minimise `sum(residuals(z)**2)` from `z0` (n,).
@@ -79,8 +79,10 @@ def levenberg_marquardt(
       the defaults stop where float64 simulations stop improving.
     - `damping`: initial damping relative to the scaled curvature; 1e-3 starts close to Gauss-Newton (raise it
       when the start is far off and the first steps are rejected).
-    - `max_step`: largest change of any z in one step (a trust region; z is the logit of the position in the
-      range, so 1 moves a value from the middle of its range to 73 % of it). Larger steps raise the damping.
+    - `max_step`: largest change of any z in one step (z is the logit of the position in the range, so 1 moves a
+      value from the middle of its range to 73 % of it, 2 to 88 %). Each component of a step is clipped to it,
+      so a step never throws a poorly determined value against its bound (where the logit's slope vanishes and
+      it would stay) while the well-determined ones take their full Gauss-Newton step.
     - `on_iteration(iteration, loss, damping)`: called after every tried step (a progress bar).
     """
     z = np.asarray(z0, np.float64).copy()
@@ -109,10 +111,7 @@ def levenberg_marquardt(
             diag = np.maximum(diag, np.einsum("ij,ij->j", jac, jac))
             scale = np.sqrt(np.where(diag > 0.0, diag, 1.0))
             it += 1
-            step = _damped_step(jac, r, lam, scale)
-            while np.max(np.abs(step)) > max_step and lam < MAX_DAMPING:
-                lam *= 4.0  # a trust region in z: raise the damping until the step fits
-                step = _damped_step(jac, r, lam, scale)
+            step = np.clip(_damped_step(jac, r, lam, scale), -max_step, max_step)  # a box trust region in z
             predicted = loss - float(np.sum((r + jac @ step) ** 2))
             z_new = z + step
             r_new = residuals(z_new)

@@ -44,12 +44,13 @@ REACH_REL = 0.1
 REACH_PHASE_N = 2.0
 PHASE_NAMES = {1: "leaving the old gear", 2: "neutral and free travel", 3: "pre-synchronization", 4: "blocking",
                5: "ring turn-back", 6: "free fly", 7: "engagement", 8: "final travel and in gear"}
-# Effects of the behavioural model with no counterpart in the physical one: (amplitude parameter, what it is).
+# Effects of the behavioural model with no counterpart in the physical one: (amplitude parameter, what it is,
+# whether the shift shows it).
 BEHAVIOURAL_ONLY = (
-    ("engine.vibration_force", "engine-order vibration at the knob"),
-    ("click.force", "the end-of-slot click (a decaying buzz at the end stop)"),
-    ("latch.force", "the gate-entry latch notch"),
-    ("grind.force", "the grind of a clashing shift"),
+    ("engine.vibration_force", "engine-order vibration at the knob", lambda p: True),
+    ("click.force", "the end-of-slot click (a decaying buzz at the end stop)", lambda p: True),
+    ("latch.force", "the gate-entry latch notch", lambda p: True),
+    ("grind.force", "the grind of a clashing shift", lambda p: float(p["sync.release_fraction"]) < 1.0),
 )
 
 
@@ -202,9 +203,9 @@ def _reach(result: FitResult, analysis: Analysis, fit_sims, start_sims) -> None:
         analysis.metrics.append(entry)
         target_profile = setup.target.profile
         if target_profile is not None and target_profile.kind == "behavioural" and problem.start.kind == "physical":
-            for name, what in BEHAVIOURAL_ONLY:
+            for name, what, shown in BEHAVIOURAL_ONLY:
                 amplitude = float(target_profile.parameters[name])
-                if amplitude > 0:
+                if amplitude > 0 and shown(target_profile.parameters):
                     analysis.out_of_reach.append(f"{setup.target.label}: {what} ({name} = {amplitude:g} N): the "
                                                  f"physical model has no such effect")
 

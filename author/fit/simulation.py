@@ -1,8 +1,8 @@
 """The simulation a fit and a study differentiate: one shift (or a batch over tooth phases) as trace columns.
 
 A thin layer over `physics.simulate._run` (the same jitted driver `shiftfeel simulate` uses), with scan
-unrolling 1 (it compiles several times faster under differentiation; measured: a forward-mode Jacobian of
-2500 steps compiled in 10 s instead of 65 s) and one rule for the robot driver: the robot starts where the
+unrolling 1 (measured here: a forward-mode Jacobian of 5500 steps for 8 parameters compiled in 12 s instead of
+31 s with unrolling 8, and ran in 0.17 s instead of 1.7 s) and one rule for the robot driver: the robot starts where the
 simulated knob rests, so a parameter that moves the knob's rest position (lever ratio, sleeve travel) does
 not preload the robot's spring; its target position stays where the manoeuvre puts it.
 """

@@ -27,10 +27,11 @@ START_MARGIN = 1.0e-3
 # Physical: travel and force scale of the linkage (ratio, efficiency), its compliance (second load), the
 # friction of the outer linkage and the selector rail, the synchronizer's friction (sync time) and chamfer
 # angle (turn-back), where the chamfers, the dog teeth and the end stop stand (the sync and second-bump positions,
-# the travel into gear), and the pre-synchronization strut force (the force before blocking).
+# the travel into gear).
 # Left out on purpose: cone radius and half-angle (only mu R / sin(alpha) acts, so they trade against
 # sync.cone_mu), the primary inertia (sync time depends on J / mu: it trades against sync.cone_mu), masses and
-# contact stiffnesses (barely visible in a knob force), tables of many knots (free them by name).
+# contact stiffnesses (barely visible in a knob force), tables of many knots such as the detent curves and the
+# pre-synchronization strut force (free them by name; each knot is one more dimension of a rugged loss).
 DEFAULT_FREE: dict[str, tuple[str, ...]] = {
     "physical": (
         "linkage.ratio",
@@ -43,7 +44,6 @@ DEFAULT_FREE: dict[str, tuple[str, ...]] = {
         "sync.blocker_travel",
         "sync.dog_travel",
         "sync.engaged_travel",
-        "sync.presync_force",
     ),
     # Behavioural: the engineer's words for each feature of the shift.
     "behavioural": (

@@ -1,0 +1,303 @@
+"""`shiftfeel fit`: recovery of perturbed parameters, feel to design, bad input, the optimiser and the report.
+
+The recovery target is `fwd-midsize` with a well-damped blocker ring (`sync.ring_damping` 0.05): with the
+library's 2e-3 the loose ring rattles between the sleeve teeth after turn-back and on leaving a gear, and each
+impact multiplies the sensitivities (the trace is chaotic there). The horizon ends before the dog teeth
+engage, where the sleeve meets a tooth tip and the force trace bifurcates with the flank it slides down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from profiles import resolve_profile
+from profiles.errors import UserError
+
+RECOVERY_S = 0.46
+# 7 physical parameters, perturbed by 20-50 %. Coulomb frictions are left out: near the knob's standstill
+# (blocking) the regularised friction makes the loss kinked, with local minima a few percent off.
+PERTURBED = {
+    "linkage.efficiency": 0.8,
+    "sync.blocker_travel": 1.2,
+    "linkage.stiffness": 0.7,
+    "linkage.ratio": 1.2,
+    "linkage.backlash": 1.5,
+    "linkage.damping": 1.4,
+    "linkage.outer_damping": 1.3,
+}
+TERMS = {"time": 1.0}
+
+
+@pytest.fixture(scope="session")
+def truth():
+    return resolve_profile("fwd-midsize").with_values({"sync.ring_damping": 0.05}).renamed("recovery-truth")
+
+
+@pytest.fixture(scope="session")
+def perturbed(truth):
+    values = {n: float(truth.parameters[n]) * f for n, f in PERTURBED.items()}
+    return truth.with_values(values).renamed("recovery-start")
+
+
+@pytest.fixture(scope="session")
+def recovery_problem(truth, perturbed):
+    from author.fit.loss import build_problem
+    from author.fit.targets import Target
+    from author.fit.transforms import resolve_free
+
+    def make():
+        return build_problem(perturbed, [Target("truth", profile=truth)], resolve_free("physical", list(PERTURBED)),
+                             duration_s=RECOVERY_S, terms=TERMS)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def recovered(recovery_problem):
+    from author.fit.fitting import run_fit
+
+    return run_fit(recovery_problem(), max_iterations=40, progress=False)
+
+
+def _cli(argv: list[str]):
+    from author.commands import fit
+
+    parser = argparse.ArgumentParser(prog="shiftfeel")
+    sub = parser.add_subparsers(dest="command", required=True)
+    fit.add_parser(sub, "fit")
+    args = parser.parse_args(["fit", *argv])
+    return fit.run(args)
+
+
+def test_cli_json_report_and_fitted_profile(tmp_path, truth, perturbed, recovered, capsys):
+    """The CLI on the recovery problem (same structure: no new compilation): --json keys, the report files, and a
+    fitted profile that validates and carries the fitted values."""
+    from profiles import load_profile
+
+    (tmp_path / "truth.json").write_text(truth.to_json())
+    (tmp_path / "start.json").write_text(perturbed.to_json())
+    out = tmp_path / "fitted.json"
+    code = _cli([str(tmp_path / "truth.json"), "--start", str(tmp_path / "start.json"), "--free", ",".join(PERTURBED),
+                 "--duration", str(RECOVERY_S), "--terms", "time=1", "--max-iterations", "3", "--no-align", "--no-progress", "--out",
+                 str(out), "--report", str(tmp_path / "report"), "--json"])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    for key in ("initial_loss", "final_loss", "iterations", "simulations", "seconds", "params"):
+        assert key in data
+    assert data["final_loss"] < data["initial_loss"]
+    assert data["iterations"] == 3
+    assert data["simulations"] > data["iterations"]
+    assert set(data["params"]) == set(PERTURBED)
+    for name, p in data["params"].items():
+        assert set(p) >= {"start", "fitted", "lower", "upper", "stderr"}
+        assert p["start"] == pytest.approx(float(perturbed.parameters[name]))
+        assert p["lower"] <= p["fitted"] <= p["upper"]
+    fitted = load_profile(out)
+    assert fitted.id == "recovery-start-fit"
+    for name, p in data["params"].items():
+        assert float(fitted.parameters[name]) == pytest.approx(p["fitted"])
+    names = {p.name for p in (tmp_path / "report").iterdir()}
+    assert names == {"report.txt", "report.json", "loss_history.csv", "overlay.png"}
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert len(report["correlation"]["labels"]) == len(PERTURBED)
+    assert (tmp_path / "report" / "overlay.png").stat().st_size > 10_000
+
+
+def test_report_flags_correlated_and_unidentifiable_parameters():
+    """Two parameters that act only as a product (as cone mu and cone radius do) and one without any effect."""
+    from types import SimpleNamespace
+
+    from author.fit.optimizer import LMResult
+    from author.fit.report import analyse
+    from author.fit.transforms import Transform, resolve_free
+
+    tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "sync.cone_radius", "driveline.wheel_inertia"]))
+    values = {"sync.cone_mu": 0.1, "sync.cone_radius": 0.035, "driveline.wheel_inertia": 2.0}
+    z = tr.to_z(values)
+    rng = np.random.default_rng(0)
+    base = rng.standard_normal(200)
+    dtheta = tr.dtheta_dz(z)
+    # d r / d theta: mu and R enter as mu * R (columns proportional), the wheel inertia not at all.
+    jac_theta = np.column_stack([base * 0.035, base * 0.1 * (1 + 1e-4 * rng.standard_normal(200)), np.zeros(200)])
+    problem = SimpleNamespace(transform=tr, residual_weights=lambda: np.full(200, 0.1), setups=[])
+    r = 0.01 * rng.standard_normal(200)
+    result = SimpleNamespace(problem=problem, jacobian=jac_theta * dtheta[None, :], residuals=r,
+                             lm=LMResult(z, float(r @ r), 1.0, 5, 5, 5, "test", False, r, None),
+                             fitted_values=values, start_values=values)
+    analysis = analyse(result)
+    text = " ".join(analysis.warnings)
+    assert "sync.cone_mu and sync.cone_radius are correlated" in text
+    assert "driveline.wheel_inertia: the target cannot identify it" in text
+    assert "driveline.wheel_inertia" in analysis.unidentified
+    assert not math.isfinite(analysis.params[2].stderr)
+
+
+# --- feel to design -------------------------------------------------------------------------------------------
+
+FEEL_S = 0.6
+
+
+@pytest.fixture(scope="session")
+def feel_fit(truth, tmp_path_factory):
+    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --report DIR --json` (alignment stage on).
+
+    The loss over the design is rugged (features far apart in time and travel, a blocker that fails at some
+    chamfer angles): where the fit ends depends on the path. Measured with 40 iterations per stage: trust region
+    0.5 lowers the loss 3.5 times, 1.0 1.5 times, 2.0 1.5 times, none 2.4 times.
+    """
+    import contextlib
+    import io
+
+    base = tmp_path_factory.mktemp("feel")
+    start = resolve_profile("fwd-midsize").with_values({"sync.ring_damping": 0.05}).renamed("fwd-midsize-damped")
+    (base / "start.json").write_text(start.to_json())
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = _cli(["crisp-sport", "--start", str(base / "start.json"), "--duration", str(FEEL_S), "--max-iterations",
+                     "40", "--max-step", "0.5", "--no-progress", "--json", "--out", str(base / "fitted.json"),
+                     "--report", str(base / "r")])
+    assert code == 0
+    return json.loads(out.getvalue()), base
+
+
+def _error(argv: list[str]) -> str:
+    with pytest.raises(UserError) as info:
+        _cli(argv)
+    text = str(info.value)
+    assert "\n" not in text
+    return text
+
+
+def _csv(path, header: str, rows: list[str]) -> str:
+    path.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return str(path)
+
+
+GOOD_ROWS = ["0.000,-0.054,0.0", "0.001,-0.053,1.0", "0.002,-0.052,2.0"]
+
+
+def test_csv_missing_column(tmp_path):
+    f = _csv(tmp_path / "t.csv", "time_s,knob_position_m", ["0,0", "0.001,0.001"])
+    msg = _error([f, "--start", "fwd-midsize", "--out", str(tmp_path / "o.json")])
+    assert "missing column knob_force_N" in msg and "t.csv" in msg
+
+
+def test_csv_time_not_increasing(tmp_path):
+    f = _csv(tmp_path / "t.csv", "time_s,knob_position_m,knob_force_N", [GOOD_ROWS[0], GOOD_ROWS[2], GOOD_ROWS[1]])
+    msg = _error([f, "--start", "fwd-midsize", "--out", str(tmp_path / "o.json")])
+    assert "time_s is not increasing" in msg
+
+
+def test_csv_nan_row(tmp_path):
+    f = _csv(tmp_path / "t.csv", "time_s,knob_position_m,knob_force_N", [GOOD_ROWS[0], "0.001,-0.053,nan", GOOD_ROWS[2]])
+    msg = _error([f, "--start", "fwd-midsize", "--out", str(tmp_path / "o.json")])
+    assert "row 3" in msg and "non-finite knob_force_N" in msg
+
+
+def test_unknown_free_name(tmp_path):
+    msg = _error(["crisp-sport", "--start", "fwd-midsize", "--free", "linkage.ratio,sync.cone_muu", "--out",
+                  str(tmp_path / "o.json")])
+    assert "sync.cone_muu" in msg and "unknown" in msg and "sync.cone_mu" in msg
+
+
+def test_frozen_only_free_name(tmp_path):
+    msg = _error(["crisp-sport", "--start", "fwd-midsize", "--free", "sync.teeth", "--out", str(tmp_path / "o.json")])
+    assert "sync.teeth" in msg and "cannot be fitted" in msg
+    msg = _error(["crisp-sport", "--start", "fwd-midsize", "--free", "inner.detent_position", "--out",
+                  str(tmp_path / "o.json")])
+    assert "inner.detent_position" in msg and "knot positions" in msg
+
+
+def test_bad_weights_and_terms(tmp_path):
+    msg = _error(["crisp-sport", "fwd-midsize", "--start", "fwd-midsize", "--weights", "1", "--out",
+                  str(tmp_path / "o.json")])
+    assert "1 weights for 2 targets" in msg
+    msg = _error(["crisp-sport", "--start", "fwd-midsize", "--terms", "tim=1", "--out", str(tmp_path / "o.json")])
+    assert "unknown term" in msg
+
+
+def test_mdf_target_channels_units_and_alignment(tmp_path):
+    """An MF4 recording: channels by name, units converted to SI, time bases aligned on the position channel."""
+    from asammdf import MDF, Signal
+
+    from author.fit.targets import parse_channels, read_trace
+    from author.traces import TraceError
+
+    t_pos = np.linspace(10.0, 10.5, 501)
+    t_force = np.linspace(9.9, 10.6, 351)
+    path = tmp_path / "run.mf4"
+    with MDF(version="4.10") as mdf:
+        mdf.append([Signal(-54.0 + 100.0 * (t_pos - 10.0), t_pos, name="pos", unit="mm")])
+        mdf.append([Signal(0.02 * (t_force - 9.9), t_force, name="F", unit="kN")])
+        mdf.save(path, overwrite=True)
+    cols = read_trace(str(path), parse_channels("position=pos,force=F"))
+    assert cols["time_s"][0] == 0.0 and cols["time_s"][-1] == pytest.approx(0.5)
+    assert cols["knob_position_m"][0] == pytest.approx(-0.054)
+    assert cols["knob_force_N"][0] == pytest.approx(20.0 * 0.1)
+    with pytest.raises(TraceError, match="no channel 'x_m'"):
+        read_trace(str(path), parse_channels(None))
+
+
+# --- the optimiser ---------------------------------------------------------------------------------------------
+
+
+def test_levenberg_marquardt_solves_rosenbrock():
+    from author.fit.optimizer import levenberg_marquardt
+
+    def res(z):
+        return np.array([10.0 * (z[1] - z[0] ** 2), 1.0 - z[0]])
+
+    def both(z):
+        return res(z), np.array([[-20.0 * z[0], 10.0], [-1.0, 0.0]])
+
+    out = levenberg_marquardt(res, both, np.array([-1.2, 1.0]), max_iterations=200)
+    assert out.loss < 1e-20
+    assert np.allclose(out.z, [1.0, 1.0])
+
+
+def test_ctrl_c_returns_the_best_point_so_far():
+    from author.fit.optimizer import levenberg_marquardt
+
+    calls = {"n": 0}
+
+    def res(z):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise KeyboardInterrupt
+        return z - 3.0
+
+    def both(z):
+        return z - 3.0, np.eye(2)
+
+    out = levenberg_marquardt(res, both, np.array([0.0, 0.0]), max_iterations=100, max_step=1.0)
+    assert out.interrupted and out.stop_reason == "interrupted"
+    assert out.loss < 18.0  # better than the start
+    assert np.all(np.isfinite(out.z))
+
+
+def test_transform_keeps_every_value_inside_its_range():
+    from author.fit.transforms import Transform, resolve_free
+
+    free = resolve_free("physical", ["linkage.stiffness", "linkage.efficiency", "inner.detent_force"])
+    tr = Transform.of(free)
+    assert tr.log.tolist()[:2] == [True, False]
+    for z in (np.full(tr.size, -40.0), np.zeros(tr.size), np.full(tr.size, 40.0)):
+        theta = tr.theta(z)
+        assert np.all(theta >= tr.lower) and np.all(theta <= tr.upper)
+    values = {"linkage.stiffness": 4.0e5, "linkage.efficiency": 0.85, "inner.detent_force": np.linspace(-60, 60, 13)}
+    assert np.allclose(tr.theta(tr.to_z(values)), tr.flatten(values))
+    d = tr.dtheta_dz(np.zeros(tr.size))
+    h = 1e-6
+    assert np.allclose((tr.theta(np.full(tr.size, h)) - tr.theta(np.full(tr.size, -h))) / (2 * h), d, rtol=1e-6)
+
+
+def test_default_free_sets_are_fittable():
+    from author.fit.transforms import DEFAULT_FREE, resolve_free
+
+    for kind in DEFAULT_FREE:
+        assert resolve_free(kind, None)

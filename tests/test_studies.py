@@ -1,0 +1,154 @@
+"""`shiftfeel study`: JAX sensitivities against central differences, Monte Carlo over tooth phase and
+tolerances, batched sweeps, and bad input.
+
+The profile is `fwd-midsize` with a well-damped blocker ring (see tests/test_fit.py). Sensitivities are checked
+for the metrics up to the synchronizer's release; after the dog teeth engage the trace bifurcates with the
+flank the sleeve meets, and derivatives there describe one branch only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from profiles import resolve_profile
+from profiles.errors import UserError
+
+SENS_S = 0.5
+SENS_PARAMS = (
+    "linkage.ratio",
+    "linkage.efficiency",
+    "linkage.stiffness",
+    "sync.cone_mu",
+    "sync.chamfer_angle",
+    "gearbox.primary_inertia",
+    "sync.presync_force",
+    "inner.detent_force",
+)
+CHECKED_METRICS = ("peak_sync_force_N", "sync_time_s", "sync_impulse_Ns", "detent_out_peak_N", "sync_position_m")
+MC_S = 0.55
+
+
+@pytest.fixture(scope="session")
+def damped():
+    return resolve_profile("fwd-midsize").with_values({"sync.ring_damping": 0.05}).renamed("study-profile")
+
+
+def _cli(argv: list[str]) -> int:
+    from author.commands import study
+
+    parser = argparse.ArgumentParser(prog="shiftfeel")
+    sub = parser.add_subparsers(dest="command", required=True)
+    study.add_parser(sub, "study")
+    return study.run(parser.parse_args(["study", *argv]))
+
+
+@pytest.fixture(scope="session")
+def profile_file(damped, tmp_path_factory):
+    """The damped profile as a file, for the CLI."""
+    path = tmp_path_factory.mktemp("study") / "p.json"
+    path.write_text(damped.to_json())
+    return path
+
+
+def test_sensitivities_match_central_differences(damped, profile_file, capsys):
+    """Elasticities by forward-mode JAX against central differences of the same jitted simulation, within 1 %."""
+    import jax.numpy as jnp
+
+    from author.fit.simulation import simulate_phases
+    from physics.simulate import _setup_arrays, default_maneuver, sim_input
+
+    code = _cli([str(profile_file), "--sensitivity", "--params", ",".join(SENS_PARAMS), "--duration", str(SENS_S),
+                 "--json", "--no-progress"])
+    assert code == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    table = {(r["metric"], r["parameter"]): r for r in rows}
+    sim = sim_input(damped)
+    man = default_maneuver(sim, "robot")
+    n = int(round(SENS_S / sim.dt))
+    phase = jnp.asarray([float(sim.operating["operating.tooth_phase"])])
+
+    def metrics(name, scale):
+        p = dict(sim.params)
+        p[name] = sim.params[name] * scale
+        _, m = simulate_phases(sim.kind, p, sim.gate, sim.operating, _setup_arrays(sim.setup), man, phase, n, sim.dt,
+                               False)
+        return {k: float(v[0]) for k, v in m.items()}
+
+    h = 1e-6
+    checked = 0
+    for name in SENS_PARAMS:
+        up, down = metrics(name, 1 + h), metrics(name, 1 - h)
+        for metric in CHECKED_METRICS:
+            row = table[(metric, name)]
+            fd = (up[metric] - down[metric]) / (2 * h) / row["metric_value"]
+            if abs(fd) < 1e-3:  # no measurable effect: compare absolutely
+                assert abs(row["elasticity"] - fd) < 1e-5, (metric, name)
+                continue
+            assert row["elasticity"] == pytest.approx(fd, rel=0.01), (metric, name, row["elasticity"], fd)
+            checked += 1
+    assert checked >= 25
+    # Sorted per metric by |elasticity|, and the physics reads right: more cone friction, a shorter sync.
+    sync = [r for r in rows if r["metric"] == "sync_time_s"]
+    assert [abs(r["elasticity"]) for r in sync] == sorted((abs(r["elasticity"]) for r in sync), reverse=True)
+    assert table[("sync_time_s", "sync.cone_mu")]["elasticity"] < -0.3
+    assert table[("sync_time_s", "gearbox.primary_inertia")]["elasticity"] > 0.3
+
+
+def test_monte_carlo_over_phase_and_tolerances(profile_file, tmp_path, capsys):
+    out = tmp_path / "mc.csv"
+    code = _cli([str(profile_file), "--monte-carlo", "6", "--tolerance", "sync.cone_mu=0.1", "--duration",
+                 str(MC_S), "--seed", "3", "--out", str(out), "--json", "--no-progress"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["runs"] == 6
+    assert 0.0 <= result["clash_probability"] <= 1.0
+    assert set(result["distribution"]["second_load_N"]) == {"mean", "std", "min", "p5", "p50", "p95", "max"}
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    mu = np.array([float(r["sync.cone_mu"]) for r in rows])
+    phase = np.array([float(r["operating.tooth_phase"]) for r in rows])
+    assert np.all((mu >= 0.09) & (mu <= 0.11)) and np.ptp(mu) > 0
+    assert np.all((phase >= 0) & (phase <= 1)) and np.ptp(phase) > 0.2
+    # Seeded: the same study gives the same numbers.
+    _cli([str(profile_file), "--monte-carlo", "6", "--tolerance", "sync.cone_mu=0.1", "--duration", str(MC_S),
+          "--seed", "3", "--json", "--no-progress"])
+    assert json.loads(capsys.readouterr().out)["distribution"] == result["distribution"]
+
+
+def test_sweep_writes_one_row_per_point_and_sync_time_falls_with_cone_friction(profile_file, tmp_path):
+    out = tmp_path / "sweep.csv"
+    code = _cli([str(profile_file), "--sweep", "sync.cone_mu=0.08:0.12:3", "--sweep",
+                 "operating.shift_speed=250:350:2", "--duration", str(MC_S), "--out", str(out), "--no-progress"])
+    assert code == 0
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    assert sorted({round(float(r["sync.cone_mu"]), 9) for r in rows}) == pytest.approx([0.08, 0.10, 0.12])
+    at_250 = sorted((float(r["sync.cone_mu"]), float(r["sync_time_s"])) for r in rows
+                    if float(r["operating.shift_speed"]) == 250.0)
+    times = [t for _, t in at_250]
+    assert times[0] > times[1] > times[2] > 0
+
+
+def _error(argv: list[str]) -> str:
+    with pytest.raises(UserError) as info:
+        _cli(argv)
+    text = str(info.value)
+    assert "\n" not in text
+    return text
+
+
+def test_bad_study_input():
+    assert "sync.cone_muu" in _error(["fwd-midsize", "--monte-carlo", "4", "--tolerance", "sync.cone_muu=0.1"])
+    assert "between 0 and 1" in _error(["fwd-midsize", "--monte-carlo", "4", "--tolerance", "sync.cone_mu=2"])
+    assert "NAME=START:STOP:N" in _error(["fwd-midsize", "--sweep", "sync.cone_mu=0.1"])
+    assert "a table" in _error(["fwd-midsize", "--sweep", "inner.detent_force=0:1:3"])
+    assert "not a model parameter" in _error(["fwd-midsize", "--sweep", "gate.plane_pitch=0.02:0.03:2"])
+    assert "--tolerance needs --monte-carlo" in _error(["fwd-midsize", "--sensitivity", "--tolerance", "a=0.1"])
+    assert "sync.teeth" in _error(["fwd-midsize", "--sensitivity", "--params", "sync.teeth"])
