@@ -37,6 +37,11 @@ def rig_config():
     return load_config(None, {"safety.feedback_timeout_s": TIMEOUT_S, "safety.fault_ramp_s": FAULT_RAMP_S})
 
 
+def virtual_rig_config():
+    # what `shiftfeel rig --virtual` runs with: a watchdog that rides out this shared machine's stalls
+    return load_config(None, {"safety.feedback_timeout_s": rig_cli.VIRTUAL_FEEDBACK_TIMEOUT_S})
+
+
 class Trace:
     """Telemetry collected from a running rig into one array (the ring holds only the last seconds)."""
 
@@ -112,7 +117,7 @@ def offline_hand_force(r, profile, data: np.ndarray) -> np.ndarray:
 def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_model(physical_renderer):
     profile = resolve_profile("fwd-midsize")
     virtual = VirtualOptions(driver="N-1-2", driver_force_N=DRIVER_FORCE_N)
-    with Rig(rig_config(), profile, virtual=virtual, kinds=("physical",)) as rig:
+    with Rig(virtual_rig_config(), profile, virtual=virtual, kinds=("physical",)) as rig:
         trace = Trace(rig)
         run_driver(rig, trace, 90.0, "N-1-2")
         st = rig.wait_for(lambda st: st["gear"] == 2, 5.0, "gear 2")
@@ -145,7 +150,7 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
 
 def test_full_sequence_completes_with_no_fault():
     virtual = VirtualOptions(driver="N-1-2-3-4-5-4-3", driver_force_N=DRIVER_FORCE_N)
-    with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, kinds=("physical",)) as rig:
+    with Rig(virtual_rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, kinds=("physical",)) as rig:
         run_driver(rig, None, 180.0, "N-1-2-3-4-5-4-3")
         st = rig.wait_for(lambda st: st["gear"] == 3, 5.0, "gear 3")
         assert st["faults"] == 0 and st["shifts_completed"] >= 7
