@@ -43,6 +43,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--duration", type=float, metavar="S",
                    help="simulated time per shift, s (default 0.7, or a trace's length)")
     p.add_argument("--max-iterations", type=int, default=50, metavar="N", help="optimiser steps (default 50)")
+    p.add_argument("--max-step", type=float, default=2.0, metavar="Z",
+                   help="trust region of one step in the optimiser's variables (logits of the position in each "
+                        "range; default 2); smaller keeps a far-off start (feel to design) near its basin")
     p.add_argument("--no-align", action="store_true",
                    help="skip the first stage that matches the smooth metrics of profile targets")
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
@@ -60,6 +63,8 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError(f"--max-iterations {args.max_iterations}: must be between 1 and 10000")
     if args.huber is not None and not args.huber > 0:
         raise UserError(f"--huber {args.huber}: the threshold must be a positive force in N")
+    if not args.max_step > 0:
+        raise UserError(f"--max-step {args.max_step}: must be a positive number")
     if not args.push_force > 0:
         raise UserError(f"--push-force {args.push_force}: must be a positive number of newtons")
 
@@ -90,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
                             push_force=args.push_force, phases=phases, duration_s=args.duration, terms=terms,
                             huber_N=args.huber)
     align = None if args.no_align else alignment_problem(problem)
-    result = run_fit(problem, max_iterations=args.max_iterations, progress=not args.no_progress, align=align)
+    result = run_fit(problem, max_iterations=args.max_iterations, progress=not args.no_progress, align=align,
+                     max_step=args.max_step)
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())
     fit_sims = start_sims = None

@@ -24,21 +24,23 @@ START_MARGIN = 1.0e-3
 
 # The default free set of each start kind, used when `--free` is absent: the parameters a knob force trace of
 # one shift pins down best, one per feature of the shift and no two that only act as a product.
-# Physical: travel and force scale of the linkage (ratio, efficiency), its compliance (second load), the
-# friction of the outer linkage and the selector rail, the synchronizer's friction (sync time) and chamfer
-# angle (turn-back), where the chamfers, the dog teeth and the end stop stand (the sync and second-bump positions,
-# the travel into gear).
-# Left out on purpose: cone radius and half-angle (only mu R / sin(alpha) acts, so they trade against
-# sync.cone_mu), the primary inertia (sync time depends on J / mu: it trades against sync.cone_mu), masses and
-# contact stiffnesses (barely visible in a knob force), tables of many knots such as the detent curves and the
-# pre-synchronization strut force (free them by name; each knot is one more dimension of a rugged loss).
+# Physical: travel and force scale of the linkage (ratio, efficiency), its compliance and play (second load,
+# free play), the outer damping (the force while the knob moves fast), the synchronizer's friction (sync time)
+# and chamfer angle (turn-back), and where the chamfers, the dog teeth and the end stop stand (the sync and
+# second-bump positions, the travel into gear).
+# Left out on purpose: the Coulomb frictions (near the knob's standstill while blocking the regularised friction
+# kinks the loss and gives local minima a few percent off; free them by name), cone radius and half-angle (only
+# mu R / sin(alpha) acts, so they trade against sync.cone_mu), the primary inertia (sync time depends on J / mu:
+# it trades against sync.cone_mu), masses and contact stiffnesses (barely visible in a knob force), tables of
+# many knots such as the detent curves and the pre-synchronization strut force (free them by name; each knot is
+# one more dimension of a rugged loss).
 DEFAULT_FREE: dict[str, tuple[str, ...]] = {
     "physical": (
         "linkage.ratio",
         "linkage.efficiency",
         "linkage.stiffness",
-        "linkage.outer_friction",
-        "inner.friction",
+        "linkage.backlash",
+        "linkage.outer_damping",
         "sync.cone_mu",
         "sync.chamfer_angle",
         "sync.blocker_travel",
