@@ -8,10 +8,9 @@ the new profile is of another kind than the one before (a profile of the same ki
 state), so a demo alternates kinds. The first tick of the new profile is found in the telemetry: the
 physical model has a sleeve signal (`sleeve_m`), the behavioural one has none (NaN).
 
-After an overrun the loop advances the model by the elapsed periods in one tick (lever interpolated from
-the previous sample, at most `MAX_CATCHUP_TICKS`); the replay does the same, with the elapsed periods taken
-from the telemetry's tick times and lateness. Model time the loop dropped beyond its own time budget is
-not visible in the telemetry; it is rare and shows up as a small difference.
+After an overrun the loop advances the model by the elapsed periods in one tick (the lever interpolated from
+the previous sample), within its catch-up bound and time budget; each record carries the number of model
+ticks the loop ran (`model_ticks`), and the replay runs exactly as many, the same way.
 
 **Metrics compared** (per synchronization, then averaged over the synchronizations of a profile's turn).
 A position-driven replay reproduces the motion, so metrics of the motion itself (shift time, travel) would
@@ -30,8 +29,11 @@ which the lever's mass and the drive's force bandwidth filter, so the load cell 
 The rig's force is its load cell (the hand's force on the knob, `load_x_N`), the model's is its hand
 force (`hand_force_x_N`); each side uses its own phase signal. The direction towards the target gear is
 the sign of the knob position during blocking (synchronization happens on the target's side of neutral).
-A synchronization that starts within `SETTLE_S` of the profile change (the crossfade from the previous
-profile) or is cut off by the end of the turn is left out.
+A synchronization is a blocking phase of at least `MIN_SYNC_S` (shorter ones are chamfer touches while the
+knob passes the ring on its way to or from neutral, not a synchronization). One that starts within
+`SETTLE_S` of the profile change (the crossfade from the previous profile) or is cut off by the end of the
+turn is left out. Rig and offline synchronizations are paired by overlapping blocking intervals; the
+metrics are averaged over the pairs, and a synchronization seen on one side only is counted (`unpaired`).
 """
 
 from __future__ import annotations
@@ -45,8 +47,8 @@ from profiles import Profile
 COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N")
 REPORTED_METRICS = (*COMPARED_METRICS, "peak_sync_force_N")
 BLOCKING_PHASE = 4
-MAX_CATCHUP_TICKS = 4  # the loop's default `loop.max_catchup_ticks`
 SETTLE_S = 0.25  # the rig's default crossfade (0.2 s) and a margin
+MIN_SYNC_S = 0.02
 
 
 def activation_index(records: np.ndarray, kind: str) -> int | None:
@@ -54,15 +56,6 @@ def activation_index(records: np.ndarray, kind: str) -> int | None:
     physical = np.isfinite(records["sleeve_m"])
     hit = np.flatnonzero(physical if kind == "physical" else ~physical)
     return int(hit[0]) if len(hit) else None
-
-
-def elapsed_periods(records: np.ndarray, period_s: float) -> np.ndarray:
-    """(n,) periods each tick advanced the model by: tick start minus lateness is the deadline (first: 1)."""
-    deadline = records["time_s"] - records["lateness_us"].astype(np.float64) * 1e-6
-    out = np.ones(len(records), np.int64)
-    if len(records) > 1:
-        out[1:] = np.maximum(np.rint(np.diff(deadline) / period_s).astype(np.int64), 1)
-    return out
 
 
 @dataclass(frozen=True)
@@ -75,21 +68,23 @@ class Replay:
 
 def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
     """Run `renderer` (a `physics.render.Renderer` of the profile's kind) on the recorded lever, from the
-    model's initial state, as the rig's loop does (catch-up ticks included)."""
+    model's initial state, as the rig's loop did: `model_ticks` renderer ticks per record (0: the model was
+    held, more: catch-up with the lever interpolated from the previous record)."""
     packed = renderer.pack(profile)
     state = renderer.initial_state(packed)
     names = renderer.signal_names
     i_force, i_phase = names.index("hand_force_x_N"), names.index("phase")
     lever = np.column_stack([records["x_m"], records["y_m"], records["vx_m_s"], records["vy_m_s"]])
-    elapsed = np.minimum(elapsed_periods(records, renderer.tick_s), MAX_CATCHUP_TICKS)
+    ticks = records["model_ticks"].astype(np.int64)
     force = np.empty(len(records))
     phase = np.empty(len(records))
     prev = lever[0]
+    signals = np.full(len(names), np.nan)
     for k in range(len(records)):
-        n = int(elapsed[k]) if k else 1
+        n = int(ticks[k]) if k else 1
         if n == 1:
             state, _, signals = renderer.tick(packed, state, lever[k])
-        else:
+        elif n > 1:
             step = (lever[k] - prev) / n
             for i in range(1, n + 1):
                 state, _, signals = renderer.tick(packed, state, prev + step * i)
@@ -100,22 +95,36 @@ def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
 
 
 def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.ndarray) -> list[dict[str, float]]:
-    """Per synchronization (a run of blocking-phase samples that ends inside the trace and starts at least
-    `SETTLE_S` after its start): the `COMPARED_METRICS`. Arrays (n,), SI."""
+    """Per synchronization (a run of blocking-phase samples of at least `MIN_SYNC_S` that ends inside the
+    trace and starts at least `SETTLE_S` after its start): its `start_s`, `end_s` and `REPORTED_METRICS`.
+    Arrays (n,), SI."""
     blocking = np.rint(phase) == BLOCKING_PHASE
     edges = np.diff(np.concatenate([[0], blocking.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     dt = np.diff(t, append=t[-1])
     out = []
     for a, b in zip(starts, ends, strict=True):
-        if b >= len(t) or t[a] - t[0] < SETTLE_S:
+        if b >= len(t) or t[a] - t[0] < SETTLE_S or t[b] - t[a] < MIN_SYNC_S:
             continue
         towards = np.sign(np.mean(x[a:b]))
         f = force[a:b] * towards
         impulse, duration = float(np.sum(f * dt[a:b])), float(t[b] - t[a])
-        out.append({"sync_impulse_Ns": impulse, "sync_time_s": duration, "mean_sync_force_N": impulse / duration,
+        out.append({"start_s": float(t[a]), "end_s": float(t[b]), "sync_impulse_Ns": impulse,
+                    "sync_time_s": duration, "mean_sync_force_N": impulse / duration,
                     "peak_sync_force_N": float(np.max(f))})  # fmt: skip
     return out
+
+
+def pair(rig: list[dict[str, float]], offline: list[dict[str, float]]) -> list[tuple[dict, dict]]:
+    """Rig and offline synchronizations whose blocking intervals overlap, in time order (each used once)."""
+    pairs, used = [], set()
+    for a in rig:
+        for j, b in enumerate(offline):
+            if j not in used and a["start_s"] < b["end_s"] and b["start_s"] < a["end_s"]:
+                pairs.append((a, b))
+                used.add(j)
+                break
+    return pairs
 
 
 def mean_metrics(episodes: list[dict[str, float]]) -> dict[str, float | None]:
@@ -137,17 +146,23 @@ def max_rel_error(rig: dict[str, float | None], offline: dict[str, float | None]
 
 
 def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object]:
-    """Rig metrics (load cell, rig phase) and offline metrics (replay) of one profile's turn.
+    """Rig metrics (load cell, rig phase) and offline metrics (replay), averaged over the paired
+    synchronizations of one profile's turn, with the count of unpaired ones on either side.
 
     `records`: the turn's telemetry (`wire.TELEMETRY_DTYPE`) from the profile's first tick on.
     """
     t = records["time_s"]
     x = records["x_m"]
     rep = replay(renderer, profile, records)
-    rig = mean_metrics(blocking_metrics(t, x, records["load_x_N"], records["phase"].astype(np.float64)))
-    offline = mean_metrics(blocking_metrics(t, x, rep.hand_force_x_N, rep.phase))
-    return {"rig_metrics": _rounded(rig), "offline_metrics": _rounded(offline),
-            "max_rel_error": None if (err := max_rel_error(rig, offline)) is None else round(err, 5)}  # fmt: skip
+    on_rig = blocking_metrics(t, x, records["load_x_N"], records["phase"].astype(np.float64))
+    offline = blocking_metrics(t, x, rep.hand_force_x_N, rep.phase)
+    pairs = pair(on_rig, offline)
+    rig_m = mean_metrics([a for a, _ in pairs])
+    off_m = mean_metrics([b for _, b in pairs])
+    err = max_rel_error(rig_m, off_m)
+    return {"rig_metrics": _rounded(rig_m), "offline_metrics": _rounded(off_m),
+            "unpaired": {"rig": len(on_rig) - len(pairs), "offline": len(offline) - len(pairs)},
+            "max_rel_error": None if err is None else round(err, 5)}  # fmt: skip
 
 
 def _rounded(m: dict[str, float | None]) -> dict[str, float | None]:

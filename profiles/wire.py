@@ -490,6 +490,7 @@ TELEMETRY_FIELDS: tuple[TelemetryField, ...] = (
     TelemetryField("slip_rad_s", "<f8", "rad/s", "model signal: synchronizer slip speed (NaN where none)"),
     TelemetryField("cone_torque_Nm", "<f8", "N m", "model signal: synchronizer cone torque (NaN where none)"),
     TelemetryField("phase", "u1", "1", "model signal: shift phase code of the model (0 where none)"),
+    TelemetryField("model_ticks", "u1", "1", "model ticks run in this tick: 1, 0 when held, more in catch-up"),
 )
 """The telemetry record, field by field: the one definition used by the rig, the wire and the recorder."""
 

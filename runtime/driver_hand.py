@@ -10,7 +10,11 @@ more than the limit stalls the hand until it releases.
 
 Each step of a sequence such as `N-1-2-3-4-5-4-3` runs the path of a manual shift: the shift axis to neutral
 (x = 0), the select axis to the target gear's plane, the shift axis to the gear. A gear counts as reached when
-the knob stays within `tolerance_m` of its position for `dwell_s`; then the next step starts.
+the knob stays within `tolerance_m` of its position for `dwell_s`; then the next step starts. A waypoint
+also counts as reached when the knob rests (slower than `REST_SPEED_M_S`) for `dwell_s` past
+`reach_fraction` of the way to it: the gate of the profile being felt is not the hand's (another shift
+travel or plane pitch), and the knob sits against that gate's end stop or plane, as a shift robot's
+"in gear" detection has it. A synchronizer blocks well before that fraction, so it still stalls the hand.
 
 The gate comes in as data: a mapping gear name -> (x_m, y_m) knob position; a gear's plane is its y, and the
 neutral of that plane is (0, y). `gate_positions` builds it from a profile's gate section.
@@ -27,6 +31,7 @@ from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
 from profiles import GEAR_NAMES, UserError
 
 Gate = Mapping[str, tuple[float, float]]
+REST_SPEED_M_S = 0.005
 
 
 class DriverError(UserError):
@@ -91,6 +96,8 @@ class DriverParams:
     - `push_rate_N_per_s`: how fast the hand raises its force while the knob is held up (100 hesitant,
       300 determined, 1000 a snap).
     - `dwell_s`: time the knob must stay within `tolerance_m` of a gear before the next step.
+    - `reach_fraction`: past this fraction of the way to a waypoint, a knob at rest for `dwell_s` has
+      reached it (0.8: beyond any blocking position; 1 or more: only `tolerance_m` counts).
     - `human`: per step, vary the force limit (0.6-1.5 x), speed (0.5-1.6 x), push rate and dwell
       (0.6-1.6 x) and a start delay (0-0.15 s), and overshoot the select motion by up to 3 mm, drawn from
       a `random.Random(seed)`; the same seed gives the same hand.
@@ -103,6 +110,7 @@ class DriverParams:
     push_rate_N_per_s: float = 300.0
     dwell_s: float = 0.3
     tolerance_m: float = 0.002
+    reach_fraction: float = 0.8
     human: bool = False
     seed: int = 0
 
@@ -111,7 +119,7 @@ class DriverParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise DriverError(f"driver {name}: {value} must be a positive number")
-        for name in ("damping_Ns_per_m", "dwell_s"):
+        for name in ("damping_Ns_per_m", "dwell_s", "reach_fraction"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise DriverError(f"driver {name}: {value} must be a number >= 0")
@@ -140,6 +148,7 @@ class DriverHand:
         self._push = [0.0, 0.0]  # anchor offset beyond the hand point while the knob is held up, m
         self._saturated = False
         self._waypoints: list[tuple[float, float]] = []
+        self._segment_start = (0.0, 0.0)
         self._start_at = 0.0
         self._in_tolerance_since: float | None = None
         self._force_limit = params.force_limit_N
@@ -191,7 +200,7 @@ class DriverHand:
         dt = max(time_s - self._time, 0.0)
         self._time = time_s
         if not self.finished and time_s >= self._start_at:
-            self._advance(time_s, dt, x, y)
+            self._advance(time_s, dt, x, y, math.hypot(*velocity_m_s))
         p = self.params
         hx, hy = self._hand
         hvx, hvy = self._hand_velocity
@@ -212,8 +221,15 @@ class DriverHand:
             if abs(new[axis] - old[axis]) > 1e-12:
                 self._push[axis] = 0.0
         self._waypoints = waypoints
+        self._segment_start = old
 
-    def _advance(self, now: float, dt: float, x: float, y: float) -> None:
+    def _progress(self, x: float, y: float) -> float:
+        """Fraction of the way from the segment's start to the current waypoint the knob has come (inf: none)."""
+        (sx, sy), (wx, wy) = self._segment_start, self._waypoints[0]
+        length2 = (wx - sx) ** 2 + (wy - sy) ** 2
+        return ((x - sx) * (wx - sx) + (y - sy) * (wy - sy)) / length2 if length2 > 1e-12 else math.inf
+
+    def _advance(self, now: float, dt: float, x: float, y: float, speed: float) -> None:
         wx, wy = self._waypoints[0]
         hx, hy = self._hand
         dx, dy = wx - hx, wy - hy
@@ -230,19 +246,23 @@ class DriverHand:
         tolerance = self.params.tolerance_m
         ex, ey = wx - x, wy - y
         error = math.hypot(ex, ey)
-        if error > tolerance:
+        at_rest_there = speed < REST_SPEED_M_S and self._progress(x, y) >= self.params.reach_fraction
+        if error > tolerance and not at_rest_there:
             self._in_tolerance_since = None
             if not self._saturated:  # held up: push harder, along the remaining error
                 step = self._push_rate / self.params.stiffness_N_per_m * dt / error
                 self._push[0] += ex * step
                 self._push[1] += ey * step
             return
-        if len(self._waypoints) > 1:
+        last = len(self._waypoints) == 1
+        if last or error > tolerance:  # a gear, or a rest short of (or past) a waypoint: dwell there
+            if self._in_tolerance_since is None:
+                self._in_tolerance_since = now
+            if now - self._in_tolerance_since < self._dwell:
+                return
+            self._in_tolerance_since = None
+        if not last:
             self._next_waypoints(self._waypoints[1:])
-            return
-        if self._in_tolerance_since is None:
-            self._in_tolerance_since = now
-        if now - self._in_tolerance_since < self._dwell:
             return
         if self.sequence[self.steps_done] != "N":
             self.shifts_completed += 1

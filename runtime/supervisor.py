@@ -664,6 +664,7 @@ def to_wire(seq: np.ndarray, data: np.ndarray, signal_index: Mapping[str, int]) 
     out["lateness_us"] = data[:, c["lateness_s"]] * 1e6
     out["state"] = data[:, c["state"]].astype(np.uint8)
     out["gear"] = np.clip(np.nan_to_num(data[:, c["gear"]]), 0, 255).astype(np.uint8)
+    out["model_ticks"] = np.clip(np.nan_to_num(data[:, c["model_ticks"]]), 0, 255).astype(np.uint8)
     for field_name, signal in _WIRE_SIGNALS.items():
         if signal in signal_index:
             out[field_name] = data[:, signal_index[signal]]

@@ -14,8 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from author.demo_compare import blocking_metrics, elapsed_periods, max_rel_error, mean_metrics
-from profiles import wire
+from author.demo_compare import blocking_metrics, max_rel_error, mean_metrics, pair
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,14 +30,10 @@ def test_demo_feels_four_profiles_and_matches_the_model():
     names = [p["name"] for p in summary["profiles"]]
     assert len(set(names)) >= 4, names
     assert all(p["acknowledged"] for p in summary["profiles"]), summary["profiles"]
-    # The default profile, felt first after the rig's start: the rig and the offline model see the same
-    # synchronizations and a finite error. Issue 6's goal (every profile within 10 %) is not met yet: the error of
-    # the first one is 1-20 % run to run on a loaded 2-core VM, and for the later profiles the rig's blocking
-    # phases are not found (see the issue note). This test checks what holds today and prints the figures.
-    first = summary["profiles"][0]
-    print({p["name"]: p["max_rel_error"] for p in summary["profiles"]})
-    assert first["rig_metrics"]["syncs"] >= 1 and first["rig_metrics"]["syncs"] == first["offline_metrics"]["syncs"]
-    assert first["max_rel_error"] is not None and np.isfinite(first["max_rel_error"]), first
+    print({p["name"]: (p["max_rel_error"], p["unpaired"]) for p in summary["profiles"]})
+    for p in summary["profiles"]:
+        assert p["rig_metrics"]["syncs"] >= 1, p
+        assert p["max_rel_error"] is not None and p["max_rel_error"] < 0.10, p
 
 
 def test_blocking_metrics_of_a_known_trace():
@@ -63,8 +58,17 @@ def test_relative_error_and_missing_synchronizations():
     assert max_rel_error(mean_metrics([]), b) is None
 
 
-def test_elapsed_periods_from_tick_times_and_lateness():
-    rec = wire.empty_telemetry(4)
-    rec["time_s"] = [1.0, 1.0012, 1.0030, 1.0041]  # deadlines 1.000, 1.001, 1.003, 1.004
-    rec["lateness_us"] = [0.0, 200.0, 0.0, 100.0]
-    assert elapsed_periods(rec, 1e-3).tolist() == [1, 1, 2, 1]
+def test_short_blocking_touches_are_not_synchronizations_and_pairs_need_overlap():
+    t = np.arange(2000) * 1e-3
+    phase = np.full(2000, 2.0)
+    phase[400:500] = 4.0  # a synchronization of 0.1 s
+    phase[900:905] = 4.0  # a 5 ms chamfer touch on the way back to neutral
+    phase[1500:1560] = 4.0
+    x = np.full(2000, 0.03)
+    rig = blocking_metrics(t, x, np.full(2000, 40.0), phase)
+    assert [round(e["start_s"], 3) for e in rig] == [0.4, 1.5]
+    shifted = np.roll(phase, 30)  # the same synchronizations 30 ms later, and one more
+    shifted[1800:1850] = 4.0
+    offline = blocking_metrics(t, x, np.full(2000, 40.0), shifted)
+    pairs = pair(rig, offline)
+    assert [(round(a["start_s"], 3), round(b["start_s"], 3)) for a, b in pairs] == [(0.4, 0.43), (1.5, 1.53)]

@@ -413,3 +413,22 @@ def test_hand_pushes_harder_when_held_up_but_never_beyond_its_limit() -> None:
     assert not blocked.finished and blocked.target == "1"
     assert np.linalg.norm(force, axis=1).max() <= 100.0 + 1e-9
     assert np.linalg.norm(force[-1]) == pytest.approx(100.0)
+
+
+def test_hand_takes_a_gear_at_the_end_stop_of_a_shorter_gate_but_not_a_blocking_ring() -> None:
+    # The knob's gate: end stops at 45 mm where the hand expects 55 mm (another profile's shift travel).
+    def end_stops(p: np.ndarray) -> np.ndarray:
+        return np.array([-2e5 * (p[0] - np.clip(p[0], -0.045, 0.045)), 0.0])
+
+    hand = DriverHand(TEST_GATE, "N-1-N-2", DriverParams(force_limit_N=100.0, dwell_s=0.05))
+    path, _ = _walk(hand, 10.0, end_stops)
+    assert hand.finished and hand.shifts_completed == 2
+    assert path[:, 0].min() == pytest.approx(-0.045, abs=1e-3) and path[:, 0].max() == pytest.approx(0.045, abs=1e-3)
+
+    # A ring blocking at 20 mm (36 % of the way) with more than the hand's force holds the hand there.
+    def ring(p: np.ndarray) -> np.ndarray:
+        return np.array([-2e5 * min(p[0] + 0.020, 0.0), 0.0])
+
+    blocked = DriverHand(TEST_GATE, "N-1", DriverParams(force_limit_N=100.0, dwell_s=0.05))
+    path, _ = _walk(blocked, 3.0, ring)
+    assert not blocked.finished and blocked.target == "1" and path[-1, 0] == pytest.approx(-0.0205, abs=1e-3)

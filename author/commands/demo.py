@@ -5,7 +5,8 @@ shifting N-1-N-2-... and a Zenoh side listening on a free port on 127.0.0.1), th
 Zenoh only, pushes the profiles one after the other (an A/B presentation; each push waits until the knob
 is in neutral), records the rig's telemetry during each turn, and prints per profile the synchronization
 metrics measured on the rig (load cell) next to the offline prediction (the same model run on the
-recorded knob motion, `author.demo_compare`). Kinds should alternate (physical, behavioural, ...): a
+recorded knob motion, `author.demo_compare`). Each push is timed for the moment the knob arrives in
+neutral, so the rig's crossfade is over before the next shift begins. Kinds should alternate (physical, behavioural, ...): a
 profile of another kind starts the model from its initial state, which makes the replay like for like.
 
 `--seconds N` bounds the whole run (start-up of the rig included, about 30 s on two cores); `--json`
@@ -36,7 +37,9 @@ RIG_START_TIMEOUT_S = 120.0
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
 OFFLINE_RESERVE_S = 15.0  # replay (compiled while the rig starts) and the rig's shutdown
 NEUTRAL_M = 0.002
-NEUTRAL_WAIT_S = 2.0
+NEUTRAL_HOLD_RECORDS = 20  # the knob in neutral for 20 ms: it has arrived
+NEUTRAL_FRESH_S = 0.15  # ... and was out of neutral this recently: it has just arrived
+NEUTRAL_WAIT_S = 4.0  # longer than a gear-neutral-gear cycle of the hand
 STOP_TIMEOUT_S = 15.0
 DRIVER_FORCE_N = 100.0  # a determined hand: every library synchronizer releases below it
 TELEMETRY_PERIOD_S = 1e-3
@@ -195,8 +198,10 @@ class _Demo:
         if turn_s < MIN_TURN_S:
             raise DemoError(f"--seconds {self.args.seconds:g} leaves {max(turn_s, 0):.1f} s per profile after the "
                             f"rig's start-up; each needs {MIN_TURN_S:g} s (give a larger --seconds, e.g. 90)")  # fmt: skip
+        start = time.monotonic()
         turns = []
-        for profile in self.profiles:
+        for i, profile in enumerate(self.profiles):
+            self._wait_until(start + i * turn_s)
             self._wait_neutral()
             sent = time.perf_counter()
             result = self.client.push(profile, self.args.rig_id, timeout_s=2.0)
@@ -205,10 +210,7 @@ class _Demo:
             if not acknowledged:
                 raise DemoError(f"{profile.id}: {ack if ack is not None else 'no answer from the rig'}")
             turns.append((profile, sent, time.perf_counter() - sent))
-            end = time.monotonic() + turn_s
-            while time.monotonic() < end:
-                self._check_rig()
-                threading.Event().wait(min(0.1, max(0.0, end - time.monotonic())))  # the turn itself
+        self._wait_until(start + len(self.profiles) * turn_s)
         self.close()
         records = self._records()
         return self._summary(turns, records, renderers)
@@ -236,18 +238,26 @@ class _Demo:
         seen = f"its last status: {last.state}" if last is not None else "no status from it"
         raise DemoError(f"the rig was not RUNNING within {limit:.0f} s of --seconds {self.args.seconds:g} ({seen})")
 
+    def _wait_until(self, end: float) -> None:
+        """Let the rig run (the current turn) until monotonic time `end`, checking that it lives."""
+        while (left := end - time.monotonic()) > 0:
+            self._check_rig()
+            threading.Event().wait(min(0.1, left))
+
     def _wait_neutral(self) -> None:
-        """Until the knob sits in neutral (so the profile change is felt between shifts), at most a bound."""
-        end = time.monotonic() + NEUTRAL_WAIT_S
+        """Until the knob has just arrived in neutral (so the profile change and its crossfade come before the
+        next shift), at most `NEUTRAL_WAIT_S` (the push then goes ahead: the turn's first shift may be lost)."""
+        import numpy as np
+
+        fresh = int(NEUTRAL_FRESH_S / TELEMETRY_PERIOD_S)
+        end = time.monotonic() + min(NEUTRAL_WAIT_S, max(self._left() - OFFLINE_RESERVE_S, 0.0))
         while time.monotonic() < end:
             with self.lock:
-                last = self.chunks[-1][-20:] if self.chunks else None
-            if (
-                last is not None
-                and len(last)
-                and bool((abs(last["x_m"]) < NEUTRAL_M).all() and (last["gear"] == 0).all())
-            ):
-                return
+                recent = np.concatenate(self.chunks[-(fresh // 20 + 2) :]) if self.chunks else None
+            if recent is not None and len(recent) > NEUTRAL_HOLD_RECORDS:
+                neutral = (np.abs(recent["x_m"]) < NEUTRAL_M) & (recent["gear"] == 0)
+                if neutral[-NEUTRAL_HOLD_RECORDS:].all() and not neutral[-fresh:].all():
+                    return
             threading.Event().wait(0.005)  # the hand moves at its own pace; poll the latest telemetry
 
     def _on_telemetry(self, sample) -> None:
@@ -278,11 +288,15 @@ class _Demo:
         import numpy as np
 
         from author.demo_compare import activation_index, compare
+        from profiles import wire
 
+        running = wire.RIG_STATES.index("RUNNING")
         out = []
         for i, (profile, sent, ack_s) in enumerate(turns):
             stop = turns[i + 1][1] if i + 1 < len(turns) else np.inf
             after = records[(records["time_s"] >= sent) & (records["time_s"] < stop)]
+            stopped = np.flatnonzero(after["state"] != running)  # the rig's shutdown ends the last turn
+            after = after[: stopped[0]] if len(stopped) else after
             start = activation_index(after, profile.kind)
             entry = {"name": profile.id, "kind": profile.kind, "acknowledged": True, "ack_ms": round(ack_s * 1e3, 2)}
             if start is None:
