@@ -70,6 +70,10 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 # the machine stalls (50-120 ms measured on a shared 2-core VM), so without a rig file it gets a longer watchdog
 # than a real drive's default.
 VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
+VIRTUAL_SETUP_TIMEOUT_S = 30.0
+VIRTUAL_SAFETY = {"safety.feedback_timeout_s": VIRTUAL_FEEDBACK_TIMEOUT_S, "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S}
+"""What `--virtual` without `--config` runs with on a shared machine: a watchdog that rides out its stalls, and
+time for the virtual actuator's process (started once the loop is up) to import and connect."""
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
@@ -80,7 +84,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
         "can.bitrate": args.can_bitrate,
     }
     if args.virtual and args.config is None:
-        out["safety.feedback_timeout_s"] = VIRTUAL_FEEDBACK_TIMEOUT_S
+        out.update(VIRTUAL_SAFETY)
     return out
 
 

@@ -553,7 +553,8 @@ class Rig:
             if not self.loop_alive:
                 raise RigError(f"the rig loop ended while waiting for {what}")
             if time.monotonic() > deadline:
-                raise RigError(f"timed out after {timeout_s:g} s waiting for {what} (state {st['state_name']})")
+                why = f": {st['fault_text']}" if st["state_name"] == "FAULT" and st["fault_text"] else ""
+                raise RigError(f"timed out after {timeout_s:g} s waiting for {what} (state {st['state_name']}{why})")
             time.sleep(0.01)
 
     def _signal_index(self) -> dict[str, int]:

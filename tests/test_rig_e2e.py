@@ -33,13 +33,14 @@ POLL_S = 0.02  # poll interval of the waits below (each bounded by its own timeo
 
 
 def rig_config():
-    # the rig's defaults, with the feedback timeout and fault ramp these tests check against
-    return load_config(None, {"safety.feedback_timeout_s": TIMEOUT_S, "safety.fault_ramp_s": FAULT_RAMP_S})
+    # the virtual rig's settings, with the feedback timeout and fault ramp these tests check against
+    return load_config(None, {**rig_cli.VIRTUAL_SAFETY, "safety.feedback_timeout_s": TIMEOUT_S,
+                              "safety.fault_ramp_s": FAULT_RAMP_S})  # fmt: skip
 
 
 def virtual_rig_config():
     # what `shiftfeel rig --virtual` runs with: a watchdog that rides out this shared machine's stalls
-    return load_config(None, {"safety.feedback_timeout_s": rig_cli.VIRTUAL_FEEDBACK_TIMEOUT_S})
+    return load_config(None, rig_cli.VIRTUAL_SAFETY)
 
 
 class Trace:
@@ -141,7 +142,8 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     # Issue 5's goal is 5 % of the peak; on this shared 2-core VM the loop's overruns (skipped ticks, held model
     # time) and the drive's dynamics put it at 6-12 % run to run, so the test guards against real mismatches
     # (wrong operating point, a different model: 30 % and more) at 15 %, and the figure itself is reported.
-    print(f"load cell vs offline model: RMS {rms:.2f} N = {100 * rms / peak:.1f} % of the peak {peak:.1f} N")
+    print(f"load cell vs offline model: RMS {rms:.2f} N = {100 * rms / peak:.1f} % of the peak {peak:.1f} N "
+          f"(load cell vs command {rms_render:.2f} N, model vs command {rms_safety:.2f} N)")  # fmt: skip
     assert rms <= 0.15 * peak, (
         f"load cell vs offline model: RMS {rms:.2f} N is over 15 % of the peak {peak:.1f} N "
         f"(load cell vs command: {rms_render:.2f} N; model vs command after the safety layer: {rms_safety:.2f} N)"
@@ -314,7 +316,7 @@ def test_cli_duration_json_prints_one_summary(capsys):
 def test_signals_and_raw_can_are_recorded(tmp_path):
     signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
     # The virtual rig's feedback timeout of `shiftfeel rig --virtual`: this test is about recording, not the watchdog.
-    cfg = load_config(None, {"safety.feedback_timeout_s": rig_cli.VIRTUAL_FEEDBACK_TIMEOUT_S})
+    cfg = load_config(None, rig_cli.VIRTUAL_SAFETY)
     with Rig(cfg, resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
              logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
         st = wait_state(rig, State.RUNNING, 60.0)

@@ -9,7 +9,7 @@ recorded knob motion, `author.demo_compare`). Each push is timed for the moment 
 neutral, so the rig's crossfade is over before the next shift begins. Kinds should alternate (physical, behavioural, ...): a
 profile of another kind starts the model from its initial state, which makes the replay like for like.
 
-`--seconds N` bounds the whole run (start-up of the rig included, about 30 s on two cores); `--json`
+`--seconds N` bounds the whole run (start-up of the rig included, 10-30 s on two cores); `--json`
 prints `{"profiles": [{"name", "rig_metrics", "offline_metrics", "max_rel_error"}], "faults", "ticks"}`.
 Exit status: 0, 3 when the rig faulted or a profile was not acknowledged, 1 or 2 for bad input.
 """
@@ -35,7 +35,7 @@ WARM_UP_PROFILE = "presentation-demo"  # the rig starts on it; the first demo pr
 DEFAULT_SECONDS = 60.0
 RIG_START_TIMEOUT_S = 120.0
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
-OFFLINE_RESERVE_S = 15.0  # replay (compiled while the rig starts) and the rig's shutdown
+OFFLINE_RESERVE_S = 15.0  # the replay of every turn and the rig's shutdown
 NEUTRAL_M = 0.002
 NEUTRAL_HOLD_RECORDS = 20  # the knob in neutral for 20 ms: it has arrived
 NEUTRAL_FRESH_S = 0.15  # ... and was out of neutral this recently: it has just arrived
@@ -192,8 +192,8 @@ class _Demo:
         self.session = wire.open_session(cfg)
         self.client = RigClient(self.session, wire.DEFAULT_PREFIX, endpoints=[self.endpoint])
         self.sub = self.session.declare_subscriber(wire.Keys(self.args.rig_id).telemetry, self._on_telemetry)
-        renderers = self._compile_renderers()  # while the rig compiles its own
         self._wait_running()
+        renderers = self._compile_renderers()  # after the rig's: no race for the CPU, and its compilations cached
         turn_s = (self._left() - OFFLINE_RESERVE_S) / len(self.profiles)
         if turn_s < MIN_TURN_S:
             raise DemoError(f"--seconds {self.args.seconds:g} leaves {max(turn_s, 0):.1f} s per profile after the "
