@@ -14,6 +14,7 @@ State: the plane model's state followed by `PLANE` (active plane index, as a flo
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from . import gate as gate_mod
 from . import jaxconfig  # noqa: F401  (float64)
@@ -23,6 +24,10 @@ from .render import RigModel
 PLANE = ph.STATE_SIZE
 STATE_SIZE = ph.STATE_SIZE + 1
 SIGNAL_NAMES = (*ph.SIGNAL_NAMES, "hand_force_y_N", "plane", "vehicle_preset_m_s")
+# Masks over the plane state: elementwise selects instead of scatters, so a step's state update fuses into one loop.
+_GEAR_A = np.arange(ph.STATE_SIZE) == ph.GEAR_A
+_GEAR_B = np.arange(ph.STATE_SIZE) == ph.GEAR_B
+_RINGS = np.isin(np.arange(ph.STATE_SIZE), (ph.TH_RA, ph.W_RA, ph.TH_RB, ph.W_RB))
 
 
 def _plane_params(p, gate, plane):
@@ -42,10 +47,9 @@ def step(p, gate, operating, state, lever, dt):
     gear_a, gear_b = gate_mod.plane_gears(gate, plane.astype(jnp.int32))
     gear_a, gear_b = gear_a.astype(jnp.float64), gear_b.astype(jnp.float64)
     s = state[: ph.STATE_SIZE]
-    s = s.at[ph.GEAR_A].set(gear_a).at[ph.GEAR_B].set(gear_b)
+    s = jnp.where(_GEAR_A, gear_a, jnp.where(_GEAR_B, gear_b, s))
     # A new plane's rings start centred and at rest (they float while their sleeve is in neutral).
-    for i in (ph.TH_RA, ph.W_RA, ph.TH_RB, ph.W_RB):
-        s = s.at[i].set(jnp.where(changed, 0.0, s[i]))
+    s = jnp.where(_RINGS & changed, 0.0, s)
     q = _plane_params(p, gate, plane)
     s, hand_plane, sig = ph.step(q, gate, operating, s, lever, dt)
     fx, fy = gate_mod.gate_hand_force(gate, x, y, vx, vy)

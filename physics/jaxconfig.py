@@ -1,5 +1,29 @@
-"""JAX set-up of the physics layer: float64 everywhere. Imported by every module that uses JAX."""
+"""JAX set-up of the physics layer: float64 everywhere, and small loops compiled whole. Imported by every module that
+uses JAX.
+
+XLA's CPU runtime runs a compiled program as a sequence of kernels ("thunks"), at a fixed cost of some 50-100 ns
+each. A model step is about 80 small kernels, so the simulation and the rig's sub-steps would spend most of their
+time between kernels. XLA compiles a `while` loop into one function, with no per-kernel cost, when the loop body
+touches fewer bytes than `xla_cpu_small_while_loop_byte_threshold` (1 kB by default). Our loop bodies touch tens of
+kB (a vmapped batch: tens of MB), so the threshold is raised here. XLA reads its flags when the first computation
+creates the CPU backend: import the physics layer before running any JAX computation (every entry point does).
+An `xla_backend_extra_options` already given in `XLA_FLAGS` is left as it is.
+"""
+
+import os
 
 import jax
 
+SMALL_LOOP_BYTES = 1_000_000_000  # the threshold above: every loop of this package, batched or not
+
+
+def _xla_flags(flags: str) -> str:
+    """`XLA_FLAGS` with the small-loop threshold added, unless the caller set backend options already."""
+    if "xla_backend_extra_options" in flags:
+        return flags
+    option = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+    return f"{flags} {option}".strip()
+
+
+os.environ["XLA_FLAGS"] = _xla_flags(os.environ.get("XLA_FLAGS", ""))
 jax.config.update("jax_enable_x64", True)

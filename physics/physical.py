@@ -21,6 +21,7 @@ own axial coordinate `s * x_s`, which makes the two synchronizers of a plane exa
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 from .contact import coulomb, dead_zone, dead_zone_weight, smooth_sign, table, tooth_contact, wrap
@@ -266,35 +267,46 @@ def derivatives(c, operating, state, lever):
     return acc, hand, signals
 
 
+# Position rates as `NEXT * v[k + 1] + PREV * v[k - 1]` at every state index k (one elementwise expression, which
+# XLA fuses into one loop): d(position) = the velocity after it; d(q12) = w1 - w2, d(q23) = w2 - w3 at the twists.
+_NEXT = np.zeros(STATE_SIZE)
+_NEXT[[X_S, TH_RA, TH_RB, TH_CS, TH_1]] = 1.0
+_NEXT[[Q_12, Q_23]] = -1.0
+_PREV = np.zeros(STATE_SIZE)
+_PREV[[Q_12, Q_23]] = 1.0
+_RING_ANGLE = np.isin(np.arange(STATE_SIZE), (TH_RA, TH_RB))
+_RING_RATE = np.isin(np.arange(STATE_SIZE), (W_RA, W_RB))
+
+
 def _rates(v):
-    """Position rates of the first 14 state entries from the (new) velocities: d(position) = velocity, the twists
-    d(q12) = w1 - w2, d(q23) = w2 - w3, velocities themselves 0 (they were updated by the accelerations)."""
-    zero = jnp.zeros(())
-    return jnp.stack([v[V_S], zero, v[W_RA], zero, v[W_RB], zero, v[W_CS], zero, v[W_1], zero,
-                      v[W_1] - v[W_2], zero, v[W_2] - v[W_3], zero])
+    """Time derivatives of the positions and twists from the velocities in `v` (STATE_SIZE,), 0 at every other
+    index (the velocities themselves change by the accelerations)."""
+    return _NEXT * jnp.roll(v, -1) + _PREV * jnp.roll(v, 1)
 
 
 def integrate(state, acc, dt):
     """Semi-implicit (symplectic) Euler: velocities first, then positions and twists with the new velocities."""
     new = state + acc * dt
-    return new + jnp.concatenate([_rates(new) * dt, jnp.zeros(STATE_SIZE - 14)])
+    return new + _rates(new) * dt
 
 
 def state_derivative(p, operating, state, lever):
     """Time derivative of the whole state (continuous form of `integrate`), for linearisation. Shape (STATE_SIZE,)."""
     acc, _, _ = derivatives(prepare(p), operating, state, lever)
-    return acc + jnp.concatenate([_rates(state), jnp.zeros(STATE_SIZE - 14)])
+    return acc + _rates(state)
 
 
 def _ring_stops(c, state):
-    """Project the rings back onto their index stops after a step, zeroing outward speed (inelastic stop)."""
+    """Project the rings back onto their index stops after a step, zeroing outward speed (inelastic stop).
+
+    Elementwise over the whole state (the angle of a ring rate's ring sits just before it), so it fuses with the
+    integration into one loop.
+    """
     limit = c["sync.index_travel"]
-    for th, w in ((TH_RA, W_RA), (TH_RB, W_RB)):
-        over = jnp.abs(state[th]) > limit
-        outward = state[w] * jnp.sign(state[th]) > 0.0
-        state = state.at[th].set(jnp.clip(state[th], -limit, limit))
-        state = state.at[w].set(jnp.where(over & outward, 0.0, state[w]))
-    return state
+    angle = jnp.roll(state, 1)  # at a ring rate's index: its ring's angle
+    stopped = _RING_RATE & (jnp.abs(angle) > limit) & (state * jnp.sign(angle) > 0.0)
+    clipped = jnp.where(_RING_ANGLE, jnp.clip(state, -limit, limit), state)
+    return jnp.where(stopped, 0.0, clipped)
 
 
 def step(c, gate, operating, state, lever, dt):
@@ -338,4 +350,3 @@ def cone_torque_per_newton(p, gear_code):
     """Cone torque per axial newton of a gear's synchronizer, n mu R / sin(alpha), N m / N."""
     gi = gear_index(jnp.asarray(gear_code))
     return p["sync.cones"][gi] * p["sync.cone_mu"] * p["sync.cone_radius"] / jnp.sin(p["sync.cone_half_angle"])
-

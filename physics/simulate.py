@@ -110,7 +110,10 @@ def _setup_arrays(setup: ShiftSetup):
                       setup.plane_y, setup.plane_y_old, setup.side_old, setup.side_new], jnp.float64)
 
 
-UNROLL = 8  # scan unrolling of the simulation loop (measured: see tests/benchmarks/simulate.py)
+# Scan unrolling of the simulation loop. XLA compiles the whole loop into one function (physics/jaxconfig.py), so
+# unrolling saves no per-step dispatch; it only lengthens the body: measured 0.35 us a step unrolled once, 0.6 us
+# unrolled 8 times (tests/benchmarks/simulate.py), and compiling takes a quarter of the time.
+UNROLL = 1
 
 
 @partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position", "unroll"))
