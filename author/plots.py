@@ -6,8 +6,16 @@ from pathlib import Path
 
 import numpy as np
 
-PHASE_NAMES = {1: "leave gear", 2: "neutral", 3: "pre-sync", 4: "blocking", 5: "turn-back", 6: "free fly",
-               7: "engagement", 8: "final travel"}
+PHASE_NAMES = {
+    1: "leave gear",
+    2: "neutral",
+    3: "pre-sync",
+    4: "blocking",
+    5: "turn-back",
+    6: "free fly",
+    7: "engagement",
+    8: "final travel",
+}
 
 
 def plot_shift(columns: dict[str, np.ndarray], path: str | Path, title: str, target: dict | None = None) -> None:

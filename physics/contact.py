@@ -20,7 +20,9 @@ EPS_SPEED = 2.0e-3
 # Sliding speed over which tooth-flank friction builds up: explicit stability needs mu N h / (m eps) < 2 for the
 # largest contact force N on the lightest body (the ring); 0.05 m/s keeps that at 1e-4 s for N up to ~1 kN.
 EPS_FLANK_SPEED = 5.0e-2
-CORNER_BLEND = 1.0e-4  # m, penetration difference over which a contact turns from a flank to a side face (an edge radius)
+CORNER_BLEND = (
+    1.0e-4  # m, penetration difference over which a contact turns from a flank to a side face (an edge radius)
+)
 
 
 def pos(z, eps=EPS_LENGTH):
@@ -66,8 +68,9 @@ def table(knots_x, knots_f, x):
     return knots_f[0] + ramps @ slopes
 
 
-def tooth_contact(depth, depth_rate, offset, offset_rate, pitch, thickness, cot_flank, mu, tip_land, tip_radius,
-                  stiffness, damping):
+def tooth_contact(
+    depth, depth_rate, offset, offset_rate, pitch, thickness, cot_flank, mu, tip_land, tip_radius, stiffness, damping
+):
     """Contact of a sleeve tooth tip with a row of chamfered teeth (blocker ring or dog teeth).
 
     Geometry in the unrolled pitch circle: the sleeve tip is a point, the opposing teeth are roofs of

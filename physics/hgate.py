@@ -66,9 +66,16 @@ def initial_state(p, gate, operating):
     """Rig start: knob and sleeve in neutral in the home plane, the vehicle at its preset speed, the input at idle."""
     home = gate["gate.home_plane"]
     gear_a, gear_b = gate_mod.plane_gears(gate, home.astype(jnp.int32))
-    s = ph.initial_state(p, operating, gear_a.astype(jnp.float64), gear_b.astype(jnp.float64), 0.0,
-                         operating["operating.neutral_input_speed"], operating["operating.vehicle_speed"],
-                         operating["operating.tooth_phase"])
+    s = ph.initial_state(
+        p,
+        operating,
+        gear_a.astype(jnp.float64),
+        gear_b.astype(jnp.float64),
+        0.0,
+        operating["operating.neutral_input_speed"],
+        operating["operating.vehicle_speed"],
+        operating["operating.tooth_phase"],
+    )
     return jnp.concatenate([s, home[None].astype(jnp.float64)])
 
 

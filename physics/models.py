@@ -35,8 +35,9 @@ class ModelKind:
 
 def _physical_initial_state(p, gate, operating, setup):
     del gate
-    return physical.initial_state(p, operating, setup[0], setup[1], setup[2], setup[3], setup[4],
-                                  operating["operating.tooth_phase"])
+    return physical.initial_state(
+        p, operating, setup[0], setup[1], setup[2], setup[3], setup[4], operating["operating.tooth_phase"]
+    )
 
 
 def _physical_knob_start(p, gate, setup):
@@ -65,6 +66,7 @@ PHYSICAL = ModelKind(
     outer_mass=lambda p: p["linkage.outer_mass"] + jnp.zeros(()),
     vehicle_speed_in_gear=_physical_vehicle_speed,
 )
+
 
 def model_kind(kind: str) -> ModelKind:
     """The simulation interface of a kind (`physical` or `behavioural`)."""

@@ -111,8 +111,11 @@ def check_value(spec: ParamSpec, raw: object, field_name: str | None = None) -> 
     if spec.increasing and not problems and np.any(np.diff(flat) <= 0):
         i = int(np.argmax(np.diff(flat) <= 0))
         problems.append(
-            Problem(where, f"knots must strictly increase; element {i + 1} ({_fmt(flat[i + 1])}) "
-                    f"does not exceed element {i} ({_fmt(flat[i])})")
+            Problem(
+                where,
+                f"knots must strictly increase; element {i + 1} ({_fmt(flat[i + 1])}) "
+                f"does not exceed element {i} ({_fmt(flat[i])})",
+            )
         )
     return (value if not problems else None), problems
 
@@ -172,7 +175,9 @@ class ParamSet:
         close = difflib.get_close_matches(name, self.names, n=3, cutoff=0.6)
         return f" (did you mean {', '.join(close)}?)" if close else ""
 
-    def resolve(self, raw: Mapping[str, object], where: str = "parameters") -> tuple[dict[str, np.ndarray], list[Problem]]:
+    def resolve(
+        self, raw: Mapping[str, object], where: str = "parameters"
+    ) -> tuple[dict[str, np.ndarray], list[Problem]]:
         """Defaults overridden by `raw`, every override checked. Unknown names are problems."""
         values = self.defaults()
         problems: list[Problem] = []

@@ -115,8 +115,14 @@ def _phase(c, xi, ring_force, dog_force, slip, ring_angle, present):
     turned_back = jnp.abs(ring_angle) < 0.5 * c["sync.index_travel"]
     free = (xi > ring_through) | ((xi > c["sync.blocker_travel"]) & turned_back)
     phase = jnp.select(
-        [xi >= dog_through, (xi >= c["sync.dog_travel"]) | (dog_force > CONTACT_FORCE_THRESHOLD),
-         loaded & (jnp.abs(slip) > SYNC_SLIP_THRESHOLD), loaded, free, xi > presync_start],
+        [
+            xi >= dog_through,
+            (xi >= c["sync.dog_travel"]) | (dog_force > CONTACT_FORCE_THRESHOLD),
+            loaded & (jnp.abs(slip) > SYNC_SLIP_THRESHOLD),
+            loaded,
+            free,
+            xi > presync_start,
+        ],
         [8.0, 7.0, 4.0, 5.0, 6.0, 3.0],
         2.0,
     )
@@ -155,7 +161,9 @@ def derivatives(c, operating, state, lever):
     d = x_k / ratio - state[X_S]
     d_rate = v_k / ratio - state[V_S]
     half_lash = 0.5 * c["linkage.backlash"]
-    link = c["linkage.stiffness"] * dead_zone(d, half_lash) + c["linkage.damping"] * d_rate * dead_zone_weight(d, half_lash)
+    link = c["linkage.stiffness"] * dead_zone(d, half_lash) + c["linkage.damping"] * d_rate * dead_zone_weight(
+        d, half_lash
+    )
 
     # Both synchronizers, as vectors over the sides (A, B).
     side = jnp.array(SIDES)
@@ -180,8 +188,14 @@ def derivatives(c, operating, state, lever):
         jnp.concatenate([xi_rate, xi_rate]),
         jnp.concatenate([-r_b * th_r, dog_offset]),
         jnp.concatenate([-r_b * w_r, -r_b * slip]),
-        pitch, c["_thickness"], c["_cot"], c["sync.flank_mu"], c["_land"], c["_radius"],
-        c["sync.contact_stiffness"], c["sync.contact_damping"],
+        pitch,
+        c["_thickness"],
+        c["_cot"],
+        c["sync.flank_mu"],
+        c["_land"],
+        c["_radius"],
+        c["sync.contact_stiffness"],
+        c["sync.contact_damping"],
     )
     ring_ax, dog_ax = axial[:2], axial[2:]
     ring_tan, dog_tan = tangential[:2], tangential[2:]
@@ -211,9 +225,14 @@ def derivatives(c, operating, state, lever):
 
     travel = c["sync.engaged_travel"]
     end_stop = -c["inner.end_stop_stiffness"] * dead_zone(state[X_S], travel)
-    f_sleeve = (link + table(c["inner.detent_position"], c["inner.detent_force"], state[X_S])
-                - c["inner.damping"] * state[V_S] - coulomb(c["inner.friction"], state[V_S], 5.0e-3)
-                + sync_axial + end_stop)
+    f_sleeve = (
+        link
+        + table(c["inner.detent_position"], c["inner.detent_force"], state[X_S])
+        - c["inner.damping"] * state[V_S]
+        - coulomb(c["inner.friction"], state[V_S], 5.0e-3)
+        + sync_axial
+        + end_stop
+    )
 
     w_in = state[W_CS] * i_cm
     drag = i_cm * (coulomb(c["gearbox.drag_torque"], w_in, 1.0) + c["gearbox.drag_viscous"] * w_in)
@@ -229,16 +248,36 @@ def derivatives(c, operating, state, lever):
     zero = jnp.zeros(())
     ring_acc = ring_torque / c["sync.ring_inertia"]
     # Accelerations at the velocity indices, zero elsewhere; built by stacking (no scatter in the hot loop).
-    acc = jnp.concatenate([
-        jnp.stack([zero, f_sleeve / c["inner.mass"], zero, ring_acc[0], zero, ring_acc[1], zero, t_cs / c["_j_cs"],
-                   zero, (hub_torque * fd - t12) / c["_j1"], zero, (t12 - t23) / c["driveline.wheel_inertia"], zero,
-                   (t23 - hold - resist) / c["_j3"]]),
-        jnp.zeros(STATE_SIZE - 14),
-    ])
+    acc = jnp.concatenate(
+        [
+            jnp.stack(
+                [
+                    zero,
+                    f_sleeve / c["inner.mass"],
+                    zero,
+                    ring_acc[0],
+                    zero,
+                    ring_acc[1],
+                    zero,
+                    t_cs / c["_j_cs"],
+                    zero,
+                    (hub_torque * fd - t12) / c["_j1"],
+                    zero,
+                    (t12 - t23) / c["driveline.wheel_inertia"],
+                    zero,
+                    (t23 - hold - resist) / c["_j3"],
+                ]
+            ),
+            jnp.zeros(STATE_SIZE - 14),
+        ]
+    )
 
-    hand = (link / (ratio * c["linkage.efficiency"])
-            - table(c["linkage.outer_detent_position"], c["linkage.outer_detent_force"], x_k)
-            + c["linkage.outer_damping"] * v_k + coulomb(c["linkage.outer_friction"], v_k, 1.0e-2))
+    hand = (
+        link / (ratio * c["linkage.efficiency"])
+        - table(c["linkage.outer_detent_position"], c["linkage.outer_detent_force"], x_k)
+        + c["linkage.outer_damping"] * v_k
+        + coulomb(c["linkage.outer_friction"], v_k, 1.0e-2)
+    )
     half_in = c["sync.dog_travel"] + 0.5 * (travel - c["sync.dog_travel"])
     in_gear = (xi > half_in) & (present > 0.5)
     engaged = jnp.where(in_gear[1], gears[1], jnp.where(in_gear[0], gears[0], 0.0))

@@ -141,8 +141,7 @@ def compile_renderer(kind: str, tick_s: float = 1.0e-3, profile=None) -> Rendere
     if profile is None:
         from profiles import library_names, resolve_profile
 
-        name = next(n for n in ["fwd-midsize", "presentation-demo", *library_names()]
-                    if _kind_of(n) == kind)
+        name = next(n for n in ["fwd-midsize", "presentation-demo", *library_names()] if _kind_of(n) == kind)
         profile = resolve_profile(name)
     renderer.warm_up(profile)
     return renderer

@@ -101,13 +101,31 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
             v_vehicle = float(operating["operating.vehicle_speed"])
     operating["operating.vehicle_speed"] = np.float64(v_vehicle)
     setup = ShiftSetup(a, b, gear_a, GEAR_CODES[b], side, w_in, v_vehicle, plane_y, plane_y_old, side_old, side_new)
-    return SimInput(profile.kind, jnp_values(params), jnp_values(profile.gate), jnp_values(operating), setup,
-                    float(profile.limits["limits.model_step"]))
+    return SimInput(
+        profile.kind,
+        jnp_values(params),
+        jnp_values(profile.gate),
+        jnp_values(operating),
+        setup,
+        float(profile.limits["limits.model_step"]),
+    )
 
 
 def _setup_arrays(setup: ShiftSetup):
-    return jnp.array([setup.gear_a, setup.gear_b, setup.engaged_side, setup.input_speed, setup.vehicle_speed,
-                      setup.plane_y, setup.plane_y_old, setup.side_old, setup.side_new], jnp.float64)
+    return jnp.array(
+        [
+            setup.gear_a,
+            setup.gear_b,
+            setup.engaged_side,
+            setup.input_speed,
+            setup.vehicle_speed,
+            setup.plane_y,
+            setup.plane_y_old,
+            setup.side_old,
+            setup.side_new,
+        ],
+        jnp.float64,
+    )
 
 
 # Scan unrolling of the simulation loop. XLA compiles the whole loop into one function (physics/jaxconfig.py), so
@@ -142,8 +160,9 @@ def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record
             knob_force = maneuver.applied_force(t, xk, vk)
             vk_next = vk + (knob_force - mech) / m_outer * dt
             xk_next = xk + vk_next * dt
-        acc = metrics_mod.update(acc, t, dt, xk, knob_force, sig["phase"], sig["slip_speed_rad_s"],
-                                 sig["dog_axial_force_N"])
+        acc = metrics_mod.update(
+            acc, t, dt, xk, knob_force, sig["phase"], sig["slip_speed_rad_s"], sig["dog_axial_force_N"]
+        )
         out = None
         if record:
             out = (jnp.stack([xk, vk, knob_force, mech] + [sig[name] for name in model.signal_names]), state)
@@ -188,8 +207,9 @@ def simulate(sim: SimInput, maneuver, duration_s: float = 1.0, record: bool = Tr
     man = _position_arrays(maneuver, sim.dt, n_steps) if position else maneuver
     if position:
         n_steps = int(man[0].shape[0])
-    m, rows, _ = _run(sim.kind, sim.params, sim.gate, sim.operating, _setup_arrays(sim.setup), man, n_steps,
-                      sim.dt, record, position)
+    m, rows, _ = _run(
+        sim.kind, sim.params, sim.gate, sim.operating, _setup_arrays(sim.setup), man, n_steps, sim.dt, record, position
+    )
     metrics = {k: float(v) for k, v in m.items()}
     columns: dict[str, np.ndarray] = {}
     states = None
@@ -224,8 +244,17 @@ def _run_phases(kind, params, gate, operating, setup_arr, maneuver, phases, n_st
 def simulate_phases(sim: SimInput, maneuver, phases: np.ndarray, duration_s: float = 1.0) -> dict[str, np.ndarray]:
     """Metrics of one shift over many initial tooth phases (vmapped). Returns metric -> (n_phases,)."""
     n_steps = int(round(duration_s / sim.dt))
-    m = _run_phases(sim.kind, sim.params, sim.gate, sim.operating, _setup_arrays(sim.setup), maneuver,
-                    jnp.asarray(phases, jnp.float64), n_steps, sim.dt)
+    m = _run_phases(
+        sim.kind,
+        sim.params,
+        sim.gate,
+        sim.operating,
+        _setup_arrays(sim.setup),
+        maneuver,
+        jnp.asarray(phases, jnp.float64),
+        n_steps,
+        sim.dt,
+    )
     return {k: np.asarray(v) for k, v in m.items()}
 
 

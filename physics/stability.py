@@ -20,7 +20,9 @@ def jacobians(params, operating, states, levers):
     """d(state derivative)/d(state) of the physical model at many states. Shapes (n, S), (n, 4) -> (n, S, S)."""
     from .physical import state_derivative
 
-    return jax.vmap(jax.jacfwd(state_derivative, argnums=2), in_axes=(None, None, 0, 0))(params, operating, states, levers)
+    return jax.vmap(jax.jacfwd(state_derivative, argnums=2), in_axes=(None, None, 0, 0))(
+        params, operating, states, levers
+    )
 
 
 def eigen_report(derivative_fn, state, step_s: float) -> dict[str, float]:

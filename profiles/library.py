@@ -29,4 +29,6 @@ def resolve_profile(ref: str) -> Profile:
         return load_profile(path)
     if library_path(ref).exists():
         return load_profile(library_path(ref))
-    raise ProfileError([Problem(ref, f"no such file and no library profile of that name (library: {', '.join(library_names())})")])
+    raise ProfileError(
+        [Problem(ref, f"no such file and no library profile of that name (library: {', '.join(library_names())})")]
+    )

@@ -125,7 +125,9 @@ def parse_shift(text: str, field_name: str = "operating.shift") -> tuple[str, st
     """`"1-2"` to `("1", "2")`; the gears are from GEAR_NAMES and differ; the target is not N."""
     parts = text.split("-") if isinstance(text, str) else []
     if len(parts) != 2 or parts[0] not in GEAR_NAMES or parts[1] not in GEAR_NAMES or parts[0] == parts[1]:
-        raise ProfileError([Problem(field_name, f"{text!r} is not a shift like 1-2, 4-5 or N-2 (gears {' '.join(GEAR_NAMES)})")])
+        raise ProfileError(
+            [Problem(field_name, f"{text!r} is not a shift like 1-2, 4-5 or N-2 (gears {' '.join(GEAR_NAMES)})")]
+        )
     if parts[1] == "N":
         raise ProfileError([Problem(field_name, f"{text!r} ends in neutral; a shift ends in a gear")])
     return parts[0], parts[1]
@@ -148,7 +150,14 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
         problems.append(Problem("schema_version", f"expected an integer, got {_short(version)}"))
     elif version != SCHEMA_VERSION:
         hint = "upgrade shiftfeel" if version > SCHEMA_VERSION else "no migration exists for it"
-        raise ProfileError([Problem("schema_version", f"version {version} is not supported (this shiftfeel reads {SCHEMA_VERSION}; {hint})")])
+        raise ProfileError(
+            [
+                Problem(
+                    "schema_version",
+                    f"version {version} is not supported (this shiftfeel reads {SCHEMA_VERSION}; {hint})",
+                )
+            ]
+        )
     texts = {}
     for key, required in (("id", True), ("name", True), ("description", False)):
         value = data.get(key, "")
@@ -161,7 +170,9 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
             problems.append(Problem(key, f"longer than 500 characters ({len(value)})"))
         texts[key] = value
     if texts["id"] and not _ID_RE.match(texts["id"]):
-        problems.append(Problem("id", f"{_short(texts['id'])} must be 1-64 lower-case letters, digits, '.', '_' or '-'"))
+        problems.append(
+            Problem("id", f"{_short(texts['id'])} must be 1-64 lower-case letters, digits, '.', '_' or '-'")
+        )
     kind = data.get("kind")
     if kind not in MODEL_PARAMS:
         problems.append(Problem("kind", f"{_short(kind)} is not one of {', '.join(MODEL_PARAMS)}"))
@@ -214,12 +225,22 @@ def _check_gate(gate: Mapping[str, np.ndarray], shift: str, engaged: str) -> lis
     gears = {g for plane in layout for g in plane if g}
     problems = []
     if int(gate["gate.home_plane"]) >= len(layout):
-        problems.append(Problem("gate.home_plane", f"plane {int(gate['gate.home_plane'])} does not exist in a "
-                                f"{len(layout)}-plane layout (0..{len(layout) - 1})"))
-    for label, gear in (("operating.shift", shift.split("-")[0]), ("operating.shift", shift.split("-")[-1]),
-                        ("operating.engaged_gear", engaged)):
+        problems.append(
+            Problem(
+                "gate.home_plane",
+                f"plane {int(gate['gate.home_plane'])} does not exist in a "
+                f"{len(layout)}-plane layout (0..{len(layout) - 1})",
+            )
+        )
+    for label, gear in (
+        ("operating.shift", shift.split("-")[0]),
+        ("operating.shift", shift.split("-")[-1]),
+        ("operating.engaged_gear", engaged),
+    ):
         if gear != "N" and gear not in gears:
-            problems.append(Problem(label, f"gear {gear} does not exist in layout {LAYOUT_NAMES[int(gate['gate.layout'])]}"))
+            problems.append(
+                Problem(label, f"gear {gear} does not exist in layout {LAYOUT_NAMES[int(gate['gate.layout'])]}")
+            )
     return problems
 
 
@@ -228,7 +249,9 @@ def _decode(source: bytes | str | Mapping[str, object]) -> Mapping[str, object]:
         return source
     if isinstance(source, bytes | bytearray | memoryview):
         if len(source) > MAX_PROFILE_BYTES:
-            raise ProfileError([Problem("profile", f"{len(source)} bytes is larger than the limit of {MAX_PROFILE_BYTES}")])
+            raise ProfileError(
+                [Problem("profile", f"{len(source)} bytes is larger than the limit of {MAX_PROFILE_BYTES}")]
+            )
         try:
             source = bytes(source).decode("utf-8")
         except UnicodeDecodeError as e:
@@ -236,7 +259,9 @@ def _decode(source: bytes | str | Mapping[str, object]) -> Mapping[str, object]:
     if not isinstance(source, str):
         raise ProfileError([Problem("profile", f"expected JSON text, got {type(source).__name__}")])
     if len(source) > MAX_PROFILE_BYTES:
-        raise ProfileError([Problem("profile", f"{len(source)} characters is larger than the limit of {MAX_PROFILE_BYTES}")])
+        raise ProfileError(
+            [Problem("profile", f"{len(source)} characters is larger than the limit of {MAX_PROFILE_BYTES}")]
+        )
     try:
         data = json.loads(source, parse_constant=_reject_constant)
     except RecursionError:
@@ -274,4 +299,3 @@ def load_profile(path: str | Path) -> Profile:
     except OSError as e:
         raise ProfileError([Problem(str(path), f"cannot read: {e.strerror}")]) from None
     return parse_profile(data)
-

@@ -38,8 +38,12 @@ def check_stability(profile: Profile) -> list[Problem]:
     limit = float(profile.limits["limits.max_stiffness"])
     for name, k in stiff_features(profile).items():
         if k > limit:
-            problems.append(Problem(f"parameters.{name}" if not name.startswith("gate.") else name,
-                                    f"puts {k:.4g} N/m at the knob, above limits.max_stiffness {limit:.4g} N/m"))
+            problems.append(
+                Problem(
+                    f"parameters.{name}" if not name.startswith("gate.") else name,
+                    f"puts {k:.4g} N/m at the knob, above limits.max_stiffness {limit:.4g} N/m",
+                )
+            )
     if profile.kind == "physical":
         problems.extend(_check_physical_step(profile))
     return problems
@@ -54,17 +58,33 @@ def _check_physical_step(profile: Profile) -> list[Problem]:
     trace = simulate(sim, default_maneuver(sim, "robot"), 1.0, record=True)
     if not np.all(np.isfinite(trace.states)):
         bad = int(np.argmax(~np.all(np.isfinite(trace.states), axis=1)))
-        return [Problem("limits.model_step", f"{h:.3g} s: the simulation of the profile's shift diverges "
-                        f"after {bad * h * 1e3:.1f} ms; shorten the step or soften the stiffest contact")]
+        return [
+            Problem(
+                "limits.model_step",
+                f"{h:.3g} s: the simulation of the profile's shift diverges "
+                f"after {bad * h * 1e3:.1f} ms; shorten the step or soften the stiffest contact",
+            )
+        ]
     idx = np.arange(0, trace.states.shape[0], SAMPLE_EVERY)
-    levers = np.column_stack([trace.columns["knob_position_m"][idx], np.zeros(idx.size),
-                              trace.columns["knob_velocity_m_s"][idx], np.zeros(idx.size)])
+    levers = np.column_stack(
+        [
+            trace.columns["knob_position_m"][idx],
+            np.zeros(idx.size),
+            trace.columns["knob_velocity_m_s"][idx],
+            np.zeros(idx.size),
+        ]
+    )
     eig = np.linalg.eigvals(jacobians(sim.params, sim.operating, trace.states[idx], levers))
     f_max = float(np.max(np.abs(eig.imag))) / (2.0 * np.pi)
     # Real (damping-like) eigenvalues come mostly from regularised friction, whose slope holds only within its
     # smoothing speed: beyond it the force saturates, so a too-long step chatters there rather than diverging.
     # Divergence itself is caught above; the oscillation bound is the seed's.
     if f_max * h > SEED_RULE:
-        return [Problem("limits.model_step", f"{h:.3g} s is too long for the model's highest eigenfrequency "
-                        f"{f_max:.0f} Hz along its shift (needs <= {SEED_RULE / f_max:.3g} s, seed 000's rule)")]
+        return [
+            Problem(
+                "limits.model_step",
+                f"{h:.3g} s is too long for the model's highest eigenfrequency "
+                f"{f_max:.0f} Hz along its shift (needs <= {SEED_RULE / f_max:.3g} s, seed 000's rule)",
+            )
+        ]
     return []

@@ -71,7 +71,10 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 # than a real drive's default.
 VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
 VIRTUAL_SETUP_TIMEOUT_S = 30.0
-VIRTUAL_SAFETY = {"safety.feedback_timeout_s": VIRTUAL_FEEDBACK_TIMEOUT_S, "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S}
+VIRTUAL_SAFETY = {
+    "safety.feedback_timeout_s": VIRTUAL_FEEDBACK_TIMEOUT_S,
+    "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S,
+}
 """What `--virtual` without `--config` runs with on a shared machine: a watchdog that rides out its stalls, and
 time for the virtual actuator's process (started once the loop is up) to import and connect."""
 

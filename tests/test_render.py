@@ -39,14 +39,17 @@ def test_rendering_recorded_positions_reproduces_simulated_force(default_profile
     packed = step_renderer.pack(profile)
     plane = 0  # plane of gears 1 and 2 in the default 5+R layout
     y = sim.setup.plane_y
-    levers = np.column_stack([c["knob_position_m"], np.full(len(c["time_s"]), y), c["knob_velocity_m_s"],
-                              np.zeros(len(c["time_s"]))])
+    levers = np.column_stack(
+        [c["knob_position_m"], np.full(len(c["time_s"]), y), c["knob_velocity_m_s"], np.zeros(len(c["time_s"]))]
+    )
     expected = np.clip(c["mechanism_force_N"], -250.0, 250.0)
     stepwise = np.empty(len(expected))
     free = np.empty(len(expected))
     state = np.asarray(hgate.from_plane_state(trace.states[0], plane))
     for i in range(len(expected)):
-        _, command, _ = step_renderer.tick(packed, np.asarray(hgate.from_plane_state(trace.states[i], plane)), levers[i])
+        _, command, _ = step_renderer.tick(
+            packed, np.asarray(hgate.from_plane_state(trace.states[i], plane)), levers[i]
+        )
         stepwise[i] = -command[0, 0]
         state, command, _ = step_renderer.tick(packed, state, levers[i])
         free[i] = -command[0, 0]
@@ -133,10 +136,16 @@ def test_interlock_blocks_shift_travel_between_planes(physical_renderer):
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(name=st.sampled_from(library_names()), x=st.floats(-0.08, 0.08), y=st.floats(-0.06, 0.06),
-       vx=st.floats(-2.0, 2.0), vy=st.floats(-2.0, 2.0))
-def test_library_profiles_render_finite_commands_within_limits(physical_renderer, behavioural_renderer, name, x, y,
-                                                                vx, vy):
+@given(
+    name=st.sampled_from(library_names()),
+    x=st.floats(-0.08, 0.08),
+    y=st.floats(-0.06, 0.06),
+    vx=st.floats(-2.0, 2.0),
+    vy=st.floats(-2.0, 2.0),
+)
+def test_library_profiles_render_finite_commands_within_limits(
+    physical_renderer, behavioural_renderer, name, x, y, vx, vy
+):
     profile = resolve_profile(name)
     r = physical_renderer if profile.kind == "physical" else behavioural_renderer
     packed = r.pack(profile)

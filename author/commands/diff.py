@@ -33,8 +33,12 @@ def run(args: argparse.Namespace) -> int:
     from profiles import resolve_profile
 
     a, b = resolve_profile(args.a), resolve_profile(args.b)
-    result: dict[str, object] = {"a": a.id, "b": b.id, "kinds": [a.kind, b.kind],
-                                 "parameters": parameter_differences(a, b)}
+    result: dict[str, object] = {
+        "a": a.id,
+        "b": b.id,
+        "kinds": [a.kind, b.kind],
+        "parameters": parameter_differences(a, b),
+    }
     if not args.no_metrics:
         from physics.simulate import default_maneuver, sim_input, simulate
 
@@ -42,8 +46,10 @@ def run(args: argparse.Namespace) -> int:
         for p in (a, b):
             sim = sim_input(p, args.shift)
             metrics.append(simulate(sim, default_maneuver(sim, "robot"), 1.0, record=False).metrics)
-        result["metrics"] = [{"name": k, "a": metrics[0][k], "b": metrics[1][k], "delta": metrics[1][k] - metrics[0][k]}
-                             for k in metrics[0]]
+        result["metrics"] = [
+            {"name": k, "a": metrics[0][k], "b": metrics[1][k], "delta": metrics[1][k] - metrics[0][k]}
+            for k in metrics[0]
+        ]
     if args.json:
         json.dump(result, sys.stdout)
         print()

@@ -25,17 +25,28 @@ SHOW_TOP = 8
 
 
 def add_parser(sub, name: str) -> None:
-    p = sub.add_parser(name, help="sensitivities, Monte Carlo and sweeps of one shift", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        name,
+        help="sensitivities, Monte Carlo and sweeps of one shift",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("profile", help="profile file or library name")
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--sensitivity", action="store_true", help="elasticity of every metric to every parameter")
     mode.add_argument("--monte-carlo", type=int, metavar="N", help="N shifts over tooth phase and tolerances")
     mode.add_argument("--sweep", action="append", metavar="NAME=START:STOP:N", help="batched runs over a grid")
-    p.add_argument("--tolerance", action="append", metavar="NAME=REL",
-                   help="with --monte-carlo: the parameter varies uniformly within +-REL (a fraction) of its value")
-    p.add_argument("--params", metavar="NAME,NAME...",
-                   help="with --sensitivity: only these parameters (default: every fittable one)")
+    p.add_argument(
+        "--tolerance",
+        action="append",
+        metavar="NAME=REL",
+        help="with --monte-carlo: the parameter varies uniformly within +-REL (a fraction) of its value",
+    )
+    p.add_argument(
+        "--params",
+        metavar="NAME,NAME...",
+        help="with --sensitivity: only these parameters (default: every fittable one)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of --monte-carlo (default 0)")
     p.add_argument("--shift", help="shift A-B (default: the profile's)")
     p.add_argument("--maneuver", default="robot", help=MANEUVER_HELP)
@@ -88,8 +99,9 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(maneuver, PositionManeuver):
             raise UserError("--monte-carlo needs a robot or force manoeuvre (a recorded position trace has one phase)")
         n_steps = int(round(args.duration / sim.dt))
-        samples, metrics = studies.monte_carlo(profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances,
-                                               seed=args.seed, progress=progress)
+        samples, metrics = studies.monte_carlo(
+            profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed, progress=progress
+        )
         result = {
             "profile": profile.id,
             "shift": sim.setup.name,
@@ -102,15 +114,19 @@ def run(args: argparse.Namespace) -> int:
             names = list(samples)
             cols = [n for n in names if samples[n].ndim == 1]
             header = cols + list(metrics)
-            rows = [[float(samples[n][i]) for n in cols] + [float(metrics[k][i]) for k in metrics]
-                    for i in range(args.monte_carlo)]
+            rows = [
+                [float(samples[n][i]) for n in cols] + [float(metrics[k][i]) for k in metrics]
+                for i in range(args.monte_carlo)
+            ]
             _write_csv(args.out, header, rows)
         if args.json:
             json.dump(_clean(result), sys.stdout)
             print()
         else:
-            print(f"{profile.name}, shift {sim.setup.name}: {args.monte_carlo} runs over tooth phase"
-                  + (f" and tolerances on {', '.join(tolerances)}" if tolerances else ""))
+            print(
+                f"{profile.name}, shift {sim.setup.name}: {args.monte_carlo} runs over tooth phase"
+                + (f" and tolerances on {', '.join(tolerances)}" if tolerances else "")
+            )
             print(f"  probability of a clash {result['clash_probability']:.1%}")
             print(f"  {'metric':<22} {'mean':>10} {'std':>10} {'p5':>10} {'p50':>10} {'p95':>10} {'max':>10}")
             for k, d in result["distribution"].items():
@@ -161,8 +177,10 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
         for n in names:
             if n not in allowed:
                 why = "unknown" if n not in profile.param_set else "not differentiable (fixed structure)"
-                raise UserError(f"--params {n}: {why} parameter of a {profile.kind} profile"
-                                f"{profile.param_set.suggest(n) if n not in profile.param_set else ''}")
+                raise UserError(
+                    f"--params {n}: {why} parameter of a {profile.kind} profile"
+                    f"{profile.param_set.suggest(n) if n not in profile.param_set else ''}"
+                )
     sens = studies.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
     rows = sens.rows(profile)
     if args.out:

@@ -70,7 +70,9 @@ def main() -> None:
     # scipy: the same right-hand side (model plus knob driven by the robot through its spring).
     p, op = sim.params, sim.operating
     m_outer = float(p["linkage.outer_mass"])
-    state0 = np.asarray(ph.initial_state(p, op, *[float(v) for v in np.asarray(setup)[:5]], float(op["operating.tooth_phase"])))
+    state0 = np.asarray(
+        ph.initial_state(p, op, *[float(v) for v in np.asarray(setup)[:5]], float(op["operating.tooth_phase"]))
+    )
     knob0 = float(setup[2] * p["sync.engaged_travel"] * p["linkage.ratio"])
 
     def rhs(t, y):
@@ -109,21 +111,25 @@ def main() -> None:
         fraction = reached[0] / 1.0
     scipy_s = (time.perf_counter() - t0) / max(fraction, 1e-9)
 
-    print(json.dumps({
-        "profile": args.profile,
-        "shift": args.shift,
-        "steps_per_shift": n_steps,
-        "single_shift_s": single,
-        "realtime_factor": 1.0 / single,
-        "batch_size": args.batch,
-        "batch_s": batch_s,
-        "batch_shifts_per_s": args.batch / batch_s,
-        "scipy_shift_s": scipy_s,
-        "scipy_completed_fraction": fraction,
-        "scipy_nfev": nfev,
-        "scipy_ratio": scipy_s / single,
-        "sync_time_s": float(metrics["sync_time_s"]),
-    }))
+    print(
+        json.dumps(
+            {
+                "profile": args.profile,
+                "shift": args.shift,
+                "steps_per_shift": n_steps,
+                "single_shift_s": single,
+                "realtime_factor": 1.0 / single,
+                "batch_size": args.batch,
+                "batch_s": batch_s,
+                "batch_shifts_per_s": args.batch / batch_s,
+                "scipy_shift_s": scipy_s,
+                "scipy_completed_fraction": fraction,
+                "scipy_nfev": nfev,
+                "scipy_ratio": scipy_s / single,
+                "sync_time_s": float(metrics["sync_time_s"]),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
