@@ -14,7 +14,10 @@
    loop sends the force only (`DriveMode.FORCE`). The virtual actuator's plant and drive law run in this
    process with commands through the rig's `OutputStage`, ticked every 1 ms with the state of that instant:
    no CAN transport and no scheduling jitter, so the force-only case is its best case and the ratio is a
-   lower bound. Sustained oscillation: over the last 0.5 s of 1.5 s the knob moves more than 0.2 mm peak to
+   lower bound. The shift axis runs without the drive's force loop (`force_loop_gain` 0: the lever's own
+   0.5 kg, as a drive without a load-cell loop renders it): with the loop the lever's mass and friction
+   appear divided by ten, and an undamped stop on such a light knob never settles in either mode, so the
+   comparison would say nothing about the command path. Sustained oscillation: over the last 0.5 s of 1.5 s the knob moves more than 0.2 mm peak to
    peak or leaves the stop. Found by bisection in log stiffness between the stable and the unstable end of
    a grid up to the protocol's 327675 N/m.
 
@@ -25,6 +28,7 @@ Goals (issue 5): physical tick p99 <= 150 us; lateness p99 <= 1.5 x the bare loo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -51,10 +55,11 @@ def end_stop_trace(stiffness: float, mode: DriveMode, damping: float = 0.0) -> n
     """Knob position (n,) every 1 ms while the hand pushes into an end stop rendered at 1 kHz."""
     import can
 
-    from runtime.virtual_actuator import VirtualActuator, VirtualActuatorConfig
+    from runtime.virtual_actuator import SELECT_PLANT, SHIFT_PLANT, VirtualActuator, VirtualActuatorConfig
 
     with can.Bus(interface="virtual", channel="end-stop-benchmark") as bus:
-        va = VirtualActuator(VirtualActuatorConfig(initial_position_m=(WALL_M - 0.005, 0.0)), bus)
+        plant = (dataclasses.replace(SHIFT_PLANT, force_loop_gain=0.0), SELECT_PLANT)
+        va = VirtualActuator(VirtualActuatorConfig(axes=plant, initial_position_m=(WALL_M - 0.005, 0.0)), bus)
         va.state = DriveStatus.ENABLED
         va.mode = mode
         va.hand_force = (PUSH_N, 0.0)
