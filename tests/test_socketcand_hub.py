@@ -116,8 +116,12 @@ def test_open_bus_retries_a_handshake_that_read_frames_with_its_ok() -> None:
         while len(handshakes) < 2:
             conn, _ = listener.accept()
             with conn:
-                conn.sendall(b"< hi >")
-                if not conn.recv(64):  # the probe connection of open_bus closes at once
+                conn.settimeout(RECV_TIMEOUT_S)
+                try:
+                    conn.sendall(b"< hi >")
+                    if not conn.recv(64):  # the probe connection of open_bus closes at once
+                        continue
+                except OSError:  # ... possibly before the greeting was sent (reset)
                     continue
                 conn.sendall(b"< ok >")
                 conn.recv(64)
