@@ -62,8 +62,18 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
     from author.fit.simulation import simulate_phases
     from physics.simulate import _setup_arrays, default_maneuver, sim_input
 
-    code = _cli([str(profile_file), "--sensitivity", "--params", ",".join(SENS_PARAMS), "--duration", str(SENS_S),
-                 "--json", "--no-progress"])
+    code = _cli(
+        [
+            str(profile_file),
+            "--sensitivity",
+            "--params",
+            ",".join(SENS_PARAMS),
+            "--duration",
+            str(SENS_S),
+            "--json",
+            "--no-progress",
+        ]
+    )
     assert code == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     table = {(r["metric"], r["parameter"]): r for r in rows}
@@ -75,8 +85,9 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
     def metrics(name, scale):
         p = dict(sim.params)
         p[name] = sim.params[name] * scale
-        _, m = simulate_phases(sim.kind, p, sim.gate, sim.operating, _setup_arrays(sim.setup), man, phase, n, sim.dt,
-                               False)
+        _, m = simulate_phases(
+            sim.kind, p, sim.gate, sim.operating, _setup_arrays(sim.setup), man, phase, n, sim.dt, False
+        )
         return {k: float(v[0]) for k, v in m.items()}
 
     h = 1e-6
@@ -101,8 +112,9 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
 
 def test_monte_carlo_over_phase_and_tolerances(profile_file, tmp_path, capsys):
     out = tmp_path / "mc.csv"
-    code = _cli([str(profile_file), "--monte-carlo", "6", "--tolerance", "sync.cone_mu=0.1", "--duration",
-                 str(MC_S), "--seed", "3", "--out", str(out), "--json", "--no-progress"])
+    study = [str(profile_file), "--monte-carlo", "6", "--tolerance", "sync.cone_mu=0.1", "--duration", str(MC_S),
+             "--seed", "3", "--json", "--no-progress"]  # fmt: skip
+    code = _cli([*study, "--out", str(out)])
     assert code == 0
     result = json.loads(capsys.readouterr().out)
     assert result["runs"] == 6
@@ -116,22 +128,34 @@ def test_monte_carlo_over_phase_and_tolerances(profile_file, tmp_path, capsys):
     assert np.all((mu >= 0.09) & (mu <= 0.11)) and np.ptp(mu) > 0
     assert np.all((phase >= 0) & (phase <= 1)) and np.ptp(phase) > 0.2
     # Seeded: the same study gives the same numbers.
-    _cli([str(profile_file), "--monte-carlo", "6", "--tolerance", "sync.cone_mu=0.1", "--duration", str(MC_S),
-          "--seed", "3", "--json", "--no-progress"])
+    _cli(study)
     assert json.loads(capsys.readouterr().out)["distribution"] == result["distribution"]
 
 
 def test_sweep_writes_one_row_per_point_and_sync_time_falls_with_cone_friction(profile_file, tmp_path):
     out = tmp_path / "sweep.csv"
-    code = _cli([str(profile_file), "--sweep", "sync.cone_mu=0.08:0.12:3", "--sweep",
-                 "operating.shift_speed=250:350:2", "--duration", str(MC_S), "--out", str(out), "--no-progress"])
+    code = _cli(
+        [
+            str(profile_file),
+            "--sweep",
+            "sync.cone_mu=0.08:0.12:3",
+            "--sweep",
+            "operating.shift_speed=250:350:2",
+            "--duration",
+            str(MC_S),
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     with out.open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 6
     assert sorted({round(float(r["sync.cone_mu"]), 9) for r in rows}) == pytest.approx([0.08, 0.10, 0.12])
-    at_250 = sorted((float(r["sync.cone_mu"]), float(r["sync_time_s"])) for r in rows
-                    if float(r["operating.shift_speed"]) == 250.0)
+    at_250 = sorted(
+        (float(r["sync.cone_mu"]), float(r["sync_time_s"])) for r in rows if float(r["operating.shift_speed"]) == 250.0
+    )
     times = [t for _, t in at_250]
     assert times[0] > times[1] > times[2] > 0
 

@@ -530,6 +530,38 @@ def test_a_running_fit_leaves_sliders_and_plots_responsive(client):
     assert "linkage.ratio" in session.state.edited()
 
 
+def test_a_behavioural_profile_edits_and_its_sensitivity_study_can_be_stopped(client):
+    """Open a behavioural library profile: its own parameter layout, a slider that changes its force curve and
+    sync metrics; then a sensitivity study started on it shows progress and Stop ends it."""
+    page, session = client
+    wait_drawn(page, session)
+    tab(page, "Profile")
+    choose(page, "library", "crisp-sport")
+    page.get_by_role("button", name="Open library profile").click()
+    until(page, lambda: session.state.profile.kind == "behavioural", "the behavioural profile opened")
+    wait_drawn(page, session)
+    before_plot = page.evaluate(JS_PLOT_SIGNATURE, "Force over knob travel")
+    before = metric(page, "sync_impulse_Ns")
+    tab(page, "Parameters")
+    open_folder(page, "Sync")
+    move_slider(page, "sync impulse [N s]", 0.8)
+    until(page, lambda: session.state.profile.parameters["sync.impulse"] > 20.0, "the edited impulse")
+    wait_drawn(page, session, UI_S)
+    page.wait_for_function(
+        "([sig, title]) => (" + JS_PLOT_SIGNATURE + ")(title) !== sig", arg=[before_plot, "Force over knob travel"]
+    )
+    assert float(metric(page, "sync_impulse_Ns")) > float(before)  # the hand now delivers a larger impulse
+    screenshot(page, "behavioural_slider")
+    tab(page, "Fit")
+    open_folder(page, "Sensitivity study")
+    page.get_by_role("button", name="Compute sensitivities").click()
+    until(page, lambda: session.fit_panel.running, "the study started")
+    page.get_by_role("button", name="Stop study").click()
+    page.locator(".sf-study-status", has_text="study stopped").wait_for(timeout=FIRST_RESULT_S * 1000)
+    until(page, lambda: not session.fit_panel.running, "the study thread ended")
+    screenshot(page, "study_stopped")
+
+
 def test_compare_shows_two_profiles_side_by_side(client):
     page, session = client
     wait_drawn(page, session)

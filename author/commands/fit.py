@@ -14,40 +14,71 @@ import sys
 
 from profiles.errors import UserError
 
-FIT_MANEUVER_HELP = ("robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "
-                     "motion; default for trace targets)")
+FIT_MANEUVER_HELP = (
+    "robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "
+    "motion; default for trace targets)"
+)
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(name, help="fit a profile's parameters to target shifts", description=__doc__)
-    p.add_argument("targets", nargs="+", metavar="TARGET",
-                   help="a CSV or MF4 trace, or a profile (file or library name); SOURCE@operating.NAME=VALUE sets "
-                        "an operating value for that target's shift")
+    p.add_argument(
+        "targets",
+        nargs="+",
+        metavar="TARGET",
+        help="a CSV or MF4 trace, or a profile (file or library name); SOURCE@operating.NAME=VALUE sets "
+        "an operating value for that target's shift",
+    )
     p.add_argument("--start", required=True, metavar="PROFILE", help="the profile whose parameters are fitted")
-    p.add_argument("--free", metavar="NAME,NAME...",
-                   help="parameters to fit (default: a set that one shift's knob force identifies; see "
-                        "author/fit/transforms.py DEFAULT_FREE)")
+    p.add_argument(
+        "--free",
+        metavar="NAME,NAME...",
+        help="parameters to fit (default: a set that one shift's knob force identifies; see "
+        "author/fit/transforms.py DEFAULT_FREE)",
+    )
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a value of the start profile first")
     p.add_argument("--shift", help="shift A-B simulated for every target (default: the start profile's)")
     p.add_argument("--maneuver", help=FIT_MANEUVER_HELP)
     p.add_argument("--push-force", type=float, default=80.0, metavar="N", help="knob force of --maneuver force, N")
     p.add_argument("--phases", type=int, metavar="N", help="average the loss over N initial tooth phases (vmapped)")
     p.add_argument("--weights", metavar="W,W...", help="weight of each target in the joint loss (default 1 each)")
-    p.add_argument("--terms", metavar="TERM=W,...",
-                   help="loss terms and weights: time, travel, impulse, work, and smooth metrics such as "
-                        "peak_sync_force_N, sync_time_s, second_load_N (default time=1,travel=1)")
+    p.add_argument(
+        "--terms",
+        metavar="TERM=W,...",
+        help="loss terms and weights: time, travel, impulse, work, and smooth metrics such as "
+        "peak_sync_force_N, sync_time_s, second_load_N (default time=1,travel=1)",
+    )
+    p.add_argument(
+        "--refine",
+        metavar="TERM=W,...",
+        help="a last stage with other weights of the --terms (e.g. time=1 after time=1,travel=1: the "
+        "force over travel widens the basin of a far-off start, time alone is smooth at the optimum "
+        "and gives the best-founded standard errors)",
+    )
     p.add_argument("--huber", type=float, metavar="N", help="Huber loss with this threshold (N) for measured outliers")
-    p.add_argument("--channels", metavar="ROLE=NAME,...",
-                   help="MF4 channel names: position=..., force=... [input_speed=..., vehicle_speed=...] "
-                        "(default position=x_m,force=load_x_N, the rig recorder's)")
-    p.add_argument("--duration", type=float, metavar="S",
-                   help="simulated time per shift, s (default 0.7, or a trace's length)")
+    p.add_argument(
+        "--channels",
+        metavar="ROLE=NAME,...",
+        help="MF4 channel names: position=..., force=... [input_speed=..., vehicle_speed=...] "
+        "(default position=x_m,force=load_x_N, the rig recorder's)",
+    )
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="simulated time per shift, s (default 0.7, or a trace's length)"
+    )
     p.add_argument("--max-iterations", type=int, default=50, metavar="N", help="optimiser steps (default 50)")
-    p.add_argument("--max-step", type=float, default=2.0, metavar="Z",
-                   help="trust region of one step in the optimiser's variables (logits of the position in each "
-                        "range; default 2); smaller keeps a far-off start (feel to design) near its basin")
-    p.add_argument("--no-align", action="store_true",
-                   help="skip the first stage that matches the smooth metrics of profile targets")
+    p.add_argument(
+        "--max-step",
+        type=float,
+        default=2.0,
+        metavar="Z",
+        help="trust region of one step in the optimiser's variables (logits of the position in each "
+        "range; default 2); smaller keeps a far-off start (feel to design) near its basin",
+    )
+    p.add_argument(
+        "--no-align",
+        action="store_true",
+        help="skip the first stage that matches the smooth metrics of profile targets",
+    )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -81,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
     from author.fit.loss import parse_terms
 
     terms = parse_terms(args.terms)
+    refine = None if args.refine is None else parse_terms(args.refine)
+    extra = [k for k, w in (refine or {}).items() if w > 0 and terms.get(k, 0.0) <= 0]
+    if extra:
+        raise UserError(f"--refine {extra[0]}: only terms of --terms can be reweighted ({', '.join(terms)})")
     targets = parse_targets(args.targets, args.weights, args.channels)
 
     import numpy as np
@@ -91,12 +126,30 @@ def run(args: argparse.Namespace) -> int:
     from physics.simulate import phase_grid
 
     phases = phase_grid(args.phases) if args.phases else None
-    problem = build_problem(start, targets, free, shift=args.shift, maneuver=args.maneuver,
-                            push_force=args.push_force, phases=phases, duration_s=args.duration, terms=terms,
-                            huber_N=args.huber)
+    problem = build_problem(
+        start,
+        targets,
+        free,
+        shift=args.shift,
+        maneuver=args.maneuver,
+        push_force=args.push_force,
+        phases=phases,
+        duration_s=args.duration,
+        terms=terms,
+        huber_N=args.huber,
+    )
     align = None if args.no_align else alignment_problem(problem)
-    result = run_fit(problem, max_iterations=args.max_iterations, progress=not args.no_progress, align=align,
-                     max_step=args.max_step)
+    stages = [align] if align is not None else []
+    if refine is not None:
+        stages.append(problem)
+        problem = problem.with_terms(refine)
+    result = run_fit(
+        problem,
+        max_iterations=args.max_iterations,
+        progress=not args.no_progress,
+        stages=stages,
+        max_step=args.max_step,
+    )
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())
     fit_sims = start_sims = None

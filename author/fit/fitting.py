@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,13 +35,25 @@ class FitResult:
         return (self.lm.residual_evaluations + self.lm.jacobian_evaluations) * self.problem.shifts_per_evaluation
 
 
-def _merge(pre: LMResult, lm: LMResult, initial: float) -> LMResult:
-    """One record of a two-stage fit: iterations and evaluations summed, the main stage's loss from `initial`."""
-    history = [(it, loss, lam) for it, loss, lam in lm.history]
-    return LMResult(lm.z, lm.loss, initial, pre.iterations + lm.iterations,
-                    pre.residual_evaluations + lm.residual_evaluations + 1,
-                    pre.jacobian_evaluations + lm.jacobian_evaluations, lm.stop_reason, pre.interrupted or lm.interrupted,
-                    lm.residuals, lm.jacobian, history, alignment_iterations=pre.iterations)
+def _merge(stages: list[LMResult], lm: LMResult, initial: float) -> LMResult:
+    """One record of a fit in stages: iterations and evaluations summed, the last stage's loss from `initial`
+    (the last stage's loss at the start point), its history numbered on from the earlier stages'."""
+    before = sum(s.iterations for s in stages)
+    history = [(it + before, loss, lam) for it, loss, lam in lm.history]
+    return LMResult(
+        lm.z,
+        lm.loss,
+        initial,
+        before + lm.iterations,
+        sum(s.residual_evaluations for s in stages) + lm.residual_evaluations + 1,
+        sum(s.jacobian_evaluations for s in stages) + lm.jacobian_evaluations,
+        lm.stop_reason,
+        any(s.interrupted for s in stages) or lm.interrupted,
+        lm.residuals,
+        lm.jacobian,
+        history,
+        stage_iterations=tuple(s.iterations for s in stages),
+    )
 
 
 def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.ndarray], note: str = "") -> Profile:
@@ -55,15 +67,20 @@ def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.nda
     return profile.renamed(f"{start.id}-fit"[:64], f"{start.name} (fitted)", text[:500])
 
 
-def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: bool, desc: str,
-              **options) -> LMResult:
+def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: bool, desc: str, **options) -> LMResult:
     bar = None
     on_iteration = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=max_iterations, desc=desc, unit="step", file=sys.stderr, leave=False,
-                   bar_format="{desc} {n_fmt}/{total_fmt} steps |{bar}| {elapsed} {postfix}")
+        bar = tqdm(
+            total=max_iterations,
+            desc=desc,
+            unit="step",
+            file=sys.stderr,
+            leave=False,
+            bar_format="{desc} {n_fmt}/{total_fmt} steps |{bar}| {elapsed} {postfix}",
+        )
         bar.set_postfix_str("compiling the simulation and its Jacobian")
 
         def on_iteration(it: int, loss: float, lam: float) -> None:
@@ -71,36 +88,54 @@ def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: b
             bar.set_postfix_str(f"loss {loss:.6g}, damping {lam:.2g}")
 
     try:
-        return levenberg_marquardt(problem.residuals, problem.residuals_and_jacobian, z0,
-                                   max_iterations=max_iterations, on_iteration=on_iteration, **options)
+        return levenberg_marquardt(
+            problem.residuals,
+            problem.residuals_and_jacobian,
+            z0,
+            max_iterations=max_iterations,
+            on_iteration=on_iteration,
+            **options,
+        )
     finally:
         if bar is not None:
             bar.close()
 
 
-def run_fit(problem: Problem, *, max_iterations: int = 50, progress: bool = True,
-            align: Problem | None = None, **options) -> FitResult:
+def run_fit(
+    problem: Problem, *, max_iterations: int = 50, progress: bool = True, stages: Sequence[Problem] = (), **options
+) -> FitResult:
     """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
 
     `options` go to `optimizer.levenberg_marquardt` (`max_step`, `damping`, tolerances).
-    `align`: an optional first stage on the same free parameters (`loss.alignment_problem`: the smooth metrics
-    only), whose result starts the main fit. Far from the target, force curves whose features (blocking, end of
-    travel) stand at other times and places give a loss with many local minima; the metrics say directly where
-    and how strong each feature is, so matching them first brings the features into register.
+    `stages`: problems on the same free parameters minimised in turn (each from where the one before ended,
+    up to `max_iterations` steps each) before `problem` itself: a continuation from a loss with a wide basin
+    to the one that is wanted. Two kinds are built in:
+
+    - `loss.alignment_problem`: the smooth metrics of profile targets only. Far from the target, force curves
+      whose features (blocking, end of travel) stand at other times and places give a loss with many local
+      minima; the metrics say directly where and how strong each feature is, so matching them first brings the
+      features into register;
+    - `Problem.with_terms`: the same residuals with other weights (no new compilation), e.g. time and travel
+      first (the force over travel does not care when a feature comes, only where), then time alone, which is
+      smooth at the optimum and gives the best-founded standard errors.
     """
     z0 = problem.transform.to_z(problem.start.all_values())
     t0 = time.perf_counter()
-    z_start, pre = z0, None
-    if align is not None:
-        pre = _optimise(align, z0, max_iterations, progress, "align", **options)
+    z_start, done = z0, []
+    for k, stage in enumerate(stages):
+        pre = _optimise(stage, z_start, max_iterations, progress, f"stage {k + 1}", **options)
+        done.append(pre)
         z_start = pre.z
-    lm = _optimise(problem, z_start, max_iterations, progress, "fit", **options) if not (pre and pre.interrupted) else None
-    if lm is None:  # interrupted while aligning: the aligned point is the best so far
-        r = problem.residuals(pre.z)
-        lm = LMResult(pre.z, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)
-    if pre is not None:
+        if pre.interrupted:
+            break
+    if done and done[-1].interrupted:  # interrupted in a stage: its best point is the best so far
+        r = problem.residuals(z_start)
+        lm = LMResult(z_start, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)
+    else:
+        lm = _optimise(problem, z_start, max_iterations, progress, "fit", **options)
+    if done:
         r0 = problem.residuals(z0)
-        lm = _merge(pre, lm, float(r0 @ r0))
+        lm = _merge(done, lm, float(r0 @ r0))
     seconds = time.perf_counter() - t0
     if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
         r, jac = problem.residuals_and_jacobian(lm.z)

@@ -2,8 +2,10 @@
 
 For every target t (weight w_t, sum W) and tooth phase p (P of them), with term weights c (`--terms`):
 
-- **time**: the knob force every `TIME_STEP_S` (1 ms) minus the target's at the same time, each weighted
-  `sqrt(w_t / W * c_time / (P m))` for m samples;
+- **time**: the mean knob force over each `TIME_STEP_S` (1 ms) minus the target's over the same time, each
+  weighted `sqrt(w_t / W * c_time / (P m))` for m windows. The window mean (rather than every tenth sample)
+  keeps the chatter of an impact (backlash taken up, a contact closing) from aliasing into the residuals,
+  where it would make them jump with the parameters;
 - **travel**: the knob force where the knob first reaches each of `TRAVEL_POINTS` positions spread over the
   target's travel (`physics.smooth_metrics.force_at_travel`) minus the target's, weighted
   `sqrt(w_t / W * c_travel / (P K))`;
@@ -47,7 +49,7 @@ from physics.smooth_metrics import SMOOTH_METRIC_KEYS, force_at_travel
 from profiles import Profile
 from profiles.errors import UserError
 
-from .simulation import columns_metrics, phase_columns, simulate_phases
+from .simulation import JACOBIAN_COMPILER_OPTIONS, columns_metrics, phase_columns, simulate_phases
 from .targets import Target, resample
 from .transforms import FreeParam, Transform
 
@@ -68,8 +70,14 @@ METRIC_UNITS = {
     "end_position_m": 1.0e-3,
 }
 # The first stage of a fit to profile targets (`fitting.run_fit`): where and how strong the features are.
-ALIGN_TERMS = {"sync_position_m": 1.0, "end_position_m": 1.0, "peak_sync_force_N": 1.0, "sync_impulse_Ns": 1.0,
-               "sync_time_s": 1.0, "detent_out_peak_N": 1.0}
+ALIGN_TERMS = {
+    "sync_position_m": 1.0,
+    "end_position_m": 1.0,
+    "peak_sync_force_N": 1.0,
+    "sync_impulse_Ns": 1.0,
+    "sync_time_s": 1.0,
+    "detent_out_peak_N": 1.0,
+}
 FORCE_TERMS = ("time", "travel", "impulse", "work")
 IMPULSE_TIME_S = 0.1
 WORK_TRAVEL_M = 0.01
@@ -136,6 +144,12 @@ def _huber(d, delta):
     return jnp.where(jnp.abs(d) <= delta, d, jnp.sign(d) * jnp.sqrt(inner))
 
 
+def window_mean(force, stride: int):
+    """Means of `force` (..., n) over consecutive windows of `stride` samples: (..., n // stride)."""
+    k = force.shape[-1] // stride
+    return force[..., : k * stride].reshape(*force.shape[:-1], k, stride).mean(axis=-1)
+
+
 def _work(force, grid):
     """Cumulative work along the travel grid (trapezoids of the force at first crossing): (..., K) N m."""
     dx = grid[1:] - grid[:-1]
@@ -154,16 +168,21 @@ def _candidate(theta, layout: Layout, td):
     return params, gate
 
 
+def _simulation_args(tl, td, params, gate) -> tuple:
+    """The arguments of `phase_columns` and `simulate_phases` for one target (layout `tl`, data `td`)."""
+    return (tl.kind, params, gate, td["operating"], td["setup"], td["maneuver"], td["phases"], tl.n_steps, td["dt"],
+            tl.position)  # fmt: skip
+
+
 def residuals(z, data, layout: Layout):
     """The residual vector (see the module docstring) at unbounded variables z (n,)."""
     theta = _theta(z, data)
     parts = []
     for tl, td in zip(layout.targets, data["targets"], strict=True):
         params, gate = _candidate(theta, layout, td)
-        cols = phase_columns(tl.kind, params, gate, td["operating"], td["setup"], td["maneuver"], td["phases"],
-                             tl.n_steps, td["dt"], tl.position)
+        cols = phase_columns(*_simulation_args(tl, td, params, gate))
         if tl.time:
-            d = cols["force"][:, :: tl.stride] - td["time_target"]
+            d = window_mean(cols["force"], tl.stride) - td["time_target"]
             parts.append((_huber(d, td["huber"]) if layout.huber else d) * td["time_w"])
         if tl.impulse:
             impulse = jnp.cumsum(cols["force"], axis=-1)[:, :: tl.stride] * td["dt"]
@@ -188,9 +207,10 @@ def residuals_jit(z, data, layout: Layout):
     return residuals(z, data, layout)
 
 
-@partial(jax.jit, static_argnames=("layout",))
+@partial(jax.jit, static_argnames=("layout",), compiler_options=JACOBIAN_COMPILER_OPTIONS)
 def residuals_and_jacobian(z, data, layout: Layout):
-    """`(r, J)`: the residuals (m,) and their Jacobian (m, n) with respect to z, in one forward-mode pass."""
+    """`(r, J)`: the residuals (m,) and their Jacobian (m, n) with respect to z, in one forward-mode pass (the n
+    tangents ride along the simulation's single loop)."""
 
     def both(v):
         r = residuals(v, data, layout)
@@ -257,14 +277,43 @@ class Problem:
         """Free parameter values by name at z."""
         return {k: np.asarray(v, np.float64) for k, v in self.transform.values(np.asarray(z)).items()}
 
+    def with_terms(self, terms: dict[str, float]) -> Problem:
+        """The same problem (same layout: no new compilation) with other weights of its terms (`parse_terms`).
+
+        A term may be set to 0 (its residuals stay in the vector, weighted 0) but not added: the layout fixes
+        which terms are computed. A stage of a fit (`fitting.run_fit`), e.g. time and travel from a far-off
+        start, then time alone near the optimum.
+        """
+        unknown = [k for k, w in terms.items() if w > 0 and self.terms.get(k, 0.0) <= 0]
+        if unknown:
+            raise LossError(f"term {unknown[0]} is not part of this fit's loss (terms: {', '.join(self.terms)})")
+        if not any(terms.get(k, 0.0) > 0 for k in self.terms):
+            raise LossError("every term weight is 0")
+
+        def factor(name: str) -> float:
+            return math.sqrt(terms.get(name, 0.0) / self.terms[name])
+
+        targets = []
+        for tl, td in zip(self.layout.targets, self.data["targets"], strict=True):
+            d = dict(td)
+            for term, present in (("time", tl.time), ("impulse", tl.impulse), ("travel", tl.travel), ("work", tl.work)):
+                if present:
+                    d[f"{term}_w"] = td[f"{term}_w"] * factor(term)
+            if tl.metrics:
+                d["metric_w"] = td["metric_w"] * jnp.asarray([factor(k) for k in tl.metrics])
+            targets.append(d)
+        kept = {k: terms.get(k, 0.0) for k in self.terms}
+        return Problem(
+            self.layout, {**self.data, "targets": tuple(targets)}, self.transform, self.start, self.setups, kept
+        )
+
     def simulate(self, z: np.ndarray) -> list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
         """The fitted profile's traces and smooth metrics for every target at z: [(columns (P, n), metrics (P,))]."""
         theta = _theta(jnp.asarray(z), self.data)
         out = []
         for tl, td in zip(self.layout.targets, self.data["targets"], strict=True):
             params, gate = _candidate(theta, self.layout, td)
-            cols, metrics = simulate_phases(tl.kind, params, gate, td["operating"], td["setup"], td["maneuver"],
-                                            td["phases"], tl.n_steps, td["dt"], tl.position)
+            cols, metrics = simulate_phases(*_simulation_args(tl, td, params, gate))
             out.append(({k: np.asarray(v) for k, v in cols.items()}, {k: np.asarray(v) for k, v in metrics.items()}))
         return out
 
@@ -333,8 +382,10 @@ def build_problem(
     data_targets, layouts, setups = [], [], []
     for target in targets:
         if metric_terms and not target.is_profile:
-            raise LossError(f"--terms {metric_terms[0]}: target {target.label} is a trace; metric terms need a "
-                            f"profile target (a trace has no synchronizer signals)")
+            raise LossError(
+                f"--terms {metric_terms[0]}: target {target.label} is a trace; metric terms need a "
+                f"profile target (a trace has no synchronizer signals)"
+            )
         operating = {**_trace_operating(target, shift_from), **target.operating}
         candidate = start.with_values(operating, f"target {target.label}") if operating else start
         sim = sim_input(candidate, shift)
@@ -346,19 +397,34 @@ def build_problem(
             if duration_s is not None:
                 n_steps = min(n_steps, int(round(duration_s / sim.dt)))
         else:
-            n_steps = int(round((duration_s or (target.trace["time_s"][-1] if target.trace else DEFAULT_DURATION_S))
-                                / sim.dt))
+            n_steps = int(
+                round((duration_s or (target.trace["time_s"][-1] if target.trace else DEFAULT_DURATION_S)) / sim.dt)
+            )
         if n_steps < 20:
             raise LossError(f"target {target.label}: {n_steps} model steps are too few for a fit")
-        cand_phases = np.asarray(phases if phases is not None else [float(candidate.operating["operating.tooth_phase"])])
+        cand_phases = np.asarray(
+            phases if phases is not None else [float(candidate.operating["operating.tooth_phase"])]
+        )
         stride = max(1, int(round(TIME_STEP_S / sim.dt)))
 
         if target.is_profile:
-            t_phases = np.asarray(phases if phases is not None else [float(target.profile.operating["operating.tooth_phase"])])
+            t_phases = np.asarray(
+                phases if phases is not None else [float(target.profile.operating["operating.tooth_phase"])]
+            )
             t_steps = int(round(n_steps * sim.dt / tsim.dt))
             t_man = _position_arrays(man, tsim.dt, 0) if position else man
-            cols, tm = simulate_phases(tsim.kind, tsim.params, tsim.gate, tsim.operating, _setup_arrays(tsim.setup),
-                                       t_man, jnp.asarray(t_phases), t_steps, tsim.dt, position)
+            cols, tm = simulate_phases(
+                tsim.kind,
+                tsim.params,
+                tsim.gate,
+                tsim.operating,
+                _setup_arrays(tsim.setup),
+                t_man,
+                jnp.asarray(t_phases),
+                t_steps,
+                tsim.dt,
+                position,
+            )
             cols = {k: np.asarray(v) for k, v in cols.items()}
             t_time = tsim.dt * np.arange(t_steps)
             columns = {"time_s": t_time, **cols}
@@ -371,12 +437,18 @@ def build_problem(
         else:
             tr = resample(target.trace, sim.dt, n_steps * sim.dt)
             n_steps = min(n_steps, tr["time_s"].size)
-            columns = {"time_s": tr["time_s"][:n_steps], "x": tr["knob_position_m"][None, :n_steps],
-                       "force": tr["knob_force_N"][None, :n_steps]}
+            columns = {
+                "time_s": tr["time_s"][:n_steps],
+                "x": tr["knob_position_m"][None, :n_steps],
+                "force": tr["knob_force_N"][None, :n_steps],
+            }
             metrics = None
         man_data = _position_arrays(man, sim.dt, 0) if position else man
-        t_sample = sim.dt * np.arange(0, n_steps, stride)
-        time_target = np.stack([np.interp(t_sample, columns["time_s"], f) for f in columns["force"]])
+        t_sample = sim.dt * np.arange(0, n_steps - stride + 1, stride)
+        t_model = sim.dt * np.arange(n_steps)
+        time_target = window_mean(
+            np.stack([np.interp(t_model, columns["time_s"], f) for f in columns["force"]]), stride
+        )
         if time_target.shape[0] != len(cand_phases):
             time_target = np.repeat(time_target, len(cand_phases), axis=0)
         share = target.weight / total_w
@@ -396,8 +468,12 @@ def build_problem(
         impulse = terms.get("impulse", 0.0) > 0
         if impulse:
             t_full = sim.dt * np.arange(n_steps)
-            cum = np.stack([np.interp(t_full, columns["time_s"], np.cumsum(f) * (columns["time_s"][1] - columns["time_s"][0]))
-                            for f in columns["force"]])[:, ::stride]
+            cum = np.stack(
+                [
+                    np.interp(t_full, columns["time_s"], np.cumsum(f) * (columns["time_s"][1] - columns["time_s"][0]))
+                    for f in columns["force"]
+                ]
+            )[:, ::stride]
             if cum.shape[0] != n_ph:
                 cum = np.repeat(cum, n_ph, axis=0)
             td["impulse_target"] = jnp.asarray(cum)
@@ -409,17 +485,24 @@ def build_problem(
             lo = float(np.max(x[:, 0])) + TRAVEL_MARGIN_M
             hi = float(np.min(np.max(x, axis=1))) - TRAVEL_MARGIN_M
             if hi <= lo:
-                raise LossError(f"target {target.label}: the knob does not travel; drop the travel term (--terms time=1)")
+                raise LossError(
+                    f"target {target.label}: the knob does not travel; drop the travel term (--terms time=1)"
+                )
             grid = np.linspace(lo, hi, TRAVEL_POINTS)
-            at = np.asarray(jax.vmap(force_at_travel, in_axes=(0, 0, None))(jnp.asarray(x), jnp.asarray(columns["force"]),
-                                                                          jnp.asarray(grid)))
+            at = np.asarray(
+                jax.vmap(force_at_travel, in_axes=(0, 0, None))(
+                    jnp.asarray(x), jnp.asarray(columns["force"]), jnp.asarray(grid)
+                )
+            )
             if at.shape[0] != n_ph:
                 at = np.repeat(at, n_ph, axis=0)
             td["grid"] = jnp.asarray(grid)
             td["travel_target"] = jnp.asarray(at)
             td["travel_w"] = jnp.asarray(math.sqrt(share * terms.get("travel", 0.0) / (n_ph * TRAVEL_POINTS)))
             td["work_target"] = _work(jnp.asarray(at), jnp.asarray(grid))
-            td["work_w"] = jnp.asarray(math.sqrt(share * terms.get("work", 0.0) / (n_ph * TRAVEL_POINTS)) / WORK_TRAVEL_M)
+            td["work_w"] = jnp.asarray(
+                math.sqrt(share * terms.get("work", 0.0) / (n_ph * TRAVEL_POINTS)) / WORK_TRAVEL_M
+            )
         if metric_terms:
             mt = np.stack([metrics[k] for k in metric_terms], axis=-1)  # (P, M)
             unit = np.array([METRIC_UNITS[k] for k in metric_terms])
@@ -427,8 +510,11 @@ def build_problem(
             td["metric_target"] = jnp.asarray(np.where(np.isfinite(mt), mt, 0.0))
             td["metric_w"] = jnp.asarray(np.where(np.isfinite(mt), w, 0.0))
         data_targets.append(td)
-        layouts.append(TargetLayout(sim.kind, n_steps, position, stride, terms.get("time", 0.0) > 0, travel, impulse,
-                                    work, metric_terms))
+        layouts.append(
+            TargetLayout(
+                sim.kind, n_steps, position, stride, terms.get("time", 0.0) > 0, travel, impulse, work, metric_terms
+            )
+        )
         setups.append(TargetSetup(target, sim, man, cand_phases, n_steps, position, columns, metrics))
     kinds = {s.sim.kind for s in setups}
     assert kinds == {start.kind}
@@ -463,5 +549,11 @@ def alignment_problem(problem: Problem) -> Problem | None:
     if not setups:
         return None
     layout = Layout(problem.layout.free, tuple(layouts), False)
-    return Problem(layout, {**problem.data, "targets": tuple(data_targets)}, problem.transform, problem.start, setups,
-                   dict(ALIGN_TERMS))
+    return Problem(
+        layout,
+        {**problem.data, "targets": tuple(data_targets)},
+        problem.transform,
+        problem.start,
+        setups,
+        dict(ALIGN_TERMS),
+    )

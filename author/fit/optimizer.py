@@ -2,17 +2,22 @@
 
 Each iteration solves `(J^T J + lam D) step = -J^T r` (as the least-squares problem `[J; sqrt(lam D)] step =
 [-r; 0]`, which stays accurate when `J^T J` is ill-conditioned), with Marquardt's scaling `D` = the largest
-diagonal of `J^T J` seen so far (Moré), so the damping does not depend on the units of the variables. A step
-is taken when the loss falls by some part of what the linear model predicts; the damping then follows
-Nielsen's rule (`lam *= max(1/3, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth), which takes
-Gauss-Newton steps near a solution and gradient-like steps far from it. A step longer than `max_step` in z
-(a box trust region) is clipped component by component. A trial point whose simulation is not
-finite is a rejected step.
+diagonal of `J^T J` seen so far (Moré), raised to at least `isotropy` times its largest element. Marquardt's
+scaling (`isotropy` 0, the default) reaches far-off optima best (feel to design: isotropy 0.01 ended 10 times
+higher). Near the optimum, a variable the data barely see (one that acts only past the horizon, a flat valley)
+gets a long step from it, and the fit then crawls along the valley; isotropic damping (`isotropy` 1: the
+variables are unit-free logits, so one damping for all is sound) keeps that step short: measured on the
+benchmark's default set, 8 Jacobians to the loss scipy's trust region stops at instead of 28. A step is
+taken when the loss falls by some part of what the linear model predicts; the damping then follows Nielsen's
+rule (`lam *= max(1/3, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth), which takes Gauss-Newton
+steps near a solution and gradient-like steps far from it. A step longer than `max_step` in z (a box trust
+region) is clipped component by component. A trial point whose simulation is not finite is a rejected step.
 
-Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, the step is
-below `xtol` of the variables' size, the gradient `|J^T r|_inf` is below `gtol` times the loss, the loss is 0,
-the damping passed `MAX_DAMPING` (no step lowers the loss), or `max_iterations` steps were tried. Ctrl-C
-stops the loop and returns the best point so far (`interrupted` True).
+Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, a step (taken
+or not, as in scipy's `least_squares`) is below `xtol` of the variables' size, the gradient `|J^T r|_inf` is
+below `gtol` times the loss, the loss is 0, the damping passed `MAX_DAMPING` (no step lowers the loss), or
+`max_iterations` steps were tried. Ctrl-C stops the loop and returns the best point so far (`interrupted`
+True).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 
 MAX_DAMPING = 1.0e16
 MIN_GAIN = 1.0e-4
+ISOTROPY = 0.0
 
 
 @dataclass
@@ -41,7 +47,7 @@ class LMResult:
     residuals: np.ndarray
     jacobian: np.ndarray | None  # at z; None when interrupted before it was computed
     history: list[tuple[int, float, float]] = field(default_factory=list)
-    alignment_iterations: int = 0  # of `iterations`, those of an alignment stage before this fit (fitting.run_fit)
+    stage_iterations: tuple[int, ...] = ()  # of `iterations`, those of each stage before this fit (fitting.run_fit)
 
 
 def _damped_step(jac: np.ndarray, r: np.ndarray, lam: float, scale: np.ndarray) -> np.ndarray:
@@ -66,6 +72,7 @@ def levenberg_marquardt(
     gtol: float = 1.0e-10,
     damping: float = 1.0e-3,
     max_step: float = 2.0,
+    isotropy: float = ISOTROPY,
     on_iteration: Callable[[int, float, float], None] | None = None,
 ) -> LMResult:
     """Minimise `sum(residuals(z)**2)` from `z0` (n,).
@@ -83,6 +90,8 @@ def levenberg_marquardt(
       value from the middle of its range to 73 % of it, 2 to 88 %). Each component of a step is clipped to it,
       so a step never throws a poorly determined value against its bound (where the logit's slope vanishes and
       it would stay) while the well-determined ones take their full Gauss-Newton step.
+    - `isotropy`: the least damping of a variable relative to the most curved one's (`D` above): 0 gives
+      Marquardt's scaling, 1 isotropic damping.
     - `on_iteration(iteration, loss, damping)`: called after every tried step (a progress bar).
     """
     z = np.asarray(z0, np.float64).copy()
@@ -90,12 +99,13 @@ def levenberg_marquardt(
     n_res, n_jac = 0, 1
     loss = _loss(r)
     if not np.isfinite(loss):
-        return LMResult(z, loss, loss, 0, n_res, n_jac, "the start point does not simulate (non-finite force)", False,
-                        r, jac)
+        return LMResult(
+            z, loss, loss, 0, n_res, n_jac, "the start point does not simulate (non-finite force)", False, r, jac
+        )
     initial = loss
     history: list[tuple[int, float, float]] = []
     lam, grow = damping, 2.0
-    diag = np.zeros(z.size)
+    diag = np.zeros(z.size)  # the largest diagonal of J^T J seen so far
     reason = f"{max_iterations} iterations"
     interrupted = False
     it = 0
@@ -109,7 +119,7 @@ def levenberg_marquardt(
                 reason = "gradient below gtol"
                 break
             diag = np.maximum(diag, np.einsum("ij,ij->j", jac, jac))
-            scale = np.sqrt(np.where(diag > 0.0, diag, 1.0))
+            scale = np.sqrt(np.where(diag > 0.0, np.maximum(diag, isotropy * np.max(diag)), 1.0))
             it += 1
             step = np.clip(_damped_step(jac, r, lam, scale), -max_step, max_step)  # a box trust region in z
             predicted = loss - float(np.sum((r + jac @ step) ** 2))
@@ -118,9 +128,9 @@ def levenberg_marquardt(
             n_res += 1
             loss_new = _loss(r_new)
             gain = (loss - loss_new) / predicted if predicted > 0 else -1.0
+            small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(z) + xtol)
             if gain > MIN_GAIN and loss_new < loss:
                 decrease = loss - loss_new
-                small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(z) + xtol)
                 z, loss, r = z_new, loss_new, r_new
                 jac = None  # until the Jacobian at the new point is in (Ctrl-C may come first)
                 r, jac = residuals_and_jacobian(z)
@@ -142,6 +152,9 @@ def levenberg_marquardt(
                 history.append((it, loss, lam))
                 if on_iteration is not None:
                     on_iteration(it, loss, lam)
+                if small_step:
+                    reason = "step below xtol"
+                    break
                 if lam > MAX_DAMPING:
                     reason = "no step lowers the loss"
                     break

@@ -42,8 +42,16 @@ CORRELATION_WARN = 0.95
 RANK_RCOND = 1.0e-9
 REACH_REL = 0.1
 REACH_PHASE_N = 2.0
-PHASE_NAMES = {1: "leaving the old gear", 2: "neutral and free travel", 3: "pre-synchronization", 4: "blocking",
-               5: "ring turn-back", 6: "free fly", 7: "engagement", 8: "final travel and in gear"}
+PHASE_NAMES = {
+    1: "leaving the old gear",
+    2: "neutral and free travel",
+    3: "pre-synchronization",
+    4: "blocking",
+    5: "ring turn-back",
+    6: "free fly",
+    7: "engagement",
+    8: "final travel and in gear",
+}
 # Effects of the behavioural model with no counterpart in the physical one: (amplitude parameter, what it is,
 # whether the shift shows it).
 BEHAVIOURAL_ONLY = (
@@ -137,8 +145,10 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
             warnings.append(f"{label}: the target cannot identify it (the fit does not change in its direction)")
         elif rel > IDENT_REL:
             unidentified.append(label)
-            warnings.append(f"{label}: the target cannot identify it (with {noise_id:.2g} N of force noise its "
-                            f"standard error would be {rel:.0%} of its value)")
+            warnings.append(
+                f"{label}: the target cannot identify it (with {noise_id:.2g} N of force noise its "
+                f"standard error would be {rel:.0%} of its value)"
+            )
         span = tr.upper[i] - tr.lower[i]
         if theta[i] - tr.lower[i] < 1e-3 * span or tr.upper[i] - theta[i] < 1e-3 * span:
             side = "lower" if theta[i] - tr.lower[i] < 1e-3 * span else "upper"
@@ -147,8 +157,10 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     for i in range(n):
         for j in range(i + 1, n):
             if np.isfinite(corr[i, j]) and abs(corr[i, j]) > CORRELATION_WARN:
-                warnings.append(f"{labels[i]} and {labels[j]} are correlated (r = {corr[i, j]:+.3f}): the target "
-                                f"constrains a combination of them, not each")
+                warnings.append(
+                    f"{labels[i]} and {labels[j]} are correlated (r = {corr[i, j]:+.3f}): the target "
+                    f"constrains a combination of them, not each"
+                )
     params = []
     i = 0
     start_flat = tr.flatten(result.start_values)
@@ -158,8 +170,9 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
         def pick(v, sl=sl, scalar=not p.shape):
             return float(v[sl][0]) if scalar else [float(x) for x in v[sl]]
 
-        params.append(ParamReport(p.name, p.spec.unit, pick(start_flat), pick(theta), p.spec.lower, p.spec.upper,
-                                  pick(stderr)))
+        params.append(
+            ParamReport(p.name, p.spec.unit, pick(start_flat), pick(theta), p.spec.lower, p.spec.upper, pick(stderr))
+        )
         i += p.size
     analysis = Analysis(labels, params, stderr, corr, noise, warnings, unidentified)
     if fit_sims is not None:
@@ -182,8 +195,9 @@ def _reach(result: FitResult, analysis: Analysis, fit_sims, start_sims) -> None:
                     continue
                 unit = METRIC_UNITS[key]
                 if not math.isfinite(fit):
-                    analysis.out_of_reach.append(f"{setup.target.label}: {key}: target {target:.4g}, the fit has no "
-                                                 f"such event")
+                    analysis.out_of_reach.append(
+                        f"{setup.target.label}: {key}: target {target:.4g}, the fit has no such event"
+                    )
                 elif abs(fit - target) > max(REACH_REL * abs(target), 2.0 * unit):
                     analysis.out_of_reach.append(f"{setup.target.label}: {key}: target {target:.4g}, fit {fit:.4g}")
             phase = setup.columns.get("phase")
@@ -198,16 +212,20 @@ def _reach(result: FitResult, analysis: Analysis, fit_sims, start_sims) -> None:
                     err = float(np.sqrt(np.mean((f_fit[sel] - f_target[sel]) ** 2)))
                     ref = float(np.sqrt(np.mean(f_target[sel] ** 2)))
                     if err > max(REACH_PHASE_N, REACH_REL * ref):
-                        analysis.out_of_reach.append(f"{setup.target.label}: {name} (phase {code}): RMS force error "
-                                                     f"{err:.3g} N against a target of {ref:.3g} N RMS")
+                        analysis.out_of_reach.append(
+                            f"{setup.target.label}: {name} (phase {code}): RMS force error "
+                            f"{err:.3g} N against a target of {ref:.3g} N RMS"
+                        )
         analysis.metrics.append(entry)
         target_profile = setup.target.profile
         if target_profile is not None and target_profile.kind == "behavioural" and problem.start.kind == "physical":
             for name, what, shown in BEHAVIOURAL_ONLY:
                 amplitude = float(target_profile.parameters[name])
                 if amplitude > 0 and shown(target_profile.parameters):
-                    analysis.out_of_reach.append(f"{setup.target.label}: {what} ({name} = {amplitude:g} N): the "
-                                                 f"physical model has no such effect")
+                    analysis.out_of_reach.append(
+                        f"{setup.target.label}: {what} ({name} = {amplitude:g} N): the "
+                        f"physical model has no such effect"
+                    )
 
 
 def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
@@ -220,23 +238,33 @@ def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
             return [num(x) for x in v]
         return v if math.isfinite(v) else None
 
-    return _clean({
-        "initial_loss": lm.initial_loss,
-        "final_loss": lm.loss,
-        "iterations": lm.iterations,
-        "simulations": result.simulations,
-        "seconds": result.seconds,
-        "params": {p.name: {"start": p.start, "fitted": p.fitted, "lower": p.lower, "upper": p.upper,
-                            "stderr": num(p.stderr)} for p in analysis.params},
-        "stop_reason": lm.stop_reason,
-        "interrupted": lm.interrupted,
-        "residual_evaluations": lm.residual_evaluations,
-        "jacobian_evaluations": lm.jacobian_evaluations,
-        "noise_N": analysis.noise_N,
-        "warnings": analysis.warnings,
-        "unidentified": analysis.unidentified,
-        "out_of_reach": analysis.out_of_reach,
-    })
+    return _clean(
+        {
+            "initial_loss": lm.initial_loss,
+            "final_loss": lm.loss,
+            "iterations": lm.iterations,
+            "simulations": result.simulations,
+            "seconds": result.seconds,
+            "params": {
+                p.name: {
+                    "start": p.start,
+                    "fitted": p.fitted,
+                    "lower": p.lower,
+                    "upper": p.upper,
+                    "stderr": num(p.stderr),
+                }
+                for p in analysis.params
+            },
+            "stop_reason": lm.stop_reason,
+            "interrupted": lm.interrupted,
+            "residual_evaluations": lm.residual_evaluations,
+            "jacobian_evaluations": lm.jacobian_evaluations,
+            "noise_N": analysis.noise_N,
+            "warnings": analysis.warnings,
+            "unidentified": analysis.unidentified,
+            "out_of_reach": analysis.out_of_reach,
+        }
+    )
 
 
 def _fmt(v, unit: str) -> str:
@@ -264,8 +292,10 @@ def format_text(result: FitResult, analysis: Analysis) -> str:
             for k, (s, f, e) in enumerate(zip(p.start, p.fitted, p.stderr, strict=True)):
                 lines.append(f"    [{k}]{'':<28} {s:>12.6g} {f:>12.6g} {_fmt(e, ''):>10} {'':>10} {'':>10}")
         else:
-            lines.append(f"  {p.name:<34} {p.start:>12.6g} {p.fitted:>12.6g} {_fmt(p.stderr, ''):>10} "
-                         f"{p.lower:>10.4g} {p.upper:>10.4g}  {p.unit}")
+            lines.append(
+                f"  {p.name:<34} {p.start:>12.6g} {p.fitted:>12.6g} {_fmt(p.stderr, ''):>10} "
+                f"{p.lower:>10.4g} {p.upper:>10.4g}  {p.unit}"
+            )
     if analysis.warnings:
         lines += ["", "warnings:"] + [f"  - {w}" for w in analysis.warnings]
     if analysis.metrics and any(analysis.metrics):
@@ -289,8 +319,14 @@ def plot_overlay(result: FitResult, fit_sims, start_sims, path: str | Path) -> N
     import matplotlib.pyplot as plt
 
     setups = result.problem.setups
-    fig, axes = plt.subplots(len(setups), 2, figsize=(12, 4 * len(setups)), squeeze=False, constrained_layout=True,
-                             gridspec_kw={"width_ratios": (3, 2)})
+    fig, axes = plt.subplots(
+        len(setups),
+        2,
+        figsize=(12, 4 * len(setups)),
+        squeeze=False,
+        constrained_layout=True,
+        gridspec_kw={"width_ratios": (3, 2)},
+    )
     for k, setup in enumerate(setups):
         ax_t, ax_x = axes[k]
         t_fit = setup.sim.dt * np.arange(setup.n_steps) * 1e3
@@ -348,4 +384,3 @@ def _clean(v):
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
-

@@ -22,6 +22,12 @@ from physics.smooth_metrics import smooth_metrics
 
 COLUMNS = ("x", "force", "slip", "ring", "dog", "phase")
 _SIGNALS = {"slip": "slip_speed_rad_s", "ring": "ring_axial_force_N", "dog": "dog_axial_force_N", "phase": "phase"}
+# XLA's CPU compiler hands a matrix product with 8 or more columns to a library kernel (YNNPACK). Under n
+# tangents (a Jacobian: `jax.vmap` of `jax.jvp`) the model's gear selections (`pick @ ...` in physics/physical.py,
+# (2, 7) by (7,)) become (2, 7) by (7, n) products, and a loop whose body holds a library kernel runs kernel by
+# kernel instead of as one compiled function (physics/jaxconfig.py): measured 167 ms instead of 39 ms for the
+# Jacobian of n = 10 over 4600 steps. Without the library the products are compiled in line like the rest.
+JACOBIAN_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 def shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position):

@@ -36,7 +36,7 @@ from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 from profiles import Profile
 from profiles.errors import UserError
 
-from .simulation import columns_metrics, shift_columns
+from .simulation import JACOBIAN_COMPILER_OPTIONS, columns_metrics, shift_columns
 
 SENSITIVITY_CHUNK = 8
 BATCH = 32
@@ -61,7 +61,7 @@ def sensitivity_names(profile: Profile) -> list[str]:
     return [s.name for s in profile.param_set if s.fittable]
 
 
-@partial(jax.jit, static_argnames=("kind", "names", "n_steps", "position"))
+@partial(jax.jit, static_argnames=("kind", "names", "n_steps", "position"), compiler_options=JACOBIAN_COMPILER_OPTIONS)
 def _metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents):
     """Smooth metrics at scale 1 and their derivatives along each row of `tangents` (k, len(names))."""
 
@@ -101,21 +101,37 @@ class Sensitivity:
             for j in order:
                 value = np.asarray(profile.parameters[self.names[j]], np.float64)
                 scalar = value.shape == ()
-                out.append({
-                    "metric": metric,
-                    "metric_value": float(self.values[i]),
-                    "parameter": self.names[j],
-                    "value": float(value) if scalar else "table",
-                    # per unit of the parameter for a scalar; per unit scale of all knots for a table
-                    "derivative": float(self.scaled[i, j] / value) if scalar and value != 0 else float(self.scaled[i, j]),
-                    "elasticity": float(el[i, j]),
-                })
+                out.append(
+                    {
+                        "metric": metric,
+                        "metric_value": float(self.values[i]),
+                        "parameter": self.names[j],
+                        "value": float(value) if scalar else "table",
+                        # per unit of the parameter for a scalar; per unit scale of all knots for a table
+                        "derivative": float(self.scaled[i, j] / value)
+                        if scalar and value != 0
+                        else float(self.scaled[i, j]),
+                        "elasticity": float(el[i, j]),
+                    }
+                )
         return out
 
 
-def sensitivity(profile: Profile, sim: SimInput, maneuver, n_steps: int, position: bool, *,
-                names: Sequence[str] | None = None, progress: bool = True) -> Sensitivity:
-    """Derivatives of every smooth metric with respect to every parameter of `names` (default: all fittable)."""
+def sensitivity(
+    profile: Profile,
+    sim: SimInput,
+    maneuver,
+    n_steps: int,
+    position: bool,
+    *,
+    names: Sequence[str] | None = None,
+    progress: bool = True,
+    on_chunk: Callable[[int, int], None] | None = None,
+) -> Sensitivity:
+    """Derivatives of every smooth metric with respect to every parameter of `names` (default: all fittable).
+
+    The parameters go `SENSITIVITY_CHUNK` at a time; `on_chunk(done, total)` is called after each chunk (an
+    exception raised there, such as a UI's stop, ends the study)."""
     names = tuple(names or sensitivity_names(profile))
     n = len(names)
     chunks = [list(range(i, min(i + SENSITIVITY_CHUNK, n))) for i in range(0, n, SENSITIVITY_CHUNK)]
@@ -128,11 +144,24 @@ def sensitivity(profile: Profile, sim: SimInput, maneuver, n_steps: int, positio
             tangents = np.zeros((SENSITIVITY_CHUNK, n))
             for row, j in enumerate(idx):
                 tangents[row, j] = 1.0
-            value, derivs = _metric_jvp(sim.kind, names, sim.params, sim.gate, sim.operating, setup, maneuver,
-                                        n_steps, sim.dt, position, jnp.asarray(tangents))
+            value, derivs = _metric_jvp(
+                sim.kind,
+                names,
+                sim.params,
+                sim.gate,
+                sim.operating,
+                setup,
+                maneuver,
+                n_steps,
+                sim.dt,
+                position,
+                jnp.asarray(tangents),
+            )
             values = np.asarray(value)
             scaled[:, idx] = np.asarray(derivs)[: len(idx)].T
             bar.update(1)
+            if on_chunk is not None:
+                on_chunk(idx[-1] + 1, n)
     finally:
         bar.close()
     return Sensitivity(SMOOTH_METRIC_KEYS, list(names), values, scaled)
@@ -155,8 +184,9 @@ def _batch_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt)
     return jax.vmap(one)(params, operating, setups)
 
 
-def run_batch(sims: Sequence[SimInput], maneuver, n_steps: int, *, progress: bool = True,
-              desc: str = "runs", batch: int = BATCH) -> dict[str, np.ndarray]:
+def run_batch(
+    sims: Sequence[SimInput], maneuver, n_steps: int, *, progress: bool = True, desc: str = "runs", batch: int = BATCH
+) -> dict[str, np.ndarray]:
     """`physics.metrics` of many shifts of one kind and gate (vmapped in chunks of `batch`): metric -> (N,)."""
     total = len(sims)
     out = {k: np.zeros(total) for k in METRIC_KEYS}
@@ -188,8 +218,9 @@ def parse_tolerances(items: Sequence[str] | None, profile: Profile) -> dict[str,
         if not sep:
             raise StudyError(f"--tolerance {item!r}: expected NAME=REL (e.g. sync.cone_mu=0.1)")
         if name not in profile.param_set:
-            raise StudyError(f"--tolerance {name}: unknown parameter of a {profile.kind} profile"
-                             f"{profile.param_set.suggest(name)}")
+            raise StudyError(
+                f"--tolerance {name}: unknown parameter of a {profile.kind} profile{profile.param_set.suggest(name)}"
+            )
         spec = profile.param_set[name]
         if not spec.fittable:
             raise StudyError(f"--tolerance {name}: a fixed part of the model's structure has no tolerance")
@@ -203,9 +234,17 @@ def parse_tolerances(items: Sequence[str] | None, profile: Profile) -> dict[str,
     return out
 
 
-def monte_carlo(profile: Profile, shift: str | None, maneuver, n_steps: int, runs: int,
-                tolerances: dict[str, float] | None = None, *, seed: int = 0,
-                progress: bool = True) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def monte_carlo(
+    profile: Profile,
+    shift: str | None,
+    maneuver,
+    n_steps: int,
+    runs: int,
+    tolerances: dict[str, float] | None = None,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """`(samples, metrics)`: the sampled tooth phase and parameters (name -> (N,) or (N, k)), and the metrics."""
     if not 1 <= runs <= MAX_RUNS:
         raise StudyError(f"--monte-carlo {runs}: must be between 1 and {MAX_RUNS}")
@@ -234,9 +273,15 @@ def distribution(values: np.ndarray) -> dict[str, float]:
     v = values[np.isfinite(values)]
     if v.size == 0:
         return {k: math.nan for k in ("mean", "std", "min", "p5", "p50", "p95", "max")}
-    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()),
-            "p5": float(np.percentile(v, 5)), "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
-            "max": float(v.max())}
+    return {
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "min": float(v.min()),
+        "p5": float(np.percentile(v, 5)),
+        "p50": float(np.percentile(v, 50)),
+        "p95": float(np.percentile(v, 95)),
+        "max": float(v.max()),
+    }
 
 
 @dataclass(frozen=True)
@@ -258,8 +303,10 @@ def parse_sweep(items: Sequence[str], profile: Profile) -> list[SweepAxis]:
             raise StudyError(f"--sweep {item!r}: expected NAME=START:STOP:N (e.g. sync.cone_mu=0.08:0.12:5)")
         section = section_of(profile.kind, name)
         if section != "parameters" and name not in OPERATING_PARAMS:
-            raise StudyError(f"--sweep {name}: not a model parameter or operating value of a {profile.kind} profile"
-                             f"{profile.param_set.suggest(name)}")
+            raise StudyError(
+                f"--sweep {name}: not a model parameter or operating value of a {profile.kind} profile"
+                f"{profile.param_set.suggest(name)}"
+            )
         spec = profile.param_set[name] if section == "parameters" else None
         if spec is not None and (spec.shape != () or spec.choices is not None):
             raise StudyError(f"--sweep {name}: a {'table' if spec.shape else 'choice'}; sweep a scalar value")
@@ -275,8 +322,15 @@ def parse_sweep(items: Sequence[str], profile: Profile) -> list[SweepAxis]:
     return axes
 
 
-def sweep(profile: Profile, shift: str | None, axes: list[SweepAxis], maneuver_for: Callable[[SimInput], object],
-          n_steps: int, *, progress: bool = True) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def sweep(
+    profile: Profile,
+    shift: str | None,
+    axes: list[SweepAxis],
+    maneuver_for: Callable[[SimInput], object],
+    n_steps: int,
+    *,
+    progress: bool = True,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """`(points, metrics)`: every grid point's values (name -> (N,)) and its metrics. Each point is validated
     like a `--set`; the manoeuvre is built for the first point (a sweep varies the shift, not the driver)."""
     grids = np.meshgrid(*[a.values for a in axes], indexing="ij")

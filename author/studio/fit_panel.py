@@ -5,7 +5,8 @@ with `time_s, knob_position_m, knob_force_N`, or MF4 with the channels named her
 `author.fit`'s Levenberg-Marquardt with forward-mode Jacobians, run on its own thread: progress and the
 loss history show as it goes, Stop keeps the best point so far, and the fitted profile is drawn as the
 comparison until it is accepted (it becomes the working profile) or discarded. The sensitivity study gives
-the elasticity of every smooth metric with respect to every fittable parameter.
+the elasticity of every smooth metric with respect to every fittable parameter; it runs on the same thread
+slot (one long job per client), shows its progress, and Stop ends it between parameter chunks.
 """
 
 from __future__ import annotations
@@ -106,6 +107,7 @@ class FitPanel:
                 hint="d metric / d parameter by JAX for every fittable parameter, as "
                 "elasticities (relative change of the metric per relative change)",
             )
+            self.study_stop = gui.add_button("Stop study", color="gray", disabled=True)
             self.study_table = gui.add_html("")
 
         @self.free_none.on_click
@@ -133,6 +135,10 @@ class FitPanel:
         def _(_: viser.GuiEvent) -> None:
             self._stop.set()
             self._set_status("stopping after the current step...")
+
+        @self.study_stop.on_click
+        def _(_: viser.GuiEvent) -> None:
+            self._stop.set()
 
         @self.accept.on_click
         def _(_: viser.GuiEvent) -> None:
@@ -392,6 +398,7 @@ class FitPanel:
                 self._session.notify("Study", "a fit or study is running", color="yellow")
                 return
             job = (self._session.state.profile, self._session.state.settings)
+            self._stop.clear()
             self._thread = threading.Thread(
                 target=self._sensitivity, args=job, daemon=True, name=f"client-{self._session.client.client_id}-study"
             )
@@ -403,22 +410,35 @@ class FitPanel:
         from physics.simulate import sim_input
 
         self.study.disabled = True
+        self.study_stop.disabled = False
         self.study_table.content = message_html(
             "sf-study-status",
             "computing (compiles the derivative of the whole shift first; tens of seconds)...",
             "#495057",
         )
         t0 = time.perf_counter()
+
+        def on_chunk(done: int, total: int) -> None:
+            if self._stop.is_set():
+                raise StopFit
+            self.study_table.content = message_html(
+                "sf-study-status", f"{done} of {total} parameters, {time.perf_counter() - t0:.1f} s...", "#495057"
+            )
+
         try:
             sim = sim_input(profile, settings.shift)
             maneuver = build_maneuver(sim, settings.maneuver, settings.push_force_N)
             n_steps = int(round(settings.duration_s / sim.dt))
-            result = sensitivity(profile, sim, maneuver, n_steps, False, progress=False)
+            result = sensitivity(profile, sim, maneuver, n_steps, False, progress=False, on_chunk=on_chunk)
+        except StopFit:
+            self.study_table.content = message_html("sf-study-status", "study stopped", "#868e96")
+            return
         except UserError as e:
             self.study_table.content = message_html("sf-study-status", f"not computed: {e}")
             return
         finally:
             self.study.disabled = False
+            self.study_stop.disabled = True
         self.study_table.content = _sensitivity_html(result, profile, time.perf_counter() - t0)
 
     def close(self) -> None:

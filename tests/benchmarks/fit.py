@@ -3,17 +3,27 @@
 Both minimise the same residual vector (author.fit.loss, the same jitted simulation, the same unbounded
 variables) from the same start, in the same process, compilation excluded (both functions are warmed up first).
 The problem: recover `fwd-midsize` (blocker ring damped, see tests/test_fit.py) from a start with every free
-value moved by +-15 %, over the first 0.46 s of the 1-2 shift (before the dog teeth engage).
+value moved by +-5 % (`PERTURBATION`), over the first 0.46 s of the 1-2 shift (before the dog teeth engage),
+force over time only. The synchronizer releases at 0.461 s, so `sync.cone_mu` (sync time) and `sync.dog_travel`
+act on this loss barely and, where they move the release into the horizon, with kinks: both optimisers stop on
+a floor of about 1e-3 N^2 (from about 10), where their steps no longer lower it. Longer horizons (0.5 s,
+0.7 s: release and dog engagement) make the loss rugged along every parameter. From +-15 % the loss has local
+minima and which optimiser ends where is a matter of path, not of speed (measured: either side can end several
+times lower), so the comparison would not time the same thing.
 
 - `default_set`: the default free set of a physical profile (author/fit/transforms.py DEFAULT_FREE);
 - `curve_set`: the default set plus the knots of the inner and outer detent curves (26 more values).
 
-Each prints `{jax_s, scipy_s, jax_sims, scipy_sims, ratio, final_loss}`: wall time and simulated shifts until
-the loss first reaches `final_loss` = the larger of the JAX fit's final loss and 1e-8 of the initial loss (so
-both are timed to the same loss), and `ratio` = scipy_s / jax_s. A JAX simulation carries the Jacobian's
-tangents along (one forward pass per Jacobian); scipy simulates once per finite-difference column.
-`scipy_reached` is false when scipy stopped before that loss (its time is then its whole run).
-Timing ratios, not absolute numbers, are the point on a shared machine.
+Each prints `{jax_s, scipy_s, jax_sims, scipy_sims, ratio, final_loss}`: both optimisers run until their own
+stopping rule (LM: author/fit/optimizer.py; scipy: its default `ftol`, `xtol`, `gtol` of 1e-8) or
+`--max-iterations` tried steps (scipy's `max_nfev` counts one evaluation per tried step, its finite differences
+not included; uncapped, scipy crawled 1497 Jacobians at the curve set's floor), then
+`final_loss` = the larger of their two final losses (the loss both reached), and each one's wall time and
+simulated shifts until its loss first fell to `final_loss`; `ratio` = scipy_s / jax_s. A JAX simulation carries
+the Jacobian's tangents along (one forward pass per Jacobian); scipy simulates once per finite-difference
+column. Added keys: each side's own final loss, stop reason and iteration count, and the warm time of one
+residual and of one Jacobian (`residual_ms`, `jacobian_ms`, best of 5). Timing ratios, not absolute numbers,
+are the point on a shared machine.
 """
 
 from __future__ import annotations
@@ -24,26 +34,33 @@ import time
 
 import numpy as np
 
-
-class _Reached(Exception):
-    pass
+PERTURBATION = 0.05
 
 
-class _Clock:
-    """Counts evaluations and notes the time and count when the loss first reaches a target."""
+class _Log:
+    """The wall time, simulated shifts so far and loss of every evaluation since `start`."""
 
-    def __init__(self, target: float | None = None):
-        self.target = target
+    def __init__(self, shifts: int):
+        self.shifts = shifts
         self.t0 = time.perf_counter()
-        self.sims = 0
-        self.hit: tuple[float, int] | None = None
+        self.records: list[tuple[float, int, float]] = []
 
-    def note(self, r: np.ndarray, sims: int) -> None:
-        """One evaluation of `sims` simulated shifts with residuals r."""
-        self.sims += sims
-        loss = float(r @ r)
-        if self.hit is None and self.target is not None and loss <= self.target:
-            self.hit = (time.perf_counter() - self.t0, self.sims)
+    def note(self, r: np.ndarray) -> None:
+        sims = (self.records[-1][1] if self.records else 0) + self.shifts
+        self.records.append((time.perf_counter() - self.t0, sims, float(r @ r)))
+
+    def reached(self, loss: float) -> tuple[float, int]:
+        """(seconds, simulations) at the first evaluation whose loss is at most `loss`."""
+        return next((t, n) for t, n, value in self.records if value <= loss)
+
+
+def _best_ms(f, repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return 1e3 * min(times)
 
 
 def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
@@ -60,7 +77,7 @@ def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
     updates = {}
     for k, p in enumerate(free):
         v = np.asarray(truth.all_values()[p.name], np.float64)
-        signs = np.where((np.arange(v.size) + k) % 2 == 0, 1.15, 0.85).reshape(v.shape)
+        signs = np.where((np.arange(v.size) + k) % 2 == 0, 1.0 + PERTURBATION, 1.0 - PERTURBATION).reshape(v.shape)
         moved = np.clip(v * signs, p.spec.lower, p.spec.upper)
         updates[p.name] = moved.tolist() if p.shape else float(moved)
     start = truth.with_values(updates)
@@ -71,48 +88,36 @@ def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
     problem.residuals_and_jacobian(z0)  # compile both before timing
     initial = float((lambda r: r @ r)(problem.residuals(z0)))
 
-    records: list[tuple[float, int, float]] = []  # (time, simulations so far, loss) per evaluation
-    count = [0]
+    residual_ms = _best_ms(lambda: problem.residuals(z0))
+    jacobian_ms = _best_ms(lambda: problem.residuals_and_jacobian(z0))
 
-    def note(r):
-        count[0] += shifts
-        records.append((time.perf_counter() - t0, count[0], float(r @ r)))
+    jax_log = _Log(shifts)
 
     def res(z):
         r = problem.residuals(z)
-        note(r)
+        jax_log.note(r)
         return r
 
     def both(z):
         r, jac = problem.residuals_and_jacobian(z)
-        note(r)
+        jax_log.note(r)
         return r, jac
 
-    t0 = time.perf_counter()
+    jax_log.t0 = time.perf_counter()
     lm = levenberg_marquardt(res, both, z0, max_iterations=max_iterations)
-    target = max(lm.loss, 1e-8 * initial)
-    jax_s, jax_sims = next((t, n) for t, n, loss in records if loss <= target)
 
-    sp_clock = _Clock(target)
+    sp_log = _Log(shifts)
 
     def fun(z):
         r = problem.residuals(z)
-        sp_clock.note(r, shifts)
-        if sp_clock.hit is not None:
-            raise _Reached
+        sp_log.note(r)
         return r
 
-    sp_clock.t0 = time.perf_counter()
-    reached = True
-    try:
-        least_squares(fun, z0, method="trf", jac="2-point", max_nfev=200 * (z0.size + 1))
-        reached = False
-    except _Reached:
-        pass
-    if sp_clock.hit is not None:
-        scipy_s, scipy_sims = sp_clock.hit
-    else:
-        scipy_s, scipy_sims = time.perf_counter() - sp_clock.t0, sp_clock.sims
+    sp_log.t0 = time.perf_counter()
+    sp = least_squares(fun, z0, method="trf", jac="2-point", max_nfev=max_iterations)
+    final = max(lm.loss, 2.0 * sp.cost)
+    jax_s, jax_sims = jax_log.reached(final)
+    scipy_s, scipy_sims = sp_log.reached(final)
     return {
         "free_values": int(z0.size),
         "jax_s": jax_s,
@@ -121,12 +126,16 @@ def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
         "scipy_sims": int(scipy_sims),
         "ratio": scipy_s / jax_s,
         "sims_ratio": scipy_sims / jax_sims,
-        "final_loss": target,
+        "final_loss": final,
         "initial_loss": initial,
         "jax_final_loss": lm.loss,
         "jax_iterations": lm.iterations,
         "jax_stop": lm.stop_reason,
-        "scipy_reached": reached,
+        "scipy_final_loss": 2.0 * sp.cost,
+        "scipy_iterations": int(sp.njev),
+        "scipy_stop": sp.message,
+        "residual_ms": residual_ms,
+        "jacobian_ms": jacobian_ms,
     }
 
 
@@ -141,10 +150,14 @@ def main() -> None:
 
     default = list(DEFAULT_FREE["physical"])
     curve = default + ["inner.detent_force", "linkage.outer_detent_force"]
-    print(json.dumps({
-        "default_set": run_case(default, args.max_iterations),
-        "curve_set": run_case(curve, args.max_iterations),
-    }))
+    print(
+        json.dumps(
+            {
+                "default_set": run_case(default, args.max_iterations),
+                "curve_set": run_case(curve, args.max_iterations),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
