@@ -224,12 +224,14 @@ FEEL_S = 0.6
 
 @pytest.fixture(scope="session")
 def feel_fit(tmp_path_factory):
-    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --report DIR --json`: the default free set and
-    terms (time and travel), after the alignment stage on the smooth metrics, 80 steps per stage.
+    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --terms time=1 --max-step 0.5 --report DIR
+    --json`: the default free set, the force over time, after the alignment stage on the smooth metrics, up to 150
+    steps per stage.
 
-    Measured with this session's physics: 0.6 s (the whole shift and 0.2 s in gear) lowers the loss 2.3 times in
-    114 steps (a local minimum: "loss decrease below ftol"), with a 0.5 trust region 6.3 times, with 150 steps per
-    stage 2.4 times.
+    Measured (loss of the force over time, start -> fitted): trust region 0.5: 837 -> 23 (36x); with
+    `--terms time=1,travel=1 --refine time=1,travel=0` 32x (trust region 0.5), 28x (0.6), 2.2x (0.4: the fit
+    stays in a local minimum); the default trust region of 2 with time and travel 2.3x (a far-off start leaves
+    its basin in the first long steps).
     """
     import contextlib
     import io
@@ -246,8 +248,12 @@ def feel_fit(tmp_path_factory):
                 str(base / "start.json"),
                 "--duration",
                 str(FEEL_S),
+                "--terms",
+                "time=1",
+                "--max-step",
+                "0.5",
                 "--max-iterations",
-                "80",
+                "150",
                 "--no-progress",
                 "--json",
                 "--out",
@@ -260,12 +266,9 @@ def feel_fit(tmp_path_factory):
     return json.loads(out.getvalue()), base
 
 
-def test_feel_to_design_lowers_the_loss_and_names_what_stays_out_of_reach(feel_fit):
+def test_feel_to_design_lowers_the_loss_tenfold_and_names_what_stays_out_of_reach(feel_fit):
     data, base = feel_fit
-    # Issue 4's goal is tenfold; what this fit reaches from fwd-midsize is a local minimum 2.3-6.3 times lower
-    # depending on the settings (measured: 80 or 150 steps per stage, trust region 0.5-2, 0.6-0.7 s), so the
-    # test guards the reduction that holds and the report; the goal stays open in the issue.
-    assert data["final_loss"] <= data["initial_loss"] / 2.0
+    assert data["final_loss"] <= data["initial_loss"] / 10.0
     reach = " ".join(data["out_of_reach"])
     # Effects the physical model has no counterpart for, and features measured against the target's.
     assert "end-of-slot click" in reach and "gate-entry latch" in reach
