@@ -277,6 +277,17 @@ def test_feel_to_design_lowers_the_loss_tenfold_and_names_what_stays_out_of_reac
     assert "out of reach" in text and "sync_time_s" in text
 
 
+def test_a_start_whose_derivatives_explode_is_named_in_the_report(feel_fit, tmp_path, capsys):
+    """fwd-midsize as shipped (ring damping 2e-3): the ring's chatter makes the shift chaotic for gradients
+    (derivatives of 1e18 and more), the fit cannot move, and the report says why and what to do."""
+    capsys.readouterr()
+    code = _cli(["crisp-sport", "--start", "fwd-midsize", "--duration", str(FEEL_S), "--terms", "time=1",
+                 "--max-iterations", "2", "--no-progress", "--json", "--out", str(tmp_path / "f.json")])  # fmt: skip
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert any("derivatives explode" in w and "sync.ring_damping" in w for w in data["warnings"]), data["warnings"]
+
+
 def _error(argv: list[str]) -> str:
     with pytest.raises(UserError) as info:
         _cli(argv)

@@ -39,6 +39,7 @@ from .loss import METRIC_UNITS
 IDENT_NOISE_N = 0.1
 IDENT_REL = 0.1
 CORRELATION_WARN = 0.95
+CHAOTIC_DERIVATIVE = 1.0e8  # |d residual / d z| beyond this: the trajectory's derivatives explode
 RANK_RCOND = 1.0e-9
 REACH_REL = 0.1
 REACH_PHASE_N = 2.0
@@ -136,6 +137,13 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     theta = tr.flatten(result.fitted_values)
     warnings: list[str] = []
     unidentified: list[str] = []
+    largest = float(np.max(np.abs(result.jacobian))) if result.jacobian.size else 0.0
+    if not largest < CHAOTIC_DERIVATIVE:
+        warnings.append(
+            f"the shift's derivatives explode (largest {largest:.2g} N per unit of a free value): contacts such "
+            "as the blocker ring's chatter make this trajectory chaotic for gradients, so the fit cannot move; "
+            "fit with more damping of the ring (e.g. --set sync.ring_damping=0.05) or over a shorter --duration"
+        )
     noise_id = max(noise, IDENT_NOISE_N)
     ref = np.maximum(np.abs(theta), 0.01 * (tr.upper - tr.lower))
     for i, label in enumerate(labels):
