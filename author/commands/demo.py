@@ -6,8 +6,9 @@ Zenoh only, pushes the profiles one after the other (an A/B presentation; each p
 is in neutral), records the rig's telemetry during each turn, and prints per profile the synchronization
 metrics measured on the rig (load cell) next to the offline prediction (the same model run on the
 recorded knob motion, `author.demo_compare`). Each push is timed for the moment the knob arrives in
-neutral, so the rig's crossfade is over before the next shift begins. Kinds should alternate (physical, behavioural, ...): a
-profile of another kind starts the model from its initial state, which makes the replay like for like.
+neutral, so the rig's crossfade is over before the next shift begins. Kinds should alternate (physical,
+behavioural, ...): a profile of another kind starts the model from its initial state, which makes the
+replay like for like.
 
 `--seconds N` bounds the whole run (start-up of the rig included, 10-30 s on two cores); `--json`
 prints `{"profiles": [{"name", "rig_metrics", "offline_metrics", "max_rel_error"}], "faults", "ticks"}`.
@@ -316,9 +317,12 @@ def _text(s: dict) -> str:
     lines = []
     for p in s["profiles"]:
         err = p["max_rel_error"]
+        unpaired = p.get("unpaired", {})
         lines.append(f"{p['name']} ({p['kind']}): ack {p['ack_ms']:.1f} ms, "
                      f"max relative error {'-' if err is None else f'{100 * err:.1f} %'} over "
-                     f"{p['rig_metrics'].get('syncs', 0)} synchronizations")  # fmt: skip
+                     f"{p['rig_metrics'].get('syncs', 0)} synchronizations"
+                     + (f" (unpaired: {unpaired['rig']} on the rig, {unpaired['offline']} offline)"
+                        if unpaired.get("rig") or unpaired.get("offline") else ""))  # fmt: skip
         for k in REPORTED_METRICS:
             rig, off = p["rig_metrics"].get(k), p["offline_metrics"].get(k)
             lines.append(f"  {k:<20} rig {_num(rig):>10}   offline {_num(off):>10}")
