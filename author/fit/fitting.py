@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,9 +67,17 @@ def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.nda
     return profile.renamed(f"{start.id}-fit"[:64], f"{start.name} (fitted)", text[:500])
 
 
-def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: bool, desc: str, **options) -> LMResult:
+def _optimise(
+    problem: Problem,
+    z0: np.ndarray,
+    max_iterations: int,
+    progress: bool,
+    desc: str,
+    report: Callable[[int, float, float], None] | None = None,
+    **options,
+) -> LMResult:
+    """One stage of `run_fit`: LM from z0, with a progress bar and/or `report(iteration, loss, damping)`."""
     bar = None
-    on_iteration = None
     if progress:
         from tqdm import tqdm
 
@@ -83,9 +91,12 @@ def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: b
         )
         bar.set_postfix_str("compiling the simulation and its Jacobian")
 
-        def on_iteration(it: int, loss: float, lam: float) -> None:
+    def on_iteration(it: int, loss: float, lam: float) -> None:
+        if bar is not None:
             bar.update(it - bar.n)
             bar.set_postfix_str(f"loss {loss:.6g}, damping {lam:.2g}")
+        if report is not None:
+            report(it, loss, lam)
 
     try:
         return levenberg_marquardt(
@@ -102,11 +113,19 @@ def _optimise(problem: Problem, z0: np.ndarray, max_iterations: int, progress: b
 
 
 def run_fit(
-    problem: Problem, *, max_iterations: int = 50, progress: bool = True, stages: Sequence[Problem] = (), **options
+    problem: Problem,
+    *,
+    max_iterations: int = 50,
+    progress: bool = True,
+    stages: Sequence[Problem] = (),
+    on_iteration: Callable[[int, float, float], None] | None = None,
+    **options,
 ) -> FitResult:
     """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
 
     `options` go to `optimizer.levenberg_marquardt` (`max_step`, `damping`, tolerances).
+    `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
+    stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
     `stages`: problems on the same free parameters minimised in turn (each from where the one before ended,
     up to `max_iterations` steps each) before `problem` itself: a continuation from a loss with a wide basin
     to the one that is wanted. Two kinds are built in:
@@ -122,8 +141,15 @@ def run_fit(
     z0 = problem.transform.to_z(problem.start.all_values())
     t0 = time.perf_counter()
     z_start, done = z0, []
+
+    def numbered_on(before: int) -> Callable[[int, float, float], None] | None:
+        if on_iteration is None:
+            return None
+        return lambda it, loss, lam: on_iteration(before + it, loss, lam)
+
     for k, stage in enumerate(stages):
-        pre = _optimise(stage, z_start, max_iterations, progress, f"stage {k + 1}", **options)
+        before = sum(d.iterations for d in done)
+        pre = _optimise(stage, z_start, max_iterations, progress, f"stage {k + 1}", numbered_on(before), **options)
         done.append(pre)
         z_start = pre.z
         if pre.interrupted:
@@ -132,7 +158,8 @@ def run_fit(
         r = problem.residuals(z_start)
         lm = LMResult(z_start, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)
     else:
-        lm = _optimise(problem, z_start, max_iterations, progress, "fit", **options)
+        before = sum(d.iterations for d in done)
+        lm = _optimise(problem, z_start, max_iterations, progress, "fit", numbered_on(before), **options)
     if done:
         r0 = problem.residuals(z0)
         lm = _merge(done, lm, float(r0 @ r0))

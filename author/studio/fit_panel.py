@@ -2,7 +2,8 @@
 
 A target is a library profile (its simulated shift under the same manoeuvre) or an uploaded trace (CSV
 with `time_s, knob_position_m, knob_force_N`, or MF4 with the channels named here). The fit is
-`author.fit`'s Levenberg-Marquardt with forward-mode Jacobians, run on its own thread: progress and the
+`author.fit.run_fit` as `shiftfeel fit` runs it (a profile target's smooth metrics first, then the force
+curves; Levenberg-Marquardt with forward-mode Jacobians), on its own thread: progress and the
 loss history show as it goes, Stop keeps the best point so far, and the fitted profile is drawn as the
 comparison until it is accepted (it becomes the working profile) or discarded. The sensitivity study gives
 the elasticity of every smooth metric with respect to every fittable parameter; it runs on the same thread
@@ -252,9 +253,8 @@ class FitPanel:
             return self._thread is not None and self._thread.is_alive()
 
     def _fit(self, job: FitJob) -> None:
-        from author.fit.fitting import FitResult, fitted_profile
-        from author.fit.loss import build_problem
-        from author.fit.optimizer import levenberg_marquardt
+        from author.fit.fitting import run_fit
+        from author.fit.loss import alignment_problem, build_problem
         from author.fit.report import analyse
         from author.fit.transforms import resolve_free
         from physics.simulate import phase_grid
@@ -294,35 +294,27 @@ class FitPanel:
                     },
                 )
             )
-            z0 = problem.transform.to_z(job.start.all_values())
             last_draw = [0.0]
 
             def on_iteration(it: int, loss: float, damping: float) -> None:
                 history.append((it, loss))
                 now = time.perf_counter()
-                if now - last_draw[0] > 0.2 or it == job.max_iterations:
+                if now - last_draw[0] > 0.2:
                     last_draw[0] = now
-                    self._show_progress(it, job.max_iterations, loss, damping, history, now - t0)
+                    self._show_progress(it, total, loss, damping, history, now - t0)
                 if self._stop.is_set():
                     raise StopFit
 
-            lm = levenberg_marquardt(
-                problem.residuals,
-                problem.residuals_and_jacobian,
-                z0,
-                max_iterations=job.max_iterations,
-                on_iteration=on_iteration,
+            # as `shiftfeel fit` does: a profile target's smooth metrics first, then the force curves
+            align = alignment_problem(problem) if job.target.is_profile else None
+            stages = [align] if align is not None else []
+            total = job.max_iterations * (len(stages) + 1)
+            result = run_fit(
+                problem, max_iterations=job.max_iterations, progress=False, stages=stages, on_iteration=on_iteration
             )
-            if lm.jacobian is None:  # stopped before the Jacobian at the best point was in
-                r, jac = problem.residuals_and_jacobian(lm.z)
-            else:
-                r, jac = lm.residuals, lm.jacobian
-            start_values = {
-                p.name: np.asarray(job.start.all_values()[p.name], np.float64) for p in problem.transform.free
-            }
-            fitted = problem.values(lm.z)
-            profile = fitted_profile(job.start, problem, fitted, job.target.label)
-            result = FitResult(problem, lm, z0, start_values, fitted, profile, time.perf_counter() - t0, jac, r)
+            lm = result.lm
+            fitted = result.fitted_values
+            profile = result.profile
             analysis = analyse(result)
         except UserError as e:
             self._set_status(f"fit failed: {e}", error=True)
@@ -333,7 +325,7 @@ class FitPanel:
             self.stop.disabled = True
             self.progress.visible = False
         if history:
-            self._show_progress(history[-1][0], job.max_iterations, lm.loss, 0.0, history, result.seconds)
+            self._show_progress(history[-1][0], history[-1][0], lm.loss, 0.0, history, result.seconds)
         with self._lock:
             self._result_values = {
                 name: (np.asarray(v).tolist() if np.asarray(v).shape else float(v)) for name, v in fitted.items()
