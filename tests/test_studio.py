@@ -268,7 +268,7 @@ def screenshot(page, name: str) -> None:
     notice = page.locator(".mantine-Notification-root", has_text="Software WebGL")
     for i in range(notice.count()):
         notice.nth(i).locator("button").click()
-    page.wait_for_function("() => document.getAnimations().every(a => a.playState !== 'running')")
+    settle(page)
     page.screenshot(path=str(ARTIFACTS / f"studio_{name}.png"))
 
 
@@ -293,6 +293,8 @@ def move_slider(page, label: str, fraction: float) -> float:
     when a user clicks or drags it) and return the value the slider shows. The mouse, not the arrow keys:
     viser's 3D view takes arrow keys for its camera too."""
     thumb = slider(page, label)
+    thumb.scroll_into_view_if_needed()
+    settle(page)  # a folder that just opened is still sliding into place
     before = thumb.get_attribute("aria-valuenow")
     box = row(page, label).locator(".mantine-Slider-root").bounding_box()
     page.mouse.click(box["x"] + fraction * box["width"], box["y"] + 0.5 * box["height"])
@@ -321,11 +323,17 @@ JS_PLOT_SIGNATURE = """(title) => {
 }"""
 
 
+def settle(page) -> None:
+    """Until no CSS animation or transition runs (a folder opening, a notification sliding in)."""
+    page.wait_for_function("() => document.getAnimations().every(a => a.playState !== 'running')")
+
+
 def open_folder(page, title: str) -> None:
     """Expand the folder titled `title` (the header, not a tab or a chart of the same name)."""
     page.locator(
         f"xpath=//*[contains(@class, 'mantine-Paper-root') and normalize-space(text())={title!r}]"
     ).first.click()
+    settle(page)
 
 
 def wait_value(locator, value: str) -> None:
