@@ -19,7 +19,8 @@
    appear divided by ten, and an undamped stop on such a light knob never settles in either mode, so the
    comparison would say nothing about the command path. Sustained oscillation: over the last 0.5 s of 1.5 s the knob moves more than 0.2 mm peak to
    peak or leaves the stop. Found by bisection in log stiffness between the stable and the unstable end of
-   a grid up to the protocol's 327675 N/m.
+   a grid up to the protocol's 327675 N/m. `faster_drive` repeats it on a drive with a 3 kHz force bandwidth
+   (the virtual drive's default is 1 kHz).
 
 Goals (issue 5): physical tick p99 <= 150 us; lateness p99 <= 1.5 x the bare loop's; impedance hand-off
 >= 10 x the stiffness of force-only commands.
@@ -49,16 +50,22 @@ PUSH_N = 20.0
 SIM_S = 1.5
 TAIL_S = 0.5
 OSCILLATION_P2P_M = 2e-4
+DRIVE_BANDWIDTH_HZ = 1000.0  # the virtual drive's default force bandwidth
+FASTER_DRIVE_HZ = 3000.0  # for comparison: a drive with a faster current loop
 
 
-def end_stop_trace(stiffness: float, mode: DriveMode, damping: float = 0.0) -> np.ndarray:
-    """Knob position (n,) every 1 ms while the hand pushes into an end stop rendered at 1 kHz."""
+def end_stop_trace(
+    stiffness: float, mode: DriveMode, damping: float = 0.0, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ
+) -> np.ndarray:
+    """Knob position (n,) every 1 ms while the hand pushes into an end stop rendered at 1 kHz, on a drive whose
+    force follows its target with `bandwidth_Hz`."""
     import can
 
     from runtime.virtual_actuator import SELECT_PLANT, SHIFT_PLANT, VirtualActuator, VirtualActuatorConfig
 
     with can.Bus(interface="virtual", channel="end-stop-benchmark") as bus:
-        plant = (dataclasses.replace(SHIFT_PLANT, force_loop_gain=0.0), SELECT_PLANT)
+        shift_plant = dataclasses.replace(SHIFT_PLANT, force_loop_gain=0.0, bandwidth_Hz=bandwidth_Hz)
+        plant = (shift_plant, SELECT_PLANT)
         va = VirtualActuator(VirtualActuatorConfig(axes=plant, initial_position_m=(WALL_M - 0.005, 0.0)), bus)
         va.state = DriveStatus.ENABLED
         va.mode = mode
@@ -94,12 +101,12 @@ def oscillates(xs: np.ndarray) -> bool:
     return bool(np.ptp(tail) > OSCILLATION_P2P_M or tail.min() < WALL_M - 1e-3)
 
 
-def max_stable_stiffness(mode: DriveMode, damping: float = 0.0) -> float:
+def max_stable_stiffness(mode: DriveMode, damping: float = 0.0, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> float:
     """Highest end-stop stiffness without sustained oscillation, N/m (grid, then bisection in log)."""
     grid = np.geomspace(1e3, PROTOCOL_MAX_STIFFNESS_N_PER_M, 13)
     stable = None
     for k in grid:
-        if oscillates(end_stop_trace(k, mode, damping)):
+        if oscillates(end_stop_trace(k, mode, damping, bandwidth_Hz)):
             break
         stable = k
     else:
@@ -109,11 +116,20 @@ def max_stable_stiffness(mode: DriveMode, damping: float = 0.0) -> float:
     lo, hi = math.log(stable), math.log(k)
     for _ in range(8):
         mid = 0.5 * (lo + hi)
-        if oscillates(end_stop_trace(math.exp(mid), mode, damping)):
+        if oscillates(end_stop_trace(math.exp(mid), mode, damping, bandwidth_Hz)):
             hi = mid
         else:
             lo = mid
     return float(round(math.exp(lo)))
+
+
+def faster_drive() -> dict[str, float | None]:
+    """The same comparison on a drive with a `FASTER_DRIVE_HZ` force bandwidth: how much of the ratio the
+    virtual drive's own 1 kHz bandwidth takes."""
+    k_imp = max_stable_stiffness(DriveMode.IMPEDANCE, bandwidth_Hz=FASTER_DRIVE_HZ)
+    k_force = max_stable_stiffness(DriveMode.FORCE, bandwidth_Hz=FASTER_DRIVE_HZ)
+    return {"bandwidth_Hz": FASTER_DRIVE_HZ, "max_stiffness_impedance_N_per_m": k_imp,
+            "max_stiffness_force_only_N_per_m": k_force, "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         "max_stiffness_impedance_N_per_m": k_imp,
         "max_stiffness_force_only_N_per_m": k_force,
         "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None,
+        "faster_drive": faster_drive(),
         "realtime": runtime["realtime"],
     }
     bare_p99 = max(bare["lateness_us"]["p99"], 1.0)
