@@ -87,6 +87,24 @@ class Renderer:
         return self.model.initial_state(p, gate, operating)
 
     def _tick_impl(self, packed, state, lever):
+        # The whole tick runs as the body of a loop whose one iteration the compiler cannot see through. XLA's
+        # CPU runtime compiles such a loop into a single function (physics/jaxconfig.py); the same operations at
+        # the top level would be ~150 separate kernels, which its executor hands to its thread pool: 3-4 times
+        # the cost of the tick itself. The inputs travel through the loop's carry behind an optimization barrier,
+        # so that nothing is hoisted out of the loop again; inside, the tick is the same computation as written.
+        once = (packed[0] == packed[0]).astype(jnp.int32)  # 1; 0 for a NaN parameter: then NaN out, a fault
+
+        def whole_tick(_, carry):
+            inputs, _, _ = carry
+            packed, state, lever = inputs = jax.lax.optimization_barrier(inputs)
+            return (inputs, *self._tick_body(packed, state, lever))
+
+        out0 = jnp.full(10 + len(self.signal_names), jnp.nan)
+        _, state, out = jax.lax.fori_loop(0, once, whole_tick, ((packed, state, lever), state, out0))
+        return state, out
+
+    def _tick_body(self, packed, state, lever):
+        """One tick: (packed (param_size,), state (state_size,), lever (4,)) -> (state, command and signals)."""
         p, gate, operating, limits = self._unpack(packed)
         p = self.model.prepare(p)
         n_sub = jnp.maximum(jnp.round(self.tick_s / limits["limits.model_step"]), 1.0)

@@ -66,6 +66,7 @@ class LoopConfig:
     max_catchup_ticks: int = 4
     realtime_priority: int = 80
     lock_memory: bool = True
+    warm_renderer: bool = True  # a discarded renderer tick at the start of each spin (runtime/rt_loop.py)
     cpu: str = "auto"  # "auto" (the highest CPU when there are several), "none", or a CPU index as text
     status_period_s: float = 0.02
 
@@ -136,7 +137,7 @@ for _axis in ("shift", "select"):
             f"{_axis}.travel_m": (float, 0.001, 0.13),
         }
     )
-_BOOL = {"loop.lock_memory"}
+_BOOL = {"loop.lock_memory", "loop.warm_renderer"}
 _TEXT = {"loop.cpu", "drive_mode", "can.interface", "can.channel"}
 _SECTIONS = ("can", "loop", "safety", "shift", "select")
 _TOP = ("drive_mode",)

@@ -44,7 +44,7 @@ from .can_codec import FaultCode as DriveFault
 from .can_link import ActuatorLink, LinkError, open_bus
 from .config import RigConfig
 from .interfaces import AxisCommand, DriveStatus
-from .rt_loop import GcControl, LatencyHistogram, Scheduler, apply_realtime, auto_cpu
+from .rt_loop import GcControl, LatencyHistogram, Scheduler, apply_realtime, auto_cpu, pin_process
 from .safety import FeedbackWatchdog, OutputStage
 from .shm import (
     CMD_ESTOP,
@@ -159,6 +159,7 @@ class RigLoop:
         self.sched = Scheduler(self.period_s, cfg.loop.spin_s, clock=clock)
         self.gc = GcControl()
         self.sched.idle = self._idle
+        self.sched.warm = self._warm
         now = clock()
         self.sm = StateMachine(now)
         self.output = OutputStage(cfg.axis_limits())
@@ -561,6 +562,15 @@ class RigLoop:
 
     # --------------------------------------------------------------------------------------- slack
 
+    def _warm(self) -> None:
+        """A tick of the active renderer on its current inputs, result discarded: after the loop's sleep, the
+        next tick's renderer call finds its code and data in the caches (tests/benchmarks/runtime.py measures
+        the tick cost with and without; a cold call costs about twice a warm one here)."""
+        if self.model_live and self.cfg.loop.warm_renderer:
+            slot = self.active
+            slot.renderer.tick(slot.packed, slot.state, self.lever)
+        self.sched.warm_min_s = 1.2 * self.render_cost[self.active.kind]  # so that it ends before the deadline
+
     def _idle(self, remaining_s: float) -> None:
         now = self._clock()
         if now >= self.next_status and (remaining_s > HOUSEKEEPING_MIN_SLACK_S or now > self.next_status + 0.1):
@@ -688,6 +698,9 @@ def _fail(status, text: str) -> None:
 
 
 def _start(shm: RigShm, cfg: RigConfig, options: LoopOptions, status) -> RigLoop | None:
+    # on the loop's CPU before JAX creates its runtime, which sizes its thread pool to the CPUs allowed then
+    cpu = cfg.loop.cpu_index(auto_cpu())
+    pin_process(cpu)
     import jax
 
     from physics.render import compile_renderer  # JAX: only in this process
@@ -723,8 +736,7 @@ def _start(shm: RigShm, cfg: RigConfig, options: LoopOptions, status) -> RigLoop
         _fail(status, str(e))
         return None
     loop = RigLoop(cfg, shm, bus, link, renderers, got, options)
-    realtime = apply_realtime(cfg.loop.realtime_priority, cfg.loop.lock_memory, cfg.loop.cpu_index(auto_cpu()),
-                              all_threads=True)  # fmt: skip
+    realtime = apply_realtime(cfg.loop.realtime_priority, cfg.loop.lock_memory, cpu, all_threads=True)
     shm.write_info(
         {
             "pid": os.getpid(),

@@ -14,7 +14,10 @@ tick, so the caller can advance its physics by that much (clamped; see `runtime/
 allocation per sample); percentiles come from its cumulative sum.
 
 **Real-time settings.** `apply_realtime()` tries SCHED_FIFO, `mlockall`, CPU pinning and a 1 ns timer slack
-for the calling thread, and reports what it applied and what the system refused, and why.
+for the calling thread, and reports what it applied and what the system refused, and why. `pin_process()`
+pins the process to the loop's CPU before JAX starts: XLA sizes its CPU thread pool by the CPUs a process may
+run on when it creates its runtime, and a renderer tick handed between threads on different CPUs costs several
+times the tick itself (tests/benchmarks/render.py).
 
 **Garbage collection.** `GcControl` freezes everything allocated at start-up (`gc.freeze()`), disables the
 automatic collector, and runs a generation-0 collection only in the slack of a tick (when enough time is left
@@ -114,6 +117,10 @@ class Scheduler:
     After `start()`, each `wait()` returns at the next deadline and gives the number of periods elapsed since
     the previous tick (1 on time, 1 + skipped otherwise). `deadline_s` is the deadline of the tick now
     running, `tick_start_s` when it actually started, `lateness_s` the difference.
+
+    Hooks: `idle(remaining_s)` runs before the sleep (housekeeping in the slack); `warm()` runs once after
+    it, at the start of the spin, when more than `warm_min_s` is left: work that brings the next tick's code
+    and data back into the caches that the sleep let other processes (and, on a VM, other guests) take.
     """
 
     def __init__(
@@ -135,6 +142,8 @@ class Scheduler:
         self.ticks = 0
         self.overruns = 0
         self.idle: Callable[[float], None] | None = None
+        self.warm: Callable[[], None] | None = None
+        self.warm_min_s = 0.0
 
     def start(self, now_s: float | None = None) -> None:
         """Make `now_s` (default: the clock) the deadline of tick 0; the first `wait()` returns a period later."""
@@ -155,6 +164,9 @@ class Scheduler:
             if remaining > self.spin_s:
                 self._sleep(remaining - self.spin_s)
             now = self._clock()
+            if self.warm is not None and target - now > self.warm_min_s:
+                self.warm()
+                now = self._clock()
             while now < target:
                 now = self._clock()
         skipped = int((now - target) / period)
@@ -266,6 +278,23 @@ def apply_realtime(priority: int, lock_memory: bool, cpu: int | None, all_thread
             except OSError as e:
                 report.refused.append(f"CPU pinning to {cpu}: {e.strerror}")
     return report
+
+
+def pin_process(cpu: int | None) -> str:
+    """Pin the calling thread, and so every thread it starts later, to `cpu`; one line saying what happened.
+
+    Call it before the first JAX computation of the process (see the module's docstring); None does nothing.
+    """
+    if cpu is None:
+        return "not pinned"
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        return f"not pinned: CPU {cpu} is not in the allowed set {allowed}"
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as e:
+        return f"not pinned to CPU {cpu}: {e.strerror}"
+    return f"pinned to CPU {cpu}"
 
 
 def auto_cpu() -> int | None:

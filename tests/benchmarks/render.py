@@ -2,18 +2,24 @@
 
 Prints one JSON object: `physical_tick_us` and `behavioural_tick_us`, each `{p50, p99}`, measured in this
 process beside a bare call of a jitted no-op (`dispatch_floor_us`, the cost of any jitted call here), with
-the lever moving along a shift so contacts are exercised. Async dispatch is off, as in the rig's loop process.
+the lever moving along a shift so contacts are exercised. It runs as the rig's loop process runs its renderers:
+async dispatch off, and pinned to the loop's CPU (`--cpu`, default the rig's own choice) before JAX starts
+(runtime/rt_loop.py `pin_process`); `--cpu none` measures an unpinned process.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the package `runtime`, not ./runtime.py
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -27,7 +33,13 @@ def _percentiles(samples_s: list[float]) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--ticks", type=int, default=3000)
+    ap.add_argument("--cpu", default="auto", help="auto (as the rig loop), none, or a CPU index")
     args = ap.parse_args()
+
+    from runtime.rt_loop import auto_cpu, pin_process
+
+    cpu = auto_cpu() if args.cpu == "auto" else None if args.cpu == "none" else int(args.cpu)
+    pinning = pin_process(cpu)  # before the first JAX computation, as in the rig's loop process
 
     from physics.render import compile_renderer
     from profiles import resolve_profile
@@ -41,7 +53,7 @@ def main() -> None:
         np.asarray(noop(x))
         floor.append(time.perf_counter() - t0)
 
-    out: dict[str, object] = {"ticks": args.ticks, "dispatch_floor_us": _percentiles(floor)}
+    out: dict[str, object] = {"ticks": args.ticks, "cpu": pinning, "dispatch_floor_us": _percentiles(floor)}
     for kind, name in (("physical", "fwd-midsize"), ("behavioural", "presentation-demo")):
         renderer = compile_renderer(kind)
         profile = resolve_profile(name)
