@@ -1,13 +1,14 @@
 """Benchmark of the edge runtime at 1 kHz on the virtual actuator; prints one JSON object.
 
-`python tests/benchmarks/runtime.py [--seconds 60] [--rate-hz 1000]`
+`python tests/benchmarks/runtime.py [--seconds 60] [--rate-hz 1000] [--no-warm]`
 
 1. **Bare loop** (`--seconds`): the scheduler alone in its own process, same real-time settings: lateness
    and missed deadlines of this machine.
 2. **Runtime loop** (`--seconds`): the real loop process, socketcand hub and virtual actuator with a hand
    shifting N-1-2-3-4-3-2-1; the physical profile `fwd-midsize` for the first half, then crossfaded to a
    behavioural profile: lateness, missed deadlines, and the renderer's tick compute time per kind, measured
-   inside the loop (`tick_compute_us`; the whole tick, CAN included, is `loop_tick_compute_us`).
+   inside the loop (`tick_compute_us`; the whole tick, CAN included, is `loop_tick_compute_us`). The loop
+   warms its renderer in the spin before each tick (`loop.warm_renderer`); `--no-warm` measures without.
 3. **End-stop stiffness**: the highest stiffness of a one-sided end stop (a spring, no damping; the hand
    pushes 20 N into it) that the virtual actuator renders without sustained oscillation when the 1 kHz loop
    hands the stiffness to the drive (`DriveMode.IMPEDANCE`: the drive closes it at 10 kHz) versus when the
@@ -136,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds of the bare and the runtime loop")
     parser.add_argument("--rate-hz", type=float, default=1000.0)
+    parser.add_argument("--no-warm", action="store_true", help="without the renderer warm-up in the spin")
     args = parser.parse_args(argv)
-    cfg = load_config(None, {"loop.rate_hz": args.rate_hz})
+    cfg = load_config(None, {"loop.rate_hz": args.rate_hz, "loop.warm_renderer": not args.no_warm})
     bare = measure_bare_loop(cfg, args.seconds)
     runtime = measure_runtime(cfg, args.seconds)
     k_imp = max_stable_stiffness(DriveMode.IMPEDANCE)
@@ -146,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "seconds": args.seconds,
         "rate_hz": args.rate_hz,
+        "warm_renderer": not args.no_warm,
         "tick_compute_us": {k: render[k] for k in ("physical", "behavioural")},
         "loop_tick_compute_us": runtime["tick_compute_us"],
         "lateness_us": runtime["lateness_us"],
