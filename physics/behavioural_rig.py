@@ -65,6 +65,7 @@ BEHAVIOURAL_RIG = RigModel(
     prepare=_identity,
     step=_rig_step,
     initial_state=_rig_initial_state,
+    knob_mass_param="knob.mass",
 )
 
 

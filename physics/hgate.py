@@ -91,4 +91,5 @@ PHYSICAL_RIG = RigModel(
     prepare=ph.prepare,
     step=step,
     initial_state=initial_state,
+    knob_mass_param="linkage.outer_mass",
 )

@@ -38,6 +38,7 @@ class RigModel:
     prepare: object  # (p) -> what step reads (params plus derived constants)
     step: object  # (prepared p, gate, operating, state, lever (4,), dt) -> (state, hand (2,), signals dict)
     initial_state: object  # (p, gate, operating) -> state
+    knob_mass_param: str  # the parameter whose mass (kg) the drive renders at the knob, on both axes
 
 
 def rig_model(kind: str) -> RigModel:
@@ -73,6 +74,10 @@ class Renderer:
             raise ValueError(f"a {profile.kind} profile cannot be packed for the {self.kind} renderer")
         parts = (profile.parameters, profile.gate, profile.operating, profile.limits)
         return np.concatenate([s.pack(v) for s, v in zip(self.sets, parts, strict=True)])
+
+    def knob_mass(self, packed: np.ndarray) -> float:
+        """The knob mass the drive renders for this packed vector, kg (numpy only: safe inside the loop)."""
+        return float(self.sets[0].unpack(np.asarray(packed))[self.model.knob_mass_param])
 
     def _unpack(self, packed):
         out, i = [], 0

@@ -414,11 +414,18 @@ class ActuatorLink:
         self._send(frames)
         self.flush_log()
 
-    def send_control(self, enable: bool, fault_reset: bool = False, mode: DriveMode = DriveMode.IMPEDANCE) -> None:
-        """Send a `Control` frame: enable or disable the drive, optionally clear a latched fault."""
-        self._send(
-            [self.codec.encode("Control", {"Enable": int(enable), "FaultReset": int(fault_reset), "Mode": int(mode)})]
-        )
+    def send_control(
+        self,
+        enable: bool,
+        fault_reset: bool = False,
+        mode: DriveMode = DriveMode.IMPEDANCE,
+        rendered_mass_kg: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        """Send a `Control` frame: enable or disable the drive, optionally clear a latched fault; the knob mass
+        (kg, shift and select) the drive renders (0: its lightest)."""
+        values = {"Enable": int(enable), "FaultReset": int(fault_reset), "Mode": int(mode),
+                  "RenderedMass_Shift": rendered_mass_kg[0], "RenderedMass_Select": rendered_mass_kg[1]}  # fmt: skip
+        self._send([self.codec.encode("Control", values)])
 
     def send_heartbeat(self) -> None:
         """Send a `Heartbeat` frame (the DBC asks for one every 100 ms)."""

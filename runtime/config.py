@@ -52,7 +52,7 @@ class AxisConfig:
     max_force_N: float = 200.0
     max_stiffness_N_per_m: float = 6.0e4
     max_damping_Ns_per_m: float = 150.0
-    slew_N_per_s: float = 2.0e4
+    slew_N_per_s: float = 1.0e5  # 100 N per 1 ms tick: a synchronizer's release comes through
     travel_m: float = 0.1
 
     def limits(self) -> AxisLimits:

@@ -19,7 +19,9 @@ checked (kind, size, finite values) and becomes the active renderer's parameters
 rendered (INIT, RUNNING) the old and the new renderer both tick and the output crossfades
 (`runtime.safety.OutputStage`); a message that arrives during a crossfade waits until it ends (the mailbox
 holds the latest value). A new profile of the same kind continues the model state (the mechanism keeps its
-configuration, e.g. the engaged gear); another kind starts from its initial state.
+configuration, e.g. the engaged gear); another kind starts from its initial state. The drive renders the active
+profile's knob mass (`Control.RenderedMass_*`, sent again when a new profile changes it), as the offline
+simulation's knob does: the renderer gives the mechanism's force, the hand also feels the knob's inertia.
 
 Housekeeping (status block, percentiles, generation-0 garbage collection, parent check) runs in the slack
 before a deadline, never in the middle of a tick.
@@ -117,6 +119,9 @@ class NanInjector:
     def initial_state(self, packed: np.ndarray) -> np.ndarray:
         return self._r.initial_state(packed)
 
+    def knob_mass(self, packed: np.ndarray) -> float:
+        return self._r.knob_mass(packed)
+
     def tick(self, packed: np.ndarray, state: np.ndarray, lever: np.ndarray):
         state, command, signals = self._r.tick(packed, state, lever)
         if self.armed:
@@ -128,7 +133,8 @@ class NanInjector:
 class _Slot:
     """One renderer with its parameters and state (the active one, or the previous one during a crossfade)."""
 
-    __slots__ = ("renderer", "kind", "packed", "state", "content_hash", "profile_id", "command", "signals", "gear_col")
+    __slots__ = ("renderer", "kind", "packed", "state", "content_hash", "profile_id", "command", "signals", "gear_col",
+                 "knob_mass_kg")  # fmt: skip
 
     def __init__(self, renderer: Any, msg: MailboxMessage, state: np.ndarray, gear_col: int):
         self.renderer = renderer
@@ -140,6 +146,7 @@ class _Slot:
         self.command = np.zeros((2, 5))
         self.signals = np.zeros(len(renderer.signal_names))
         self.gear_col = gear_col
+        self.knob_mass_kg = renderer.knob_mass(msg.params)  # the drive renders it on both axes
 
 
 class RigLoop:
@@ -265,7 +272,8 @@ class RigLoop:
 
     def _control(self, enable: bool, fault_reset: bool, t: float) -> None:
         mode = DriveMode.FORCE if self.cfg.drive_mode == "force" else DriveMode.IMPEDANCE
-        self._io(self.link.send_control, t, enable, fault_reset, mode)
+        mass = self.active.knob_mass_kg
+        self._io(self.link.send_control, t, enable, fault_reset, mode, (mass, mass))
 
     def _io(self, fn, t: float, *args) -> None:
         """A bus write; a failing bus is a FAULT (and counted), never an exception out of the loop."""
@@ -391,7 +399,10 @@ class RigLoop:
             fade = requested if requested > 0 else self.cfg.safety.crossfade_s
             self.previous = self.active
             self.output.crossfade.start(min(2.0, max(0.05, fade)))
+        mass_changed = slot.knob_mass_kg != self.active.knob_mass_kg
         self.active = slot
+        if mass_changed and rendering:
+            self._control(True, False, t)  # the drive renders the new profile's knob mass
         self.output.safety.set_profile_limits(msg.max_force_N, msg.max_stiffness_N_per_m)
         self.mailbox_applied = msg.request_id
         self.status.set_text("active_hash", msg.content_hash)

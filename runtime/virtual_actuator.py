@@ -8,7 +8,8 @@ hand force with Gaussian noise. The drive renders the latest command set with th
 
 at every sub-step (10 kHz by default), integrated semi-implicitly with exact Coulomb stiction. Its load-cell
 force loop (`AxisPlant.force_loop_gain`) sets the motor to F + gain (load cell + F), so that the hand feels
--F with the lever's own mass and friction divided by 1 + gain, as on a rig whose drive renders the mass. Like a real
+-F with the lever's own mass and friction divided by 1 + gain, as on a rig whose drive renders the mass; the gain is
+set from the knob mass the host asks for (`Control.RenderedMass_*`: the profile's). Like a real
 drive it has a command timeout (no complete valid command set for `command_timeout_s` while enabled: motor
 force to zero, FAULT `COMMAND_TIMEOUT`) and a heartbeat timeout (FAULT `HEARTBEAT_TIMEOUT`); a fault latches
 until a `Control` frame with FaultReset, and Enable brings it back. It sends the feedback set every 1 ms and
@@ -72,7 +73,9 @@ class AxisPlant:
     - `force_loop_gain`: gain of the drive's load-cell force loop, which drives the error between the measured
       hand force and the rendered force to zero: the lever's own mass and friction appear divided by
       1 + gain (0: open-loop force control, the hand also feels the mechanism). Like the seed rig's drive,
-      which renders a mass of its own choosing; 5-10 is a stiff loop for a 0.5 kg lever.
+      which renders a mass of its own choosing; 5-10 is a stiff loop for a 0.5 kg lever. This is the loop's
+      highest gain: the `Control` frame's `RenderedMass_*` (the profile's knob mass) sets the gain to
+      `mass_kg / rendered - 1`, within [`MIN_FORCE_LOOP_GAIN`, `force_loop_gain`]; 0 there keeps the highest.
     """
 
     mass_kg: float = 0.5
@@ -94,6 +97,18 @@ class AxisPlant:
                 raise UserError(f"virtual actuator {name}: {getattr(self, name)} must be >= 0")
         if not self.stop_low_m < 0.0 < self.stop_high_m:
             raise UserError(f"virtual actuator end stops {self.stop_low_m} .. {self.stop_high_m} m must bracket 0")
+
+
+# A force loop of negative gain renders more mass than the lever has (it lets the measured hand force act
+# only partly); at -0.6 the hand feels 2.5 times the lever's mass, the heaviest knob of the stock library.
+MIN_FORCE_LOOP_GAIN = -0.6
+
+
+def force_loop_gain(plant: AxisPlant, rendered_mass_kg: float) -> float:
+    """The force-loop gain at which the hand feels `rendered_mass_kg` at the knob (<= 0: the lightest)."""
+    if not rendered_mass_kg > 0.0:
+        return plant.force_loop_gain
+    return min(plant.force_loop_gain, max(MIN_FORCE_LOOP_GAIN, plant.mass_kg / rendered_mass_kg - 1.0))
 
 
 SHIFT_PLANT = AxisPlant()
@@ -335,6 +350,10 @@ class VirtualActuator:
 
     def _control(self, values: dict[str, float], now: float) -> None:
         self.mode = DriveMode(int(values["Mode"]))
+        for axis, plant, name in zip(
+            self.axes, self.config.axes, ("RenderedMass_Shift", "RenderedMass_Select"), strict=True
+        ):
+            axis.gain = force_loop_gain(plant, float(values[name]))
         if values["FaultReset"] and self.state == DriveStatus.FAULT:
             self.state = DriveStatus.DISABLED
             self.fault = FaultCode.NONE

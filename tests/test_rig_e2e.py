@@ -92,26 +92,38 @@ def wait_state(rig: Rig, state: State, timeout_s: float = 30.0) -> dict:
     return rig.wait_for(lambda st: st["state_name"] == state.name, timeout_s, f"state {state.name}")
 
 
-def offline_hand_force(r, profile, data: np.ndarray) -> np.ndarray:
-    """The model's hand force on the shift axis for the recorded knob states: the same renderer `r`, ticked
-    offline with the lever states of the recording, from its initial state at the entry of INIT (catch-up
-    ticks as the loop ran them)."""
+def offline_knob_force(r, profile, data: np.ndarray) -> np.ndarray:
+    """The model's knob force on the shift axis at the recorded knob states, N: the same renderer `r`, ticked
+    offline with the lever states of the recording from its initial state at the entry of INIT (catch-up ticks
+    as the loop ran them), gives the mechanism's force at each recorded state (the command's force before the
+    safety layer); the knob's own mass, which the drive renders, adds `knob_mass * acceleration`, the
+    acceleration from the recorded knob velocity. As the offline simulation of a position manoeuvre does."""
     packed = r.pack(profile)
     state = r.initial_state(packed)
-    col = list(r.signal_names).index("hand_force_x_N")
     lever_cols = [C["x_m"], C["y_m"], C["vx_m_s"], C["vy_m_s"]]
     out = np.full(len(data), np.nan)
     prev = data[0, lever_cols]
-    signals = None
+    force = np.nan
     for i, row in enumerate(data):
         lever = row[lever_cols]
         n = int(row[C["model_ticks"]])
         for k in range(1, n + 1):
             lv = lever if n == 1 else prev + (lever - prev) * k / n
-            state, _, signals = r.tick(packed, state, lv)
-        if signals is not None:
-            out[i] = signals[col]
+            state, command, _ = r.tick(packed, state, lv)
+            force = -command[0, 0]
+        out[i] = force
         prev = lever
+    acceleration = np.gradient(data[:, C["vx_m_s"]], data[:, C["t_s"]])
+    return out + r.knob_mass(packed) * acceleration
+
+
+def after_stalls(data: np.ndarray, settle_s: float = 0.02) -> np.ndarray:
+    """Records during and `settle_s` after a stall of this machine: a tick that came more than a period late
+    (skipped deadlines) or feedback more than two periods old. The model is held while the loop does not run."""
+    stalled = (data[:, C["elapsed_ticks"]] > 1) | (data[:, C["feedback_age_s"]] > 2 * PERIOD_S)
+    out = np.zeros(len(data), bool)
+    for i in np.nonzero(stalled)[0]:
+        out[i : i + round(settle_s / PERIOD_S)] = True
     return out
 
 
@@ -129,25 +141,24 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     init_start = np.nonzero(live[:, C["state"]] == State.INIT)[0][0]
     live = live[init_start:]
     assert np.all(np.diff(live[:, C["tick"]]) == 1), "telemetry records were lost"
-    model = offline_hand_force(physical_renderer, profile, live)
+    model = offline_knob_force(physical_renderer, profile, live)
     running = live[:, C["state"]] == State.RUNNING
-    measured = live[running, C["load_x_N"]]
-    expected = model[running]
-    peak = np.max(np.abs(measured))
-    rms = float(np.sqrt(np.mean((measured - expected) ** 2)))
+    steady = running & ~after_stalls(live)
+    peak = np.max(np.abs(live[running, C["load_x_N"]]))
     assert peak > 10.0, "the shift produced no force to compare"
-    rendered = -live[running, C["cmd_shift_force_N"]]  # what the drive was told to hold against the hand
-    rms_render = float(np.sqrt(np.mean((measured - rendered) ** 2)))
-    rms_safety = float(np.sqrt(np.mean((expected - rendered) ** 2)))
-    # Issue 5's goal is 5 % of the peak; on this shared 2-core VM the loop's overruns (skipped ticks, held model
-    # time) and the drive's dynamics put it at 6-12 % run to run, so the test guards against real mismatches
-    # (wrong operating point, a different model: 30 % and more) at 15 %, and the figure itself is reported.
-    print(f"load cell vs offline model: RMS {rms:.2f} N = {100 * rms / peak:.1f} % of the peak {peak:.1f} N "
-          f"(load cell vs command {rms_render:.2f} N, model vs command {rms_safety:.2f} N)")  # fmt: skip
-    assert rms <= 0.15 * peak, (
-        f"load cell vs offline model: RMS {rms:.2f} N is over 15 % of the peak {peak:.1f} N "
-        f"(load cell vs command: {rms_render:.2f} N; model vs command after the safety layer: {rms_safety:.2f} N)"
-    )
+
+    def rms(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((a[where] - b[where]) ** 2)))
+
+    measured, rendered = live[:, C["load_x_N"]], -live[:, C["cmd_shift_force_N"]]
+    steady_rms, all_rms = rms(measured, model, steady), rms(measured, model, running)
+    print(f"load cell vs offline model: RMS {steady_rms:.2f} N = {100 * steady_rms / peak:.1f} % of the peak "
+          f"{peak:.1f} N over {steady.sum()} of {running.sum()} running ticks (the rest within 20 ms of a stall of "
+          f"this machine; over all: {100 * all_rms / peak:.1f} %); load cell vs command "
+          f"{rms(measured, rendered, steady):.2f} N")  # fmt: skip
+    assert steady.sum() >= 0.5 * running.sum(), "the machine stalled through most of the run"
+    assert steady_rms <= 0.05 * peak, f"load cell vs offline model: RMS {steady_rms:.2f} N over 5 % of {peak:.1f} N"
+    assert all_rms <= 0.15 * peak, f"load cell vs offline model, stalls included: RMS {all_rms:.2f} N over 15 %"
 
 
 def test_full_sequence_completes_with_no_fault():

@@ -102,6 +102,24 @@ def test_plant_force_loop_hides_the_mechanism_from_the_hand(plant) -> None:
     assert loop.axes[0].v == pytest.approx(10.0 * free.axes[0].v, rel=0.01)
 
 
+@pytest.mark.parametrize("mass_kg", [0.1, 0.4, 1.0])
+def test_plant_renders_the_knob_mass_the_control_frame_asks_for(mass_kg) -> None:
+    channel = uuid.uuid4().hex
+    axes = (replace(FRICTIONLESS[0], force_loop_gain=9.0), FRICTIONLESS[1])  # 0.5 kg lever: 0.05 .. 1.25 kg
+    with (
+        can.Bus(interface="virtual", channel=channel, ignore_config=True) as drive_bus,
+        can.Bus(interface="virtual", channel=channel, ignore_config=True) as host_bus,
+    ):
+        act = VirtualActuator(VirtualActuatorConfig(axes=axes), drive_bus)
+        ActuatorLink(host_bus).send_control(True, rendered_mass_kg=(mass_kg, 0.0))
+        act.receive(time.monotonic())
+    assert act.state == DriveStatus.ENABLED
+    shift = act.axes[0]
+    act.hand_force = (2.0, 0.0)  # the hand pushes 2 N on a knob the drive holds at zero force
+    act.advance(0.05)
+    assert shift.v == pytest.approx(2.0 / mass_kg * 0.05, rel=0.02)
+
+
 def test_plant_renders_a_stiff_wall_through_the_local_impedance_only_in_impedance_mode(plant) -> None:
     act = plant(axes=FRICTIONLESS)
     shift = act.axes[0]
