@@ -36,8 +36,8 @@ class FitResult:
 
 
 def _merge(stages: list[LMResult], lm: LMResult, initial: float) -> LMResult:
-    """One record of a fit in stages: iterations and evaluations summed, the last stage's loss from `initial`
-    (the last stage's loss at the start point), its history numbered on from the earlier stages'."""
+    """One record of a fit in stages: iterations, evaluations and secant updates summed, the last stage's loss
+    from `initial` (the last stage's loss at the start point), its history numbered on from the earlier stages'."""
     before = sum(s.iterations for s in stages)
     history = [(it + before, loss, lam) for it, loss, lam in lm.history]
     return LMResult(
@@ -53,6 +53,7 @@ def _merge(stages: list[LMResult], lm: LMResult, initial: float) -> LMResult:
         lm.jacobian,
         history,
         stage_iterations=tuple(s.iterations for s in stages),
+        secant_updates=sum(s.secant_updates for s in stages) + lm.secant_updates,
     )
 
 

@@ -1,4 +1,4 @@
-"""Damped Gauss-Newton (Levenberg-Marquardt) on a residual vector with exact Jacobians.
+"""Damped Gauss-Newton (Levenberg-Marquardt) on a residual vector with exact Jacobians and secant updates between them.
 
 Each iteration solves `(J^T J + lam D) step = -J^T r` (as the least-squares problem `[J; sqrt(lam D)] step =
 [-r; 0]`, which stays accurate when `J^T J` is ill-conditioned), with Marquardt's scaling `D` = the largest
@@ -6,18 +6,31 @@ diagonal of `J^T J` seen so far (Moré), raised to at least `isotropy` times its
 scaling (`isotropy` 0, the default) reaches far-off optima best (feel to design: isotropy 0.01 ended 10 times
 higher). Near the optimum, a variable the data barely see (one that acts only past the horizon, a flat valley)
 gets a long step from it, and the fit then crawls along the valley; isotropic damping (`isotropy` 1: the
-variables are unit-free logits, so one damping for all is sound) keeps that step short: measured on the
-benchmark's default set, 8 Jacobians to the loss scipy's trust region stops at instead of 28. A step is
-taken when the loss falls by some part of what the linear model predicts; the damping then follows Nielsen's
-rule (`lam *= max(1/3, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth), which takes Gauss-Newton
-steps near a solution and gradient-like steps far from it. A step longer than `max_step` in z (a box trust
-region) is clipped component by component. A trial point whose simulation is not finite is a rejected step.
+variables are unit-free logits, so one damping for all is sound) keeps that step short, but where one
+variable's curvature is orders of magnitude above the others' it damps them all to nothing (feel to design:
+stopped after 22 steps at 1.6 times lower). A step is taken when the loss falls by some part of what the
+linear model predicts; the damping then follows Nielsen's rule with Marquardt's factor as its floor
+(`lam *= max(1/10, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth): Gauss-Newton steps near a solution,
+gradient-like steps far from it, and out of a run of rejected steps in a few taken ones (with the secant updates
+below, Nielsen's floor of 1/3 took 11 Jacobians and 55 steps to the benchmark's default-set loss, 1/10 6 and 33).
+A step longer than `max_step` in z (a box trust region) is clipped component by component. A trial point whose
+simulation is not finite is a rejected step.
+
+A Jacobian costs as many simulations as there are variables (forward mode: 1.3-1.5 residual evaluations per
+tangent), a trial step one. So after a taken step whose loss fell by at least `SECANT_GAIN` of the prediction
+(the linear model held), the next Jacobian is Broyden's rank-one secant update of the last one
+(`J += (r_new - r - J step) step^T / |step|^2`, exact along the step) instead of a new one (`secant` True, the
+default); a new exact Jacobian is computed where a secant one fails (a step rejected or barely taken), before a
+stop on the loss or the step is accepted, and at the end (the covariance of the report needs it). Measured: the
+benchmark's default set 6 Jacobians instead of 39 to the same loss, the 7-parameter recovery 11 instead of 20,
+feel to design (tests/test_fit.py) 87 instead of 234, and over trust regions 0.4, 0.5, 0.6 it ended 31, 24, 31
+times lower where a Jacobian per step ended 37, 5, 7 times lower (a far-off start's end is a matter of path).
 
 Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, a step (taken
 or not, as in scipy's `least_squares`) is below `xtol` of the variables' size, the gradient `|J^T r|_inf` is
 below `gtol` times the loss, the loss is 0, the damping passed `MAX_DAMPING` (no step lowers the loss), or
-`max_iterations` steps were tried. Ctrl-C stops the loop and returns the best point so far (`interrupted`
-True).
+`max_iterations` steps were tried; the first three only on an exact Jacobian. Ctrl-C stops the loop and returns
+the best point so far (`interrupted` True).
 """
 
 from __future__ import annotations
@@ -29,6 +42,8 @@ import numpy as np
 
 MAX_DAMPING = 1.0e16
 MIN_GAIN = 1.0e-4
+SECANT_GAIN = 0.25
+DAMPING_FLOOR = 0.1  # the smallest factor of the damping after a taken step
 ISOTROPY = 0.0
 
 
@@ -45,9 +60,10 @@ class LMResult:
     stop_reason: str
     interrupted: bool
     residuals: np.ndarray
-    jacobian: np.ndarray | None  # at z; None when interrupted before it was computed
+    jacobian: np.ndarray | None  # exact, at z; None when interrupted before it was computed
     history: list[tuple[int, float, float]] = field(default_factory=list)
     stage_iterations: tuple[int, ...] = ()  # of `iterations`, those of each stage before this fit (fitting.run_fit)
+    secant_updates: int = 0  # Jacobians that were Broyden updates instead of evaluations
 
 
 def _damped_step(jac: np.ndarray, r: np.ndarray, lam: float, scale: np.ndarray) -> np.ndarray:
@@ -73,14 +89,16 @@ def levenberg_marquardt(
     damping: float = 1.0e-3,
     max_step: float = 2.0,
     isotropy: float = ISOTROPY,
+    secant: bool = True,
     on_iteration: Callable[[int, float, float], None] | None = None,
 ) -> LMResult:
     """Minimise `sum(residuals(z)**2)` from `z0` (n,).
 
     **Arguments:**
 
-    - `residuals(z) -> r (m,)`; `residuals_and_jacobian(z) -> (r, J (m, n))`, evaluated once per taken step.
-    - `max_iterations`: tried steps (taken or not). Each costs one residual evaluation, each taken step one
+    - `residuals(z) -> r (m,)`; `residuals_and_jacobian(z) -> (r, J (m, n))`, evaluated at most once per taken
+      step.
+    - `max_iterations`: tried steps (taken or not). Each costs one residual evaluation, a taken step at most one
       Jacobian.
     - `ftol`, `xtol`, `gtol`: stopping tolerances (relative loss decrease, relative step, gradient over loss);
       the defaults stop where float64 simulations stop improving.
@@ -92,6 +110,7 @@ def levenberg_marquardt(
       it would stay) while the well-determined ones take their full Gauss-Newton step.
     - `isotropy`: the least damping of a variable relative to the most curved one's (`D` above): 0 gives
       Marquardt's scaling, 1 isotropic damping.
+    - `secant`: Broyden updates of the Jacobian between exact ones (above); False evaluates one per taken step.
     - `on_iteration(iteration, loss, damping)`: called after every tried step (a progress bar).
     """
     z = np.asarray(z0, np.float64).copy()
@@ -105,9 +124,10 @@ def levenberg_marquardt(
     initial = loss
     history: list[tuple[int, float, float]] = []
     lam, grow = damping, 2.0
-    diag = np.zeros(z.size)  # the largest diagonal of J^T J seen so far
+    diag = np.zeros(z.size)  # the largest diagonal of J^T J seen so far (exact Jacobians only)
     reason = f"{max_iterations} iterations"
     interrupted = False
+    exact, n_secant = True, 0  # whether jac is an evaluated Jacobian (else a secant update)
     it = 0
     try:
         while it < max_iterations:
@@ -115,10 +135,11 @@ def levenberg_marquardt(
                 reason = "zero loss"
                 break
             g = jac.T @ r
-            if np.max(np.abs(g)) <= gtol * loss:
+            if exact and np.max(np.abs(g)) <= gtol * loss:
                 reason = "gradient below gtol"
                 break
-            diag = np.maximum(diag, np.einsum("ij,ij->j", jac, jac))
+            if exact:
+                diag = np.maximum(diag, np.einsum("ij,ij->j", jac, jac))
             scale = np.sqrt(np.where(diag > 0.0, np.maximum(diag, isotropy * np.max(diag)), 1.0))
             it += 1
             step = np.clip(_damped_step(jac, r, lam, scale), -max_step, max_step)  # a box trust region in z
@@ -129,36 +150,51 @@ def levenberg_marquardt(
             loss_new = _loss(r_new)
             gain = (loss - loss_new) / predicted if predicted > 0 else -1.0
             small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(z) + xtol)
-            if gain > MIN_GAIN and loss_new < loss:
+            taken = gain > MIN_GAIN and loss_new < loss
+            if taken:
                 decrease = loss - loss_new
+                update = None
+                if secant and gain >= SECANT_GAIN:
+                    update = jac + np.outer(r_new - r - jac @ step, step / float(step @ step))
                 z, loss, r = z_new, loss_new, r_new
-                jac = None  # until the Jacobian at the new point is in (Ctrl-C may come first)
+                lam *= max(DAMPING_FLOOR, 1.0 - (2.0 * gain - 1.0) ** 3)
+                grow = 2.0
+                converged = decrease <= ftol * (loss + decrease) or small_step
+                stop = converged and exact  # a secant Jacobian's small step may be its own fault: look again
+                if update is not None and not converged:
+                    jac, exact = update, False
+                    n_secant += 1
+                else:
+                    jac = None  # until the Jacobian at the new point is in (Ctrl-C may come first)
+                    r, jac = residuals_and_jacobian(z)
+                    n_jac += 1
+                    exact = True
+            history.append((it, loss, lam))
+            if on_iteration is not None:
+                on_iteration(it, loss, lam)
+            if taken:
+                if stop:
+                    reason = "loss decrease below ftol" if decrease <= ftol * (loss + decrease) else "step below xtol"
+                    break
+            elif not exact:  # the secant Jacobian failed: evaluate it here and try again, damping unchanged
+                jac = None
                 r, jac = residuals_and_jacobian(z)
                 n_jac += 1
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
-                grow = 2.0
-                history.append((it, loss, lam))
-                if on_iteration is not None:
-                    on_iteration(it, loss, lam)
-                if decrease <= ftol * (loss + decrease):
-                    reason = "loss decrease below ftol"
-                    break
-                if small_step:
-                    reason = "step below xtol"
-                    break
+                exact = True
             else:
                 lam *= grow
                 grow *= 2.0
-                history.append((it, loss, lam))
-                if on_iteration is not None:
-                    on_iteration(it, loss, lam)
                 if small_step:
                     reason = "step below xtol"
                     break
                 if lam > MAX_DAMPING:
                     reason = "no step lowers the loss"
                     break
+        if not exact:  # the last Jacobian was a secant update: the result carries an exact one
+            jac = None
+            r, jac = residuals_and_jacobian(z)
+            n_jac += 1
     except KeyboardInterrupt:
         interrupted = True
         reason = "interrupted"
-    return LMResult(z, loss, initial, it, n_res, n_jac, reason, interrupted, r, jac, history)
+    return LMResult(z, loss, initial, it, n_res, n_jac, reason, interrupted, r, jac, history, secant_updates=n_secant)

@@ -267,6 +267,7 @@ def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
             "interrupted": lm.interrupted,
             "residual_evaluations": lm.residual_evaluations,
             "jacobian_evaluations": lm.jacobian_evaluations,
+            "secant_updates": lm.secant_updates,
             "noise_N": analysis.noise_N,
             "warnings": analysis.warnings,
             "unidentified": analysis.unidentified,

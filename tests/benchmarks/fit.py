@@ -5,11 +5,11 @@ variables) from the same start, in the same process, compilation excluded (both 
 The problem: recover `fwd-midsize` (blocker ring damped, see tests/test_fit.py) from a start with every free
 value moved by +-5 % (`PERTURBATION`), over the first 0.46 s of the 1-2 shift (before the dog teeth engage),
 force over time only. The synchronizer releases at 0.461 s, so `sync.cone_mu` (sync time) and `sync.dog_travel`
-act on this loss barely and, where they move the release into the horizon, with kinks: both optimisers stop on
-a floor of about 1e-3 N^2 (from about 10), where their steps no longer lower it. Longer horizons (0.5 s,
-0.7 s: release and dog engagement) make the loss rugged along every parameter. From +-15 % the loss has local
-minima and which optimiser ends where is a matter of path, not of speed (measured: either side can end several
-times lower), so the comparison would not time the same thing.
+act on this loss barely and, where they move the release into the horizon, with kinks: both optimisers slow
+down on a plateau of about 1e-3 N^2 (from about 10; the truth is at 0, and LM with isotropic damping goes on
+to 3e-6 in 60 steps). Longer horizons (0.5 s, 0.7 s: release and dog engagement) make the loss rugged along
+every parameter. From +-15 % the loss has local minima and which optimiser ends where is a matter of path, not
+of speed (measured: either side can end several times lower), so the comparison would not time the same thing.
 
 - `default_set`: the default free set of a physical profile (author/fit/transforms.py DEFAULT_FREE);
 - `curve_set`: the default set plus the knots of the inner and outer detent curves (26 more values).
@@ -23,7 +23,13 @@ simulated shifts until its loss first fell to `final_loss`; `ratio` = scipy_s / 
 the Jacobian's tangents along (one forward pass per Jacobian); scipy simulates once per finite-difference
 column. Added keys: each side's own final loss, stop reason and iteration count, and the warm time of one
 residual and of one Jacobian (`residual_ms`, `jacobian_ms`, best of 5). Timing ratios, not absolute numbers,
-are the point on a shared machine.
+are the point on a shared machine: both optimisers run `--repeats` times (3), alternately, and each side's
+times are its fastest repeat's (every repeat takes the same path, so only the machine's load differs).
+
+`final_loss` is the side with the higher final loss's own last improvement, so that side is timed to the end
+of its run, its slow last steps on the plateau (or its cap) included, and the other side only to where it
+passed that loss: the ratio swings with which side ends higher. `ratio_within_1pct` and `ratio_within_10pct`
+time both sides to 1.01 and 1.1 times `final_loss` instead (loss both reach before their tails).
 """
 
 from __future__ import annotations
@@ -63,7 +69,7 @@ def _best_ms(f, repeats: int = 5) -> float:
     return 1e3 * min(times)
 
 
-def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
+def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> dict[str, object]:
     from scipy.optimize import least_squares
 
     from author.fit.loss import build_problem
@@ -91,33 +97,47 @@ def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
     residual_ms = _best_ms(lambda: problem.residuals(z0))
     jacobian_ms = _best_ms(lambda: problem.residuals_and_jacobian(z0))
 
-    jax_log = _Log(shifts)
+    jax_logs: list[_Log] = []
+    sp_logs: list[_Log] = []
+    for _ in range(repeats):  # alternately, so that both sides see the same spells of load on a shared machine
+        jax_log = _Log(shifts)
+        jax_logs.append(jax_log)
 
-    def res(z):
-        r = problem.residuals(z)
-        jax_log.note(r)
-        return r
+        def res(z, log=jax_log):
+            r = problem.residuals(z)
+            log.note(r)
+            return r
 
-    def both(z):
-        r, jac = problem.residuals_and_jacobian(z)
-        jax_log.note(r)
-        return r, jac
+        def both(z, log=jax_log):
+            r, jac = problem.residuals_and_jacobian(z)
+            log.note(r)
+            return r, jac
 
-    jax_log.t0 = time.perf_counter()
-    lm = levenberg_marquardt(res, both, z0, max_iterations=max_iterations)
+        jax_log.t0 = time.perf_counter()
+        lm = levenberg_marquardt(res, both, z0, max_iterations=max_iterations)
 
-    sp_log = _Log(shifts)
+        sp_log = _Log(shifts)
+        sp_logs.append(sp_log)
 
-    def fun(z):
-        r = problem.residuals(z)
-        sp_log.note(r)
-        return r
+        def fun(z, log=sp_log):
+            r = problem.residuals(z)
+            log.note(r)
+            return r
 
-    sp_log.t0 = time.perf_counter()
-    sp = least_squares(fun, z0, method="trf", jac="2-point", max_nfev=max_iterations)
+        sp_log.t0 = time.perf_counter()
+        sp = least_squares(fun, z0, method="trf", jac="2-point", max_nfev=max_iterations)
     final = max(lm.loss, 2.0 * sp.cost)
-    jax_s, jax_sims = jax_log.reached(final)
-    scipy_s, scipy_sims = sp_log.reached(final)
+
+    def best(logs: list[_Log], loss: float) -> tuple[float, int]:
+        """The fastest repeat's (seconds, simulations) to `loss` (every repeat takes the same path)."""
+        return min(log.reached(loss) for log in logs)
+
+    jax_s, jax_sims = best(jax_logs, final)
+    scipy_s, scipy_sims = best(sp_logs, final)
+
+    def ratio_within(share: float) -> float:
+        return best(sp_logs, final * (1.0 + share))[0] / best(jax_logs, final * (1.0 + share))[0]
+
     return {
         "free_values": int(z0.size),
         "jax_s": jax_s,
@@ -125,6 +145,8 @@ def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
         "jax_sims": int(jax_sims),
         "scipy_sims": int(scipy_sims),
         "ratio": scipy_s / jax_s,
+        "ratio_within_1pct": ratio_within(0.01),
+        "ratio_within_10pct": ratio_within(0.1),
         "sims_ratio": scipy_sims / jax_sims,
         "final_loss": final,
         "initial_loss": initial,
@@ -142,6 +164,7 @@ def run_case(free_names: list[str], max_iterations: int) -> dict[str, object]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--max-iterations", type=int, default=60)
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     import jax
 
@@ -153,8 +176,8 @@ def main() -> None:
     print(
         json.dumps(
             {
-                "default_set": run_case(default, args.max_iterations),
-                "curve_set": run_case(curve, args.max_iterations),
+                "default_set": run_case(default, args.max_iterations, args.repeats),
+                "curve_set": run_case(curve, args.max_iterations, args.repeats),
             }
         )
     )
