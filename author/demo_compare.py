@@ -26,8 +26,9 @@ impact of the chamfers at the start of blocking, a spike of a few ms whose impul
 which the lever's mass and the drive's force bandwidth filter, so the load cell does not see its height
 (with the scripted hand the measured peak is about the hand's force limit).
 
-The rig's force is its load cell (the hand's force on the knob, `load_x_N`), the model's is its hand
-force (`hand_force_x_N`); each side uses its own phase signal. The direction towards the target gear is
+The rig's force is its load cell (the hand's force on the knob, `load_x_N`); the model's is its knob force:
+the mechanism's force at each recorded state plus the knob's mass (which the drive renders) times the recorded
+acceleration, as the offline simulation of a position manoeuvre has it. Each side uses its own phase signal. The direction towards the target gear is
 the sign of the knob position during blocking (synchronization happens on the target's side of neutral).
 A synchronization is a blocking phase of at least `MIN_SYNC_S` (shorter ones are chamfer touches while the
 knob passes the ring on its way to or from neutral, not a synchronization). One that starts within
@@ -60,38 +61,40 @@ def activation_index(records: np.ndarray, kind: str) -> int | None:
 
 @dataclass(frozen=True)
 class Replay:
-    """The model run on a recorded knob trace: (n,) hand force along x (N) and phase per record."""
+    """The model run on a recorded knob trace: (n,) knob force along x (N) and phase per record."""
 
-    hand_force_x_N: np.ndarray
+    knob_force_x_N: np.ndarray
     phase: np.ndarray
 
 
 def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
     """Run `renderer` (a `physics.render.Renderer` of the profile's kind) on the recorded lever, from the
     model's initial state, as the rig's loop did: `model_ticks` renderer ticks per record (0: the model was
-    held, more: catch-up with the lever interpolated from the previous record)."""
+    held, more: catch-up with the lever interpolated from the previous record). The mechanism's force at a
+    record's state is the force of the command its last tick renders (before the rig's safety layer)."""
     packed = renderer.pack(profile)
     state = renderer.initial_state(packed)
-    names = renderer.signal_names
-    i_force, i_phase = names.index("hand_force_x_N"), names.index("phase")
+    i_phase = renderer.signal_names.index("phase")
     lever = np.column_stack([records["x_m"], records["y_m"], records["vx_m_s"], records["vy_m_s"]])
     ticks = records["model_ticks"].astype(np.int64)
     force = np.empty(len(records))
     phase = np.empty(len(records))
     prev = lever[0]
-    signals = np.full(len(names), np.nan)
+    command = np.full((2, 5), np.nan)
+    signals = np.full(len(renderer.signal_names), np.nan)
     for k in range(len(records)):
         n = int(ticks[k]) if k else 1
         if n == 1:
-            state, _, signals = renderer.tick(packed, state, lever[k])
+            state, command, signals = renderer.tick(packed, state, lever[k])
         elif n > 1:
             step = (lever[k] - prev) / n
             for i in range(1, n + 1):
-                state, _, signals = renderer.tick(packed, state, prev + step * i)
-        force[k] = signals[i_force]
+                state, command, signals = renderer.tick(packed, state, prev + step * i)
+        force[k] = -command[0, 0]
         phase[k] = signals[i_phase]
         prev = lever[k]
-    return Replay(force, phase)
+    acceleration = np.gradient(records["vx_m_s"], records["time_s"]) if len(records) > 1 else np.zeros(1)
+    return Replay(force + renderer.knob_mass(packed) * acceleration, phase)
 
 
 def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.ndarray) -> list[dict[str, float]]:
@@ -155,7 +158,7 @@ def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object
     x = records["x_m"]
     rep = replay(renderer, profile, records)
     on_rig = blocking_metrics(t, x, records["load_x_N"], records["phase"].astype(np.float64))
-    offline = blocking_metrics(t, x, rep.hand_force_x_N, rep.phase)
+    offline = blocking_metrics(t, x, rep.knob_force_x_N, rep.phase)
     pairs = pair(on_rig, offline)
     rig_m = mean_metrics([a for a, _ in pairs])
     off_m = mean_metrics([b for _, b in pairs])
