@@ -92,12 +92,11 @@ def wait_state(rig: Rig, state: State, timeout_s: float = 30.0) -> dict:
     return rig.wait_for(lambda st: st["state_name"] == state.name, timeout_s, f"state {state.name}")
 
 
-def offline_knob_force(r, profile, data: np.ndarray) -> np.ndarray:
-    """The model's knob force on the shift axis at the recorded knob states, N: the same renderer `r`, ticked
-    offline with the lever states of the recording from its initial state at the entry of INIT (catch-up ticks
-    as the loop ran them), gives the mechanism's force at each recorded state (the command's force before the
-    safety layer); the knob's own mass, which the drive renders, adds `knob_mass * acceleration`, the
-    acceleration from the recorded knob velocity. As the offline simulation of a position manoeuvre does."""
+def offline_mechanism_force(r, profile, data: np.ndarray) -> np.ndarray:
+    """The model's mechanism force on the shift axis at the recorded knob states, N: the same renderer `r`,
+    ticked offline with the lever states of the recording from its initial state at the entry of INIT (catch-up
+    ticks as the loop ran them); at each record, the force of the command its last tick renders (before the
+    safety layer)."""
     packed = r.pack(profile)
     state = r.initial_state(packed)
     lever_cols = [C["x_m"], C["y_m"], C["vx_m_s"], C["vy_m_s"]]
@@ -113,8 +112,7 @@ def offline_knob_force(r, profile, data: np.ndarray) -> np.ndarray:
             force = -command[0, 0]
         out[i] = force
         prev = lever
-    acceleration = np.gradient(data[:, C["vx_m_s"]], data[:, C["t_s"]])
-    return out + r.knob_mass(packed) * acceleration
+    return out
 
 
 def after_stalls(data: np.ndarray, settle_s: float = 0.02) -> np.ndarray:
@@ -141,7 +139,10 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     init_start = np.nonzero(live[:, C["state"]] == State.INIT)[0][0]
     live = live[init_start:]
     assert np.all(np.diff(live[:, C["tick"]]) == 1), "telemetry records were lost"
-    model = offline_knob_force(physical_renderer, profile, live)
+    mechanism = offline_mechanism_force(physical_renderer, profile, live)
+    # the knob's own inertia, which the drive renders: knob mass times the recorded acceleration
+    knob_mass = physical_renderer.knob_mass(physical_renderer.pack(profile))
+    inertia = knob_mass * np.gradient(live[:, C["vx_m_s"]], live[:, C["t_s"]])
     running = live[:, C["state"]] == State.RUNNING
     steady = running & ~after_stalls(live)
     peak = np.max(np.abs(live[running, C["load_x_N"]]))
@@ -150,7 +151,12 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     def rms(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
         return float(np.sqrt(np.mean((a[where] - b[where]) ** 2)))
 
-    measured, rendered = live[:, C["load_x_N"]], -live[:, C["cmd_shift_force_N"]]
+    # The load cell measures the hand's force: the rendered mechanism force plus the knob's inertia, as the offline
+    # simulation of a position manoeuvre has it. The command the loop renders at a record's state acts on the
+    # knob from the drive's next cycle on, which the loop reads with the next record: the load cell and the
+    # knob's inertia of record i + 1 against the mechanism's force at record i.
+    measured, rendered = live[1:, C["load_x_N"]], -live[:-1, C["cmd_shift_force_N"]] + inertia[1:]
+    model, steady, running = mechanism[:-1] + inertia[1:], steady[1:], running[1:]
     steady_rms, all_rms = rms(measured, model, steady), rms(measured, model, running)
     print(f"load cell vs offline model: RMS {steady_rms:.2f} N = {100 * steady_rms / peak:.1f} % of the peak "
           f"{peak:.1f} N over {steady.sum()} of {running.sum()} running ticks (the rest within 20 ms of a stall of "
@@ -282,9 +288,14 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     trace.wait(lambda rows: rows[-1, C["t_s"]] > t_fault + FAULT_RAMP_S + 0.05, 5.0, "the fault ramp")
     data = trace.data
     window = data[(data[:, C["t_s"]] >= t_kill) & (data[:, C["t_s"]] <= t_fault)]
+    # the last feedback the loop took (frames already on their way when the process died count too): from the
+    # record of the fault's tick, whose feedback age runs from it
+    at_fault = data[np.nonzero(data[:, C["t_s"]] >= t_fault)[0][0]]
+    t_last = at_fault[C["t_s"]] - at_fault[C["feedback_age_s"]]
+    assert t_last <= t_kill + 5 * PERIOD_S, "feedback went on after the actuator was killed"
     # the loop's own stalls (a virtual machine that does not run) count neither as feedback nor as ticks
     stalled_s = float(np.sum(window[:, C["elapsed_ticks"]] - 1)) * PERIOD_S
-    assert t_fault - t_kill <= TIMEOUT_S + stalled_s + 3 * PERIOD_S, (t_fault - t_kill, stalled_s)
+    assert t_fault - t_last <= TIMEOUT_S + stalled_s + 2 * PERIOD_S, (t_fault - t_last, stalled_s)
     after = data[data[:, C["t_s"]] >= t_fault]
     force = np.abs(after[:, C["cmd_shift_force_N"]]) + np.abs(after[:, C["cmd_select_force_N"]])
     zero = np.nonzero(force == 0.0)[0]
