@@ -66,7 +66,7 @@ class LoopConfig:
     max_catchup_ticks: int = 4
     realtime_priority: int = 80
     lock_memory: bool = True
-    warm_renderer: bool = True  # a discarded renderer tick at the start of each spin (runtime/rt_loop.py)
+    warm_renderer: bool = True  # a discarded renderer tick in each spin, ending at the deadline
     cpu: str = "auto"  # "auto" (the highest CPU when there are several), "none", or a CPU index as text
     status_period_s: float = 0.02
 

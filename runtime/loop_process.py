@@ -573,14 +573,18 @@ class RigLoop:
 
     # --------------------------------------------------------------------------------------- slack
 
-    def _warm(self) -> None:
-        """A tick of the active renderer on its current inputs, result discarded: after the loop's sleep, the
-        next tick's renderer call finds its code and data in the caches (tests/benchmarks/runtime.py measures
-        the tick cost with and without; a cold call costs about twice a warm one here)."""
-        if self.model_live and self.cfg.loop.warm_renderer:
-            slot = self.active
-            slot.renderer.tick(slot.packed, slot.state, self.lever)
-        self.sched.warm_min_s = 1.2 * self.render_cost[self.active.kind]  # so that it ends before the deadline
+    def _warm(self, remaining_s: float) -> None:
+        """A tick of the active renderer on its current inputs, result discarded, timed to end just before the
+        deadline (it spins until then, as the scheduler would): the next tick's renderer call finds its code and
+        data in the caches (tests/benchmarks/runtime.py measures the tick cost with and without)."""
+        slot = self.active
+        lead = 1.5 * self.render_cost[slot.kind]
+        if not (self.model_live and self.cfg.loop.warm_renderer and remaining_s > lead):
+            return
+        start = self._clock() + remaining_s - lead
+        while self._clock() < start:
+            pass
+        slot.renderer.tick(slot.packed, slot.state, self.lever)
 
     def _idle(self, remaining_s: float) -> None:
         now = self._clock()

@@ -118,9 +118,9 @@ class Scheduler:
     the previous tick (1 on time, 1 + skipped otherwise). `deadline_s` is the deadline of the tick now
     running, `tick_start_s` when it actually started, `lateness_s` the difference.
 
-    Hooks: `idle(remaining_s)` runs before the sleep (housekeeping in the slack); `warm()` runs once after
-    it, at the start of the spin, when more than `warm_min_s` is left: work that brings the next tick's code
-    and data back into the caches that the sleep let other processes (and, on a VM, other guests) take.
+    Hooks: `idle(remaining_s)` runs before the sleep (housekeeping in the slack); `warm(remaining_s)` once
+    after it, at the start of the spin: work that brings the next tick's code and data back into the caches
+    that the sleep let other processes (and, on a VM, other guests) take, if it fits in `remaining_s`.
     """
 
     def __init__(
@@ -142,8 +142,7 @@ class Scheduler:
         self.ticks = 0
         self.overruns = 0
         self.idle: Callable[[float], None] | None = None
-        self.warm: Callable[[], None] | None = None
-        self.warm_min_s = 0.0
+        self.warm: Callable[[float], None] | None = None
 
     def start(self, now_s: float | None = None) -> None:
         """Make `now_s` (default: the clock) the deadline of tick 0; the first `wait()` returns a period later."""
@@ -164,8 +163,8 @@ class Scheduler:
             if remaining > self.spin_s:
                 self._sleep(remaining - self.spin_s)
             now = self._clock()
-            if self.warm is not None and target - now > self.warm_min_s:
-                self.warm()
+            if self.warm is not None and now < target:
+                self.warm(target - now)
                 now = self._clock()
             while now < target:
                 now = self._clock()

@@ -61,24 +61,24 @@ def test_overrun_is_skipped_counted_and_reported_as_elapsed_periods():
     assert s.deadline_s == pytest.approx(t0 + 5e-3, abs=1e-9)
 
 
-def test_warm_hook_runs_after_the_sleep_only_when_it_fits_before_the_deadline():
+def test_warm_hook_runs_once_after_the_sleep_with_the_time_left():
     fc = FakeClock()
     s = Scheduler(1e-3, spin_s=3e-4, clock=fc.clock, sleep=fc.sleep)
     calls: list[tuple[int, float]] = []
 
-    def warm() -> None:
-        calls.append((len(fc.sleeps), s.deadline_s + s.period_s - fc.now))  # (sleeps so far, time left)
+    def warm(remaining_s: float) -> None:
+        calls.append((len(fc.sleeps), remaining_s))  # (sleeps so far, time left)
         fc.now += 1e-4  # the warm-up's own cost
 
-    s.warm, s.warm_min_s = warm, 2e-4
+    s.warm = warm
     s.start()
     fc.now += 3e-4
     assert s.wait() == 1
     assert len(calls) == 1 and calls[0][0] == 1  # after the sleep, in the spin window
     assert calls[0][1] == pytest.approx(3e-4, abs=1e-5)
     assert 0.0 <= s.lateness_s < 5e-6  # it still wakes at the deadline
-    fc.now += 8.5e-4  # a long tick: 0.15 ms left, less than warm_min_s
-    assert s.wait() == 1
+    fc.now += 1.2e-3  # a tick that ran past the next deadline: no time left, no warm-up
+    assert s.wait() == 1 and s.lateness_s > 1e-4
     assert len(calls) == 1
 
 
