@@ -75,6 +75,7 @@ PARENT_CHECK_PERIOD_S = 0.1
 HOUSEKEEPING_MIN_SLACK_S = 1.5e-4
 PERCENTILE_PERIOD_S = 0.25
 RENDER_BUDGET = 0.5  # catch-up renderer ticks may use up to this fraction of a period
+WARM_MARGIN = 1.5  # the warm-up tick starts this many times its running cost before the deadline
 
 _I = {name: i for i, name in enumerate(STATUS_INTS)}
 _F = {name: i for i, name in enumerate(STATUS_FLOATS)}
@@ -177,6 +178,7 @@ class RigLoop:
         self.compute = LatencyHistogram()
         self.render_hist = {kind: LatencyHistogram() for kind in renderers}
         self.render_cost = dict.fromkeys(renderers, 0.0)  # running mean of one renderer tick, s
+        self.warm_cost = dict.fromkeys(renderers, 0.0)  # running mean of one warm-up tick (`_warm`), s
         # telemetry: signal columns are the union of every kind's signal names
         names: list[str] = []
         for r in renderers.values():
@@ -578,13 +580,15 @@ class RigLoop:
         deadline (it spins until then, as the scheduler would): the next tick's renderer call finds its code and
         data in the caches (tests/benchmarks/runtime.py measures the tick cost with and without)."""
         slot = self.active
-        lead = 1.5 * self.render_cost[slot.kind]
+        lead = WARM_MARGIN * self.warm_cost[slot.kind]  # its own running cost: a cold call's, about twice a tick's
         if not (self.model_live and self.cfg.loop.warm_renderer and remaining_s > lead):
             return
         start = self._clock() + remaining_s - lead
         while self._clock() < start:
             pass
         slot.renderer.tick(slot.packed, slot.state, self.lever)
+        cost, mean = self._clock() - start, self.warm_cost[slot.kind]
+        self.warm_cost[slot.kind] = cost if mean == 0.0 else mean + 0.05 * (cost - mean)
 
     def _idle(self, remaining_s: float) -> None:
         now = self._clock()
