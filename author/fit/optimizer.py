@@ -128,6 +128,15 @@ def levenberg_marquardt(
     reason = f"{max_iterations} iterations"
     interrupted = False
     exact, n_secant = True, 0  # whether jac is an evaluated Jacobian (else a secant update)
+
+    def evaluate(at: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(r, J, exact) at `at`, evaluated (jac is None until it is in: Ctrl-C may come first)."""
+        nonlocal jac, n_jac
+        jac = None
+        r_at, jac = residuals_and_jacobian(at)
+        n_jac += 1
+        return r_at, jac, True
+
     it = 0
     try:
         while it < max_iterations:
@@ -165,10 +174,7 @@ def levenberg_marquardt(
                     jac, exact = update, False
                     n_secant += 1
                 else:
-                    jac = None  # until the Jacobian at the new point is in (Ctrl-C may come first)
-                    r, jac = residuals_and_jacobian(z)
-                    n_jac += 1
-                    exact = True
+                    r, jac, exact = evaluate(z)
             history.append((it, loss, lam))
             if on_iteration is not None:
                 on_iteration(it, loss, lam)
@@ -177,10 +183,7 @@ def levenberg_marquardt(
                     reason = "loss decrease below ftol" if decrease <= ftol * (loss + decrease) else "step below xtol"
                     break
             elif not exact:  # the secant Jacobian failed: evaluate it here and try again, damping unchanged
-                jac = None
-                r, jac = residuals_and_jacobian(z)
-                n_jac += 1
-                exact = True
+                r, jac, exact = evaluate(z)
             else:
                 lam *= grow
                 grow *= 2.0
@@ -191,9 +194,7 @@ def levenberg_marquardt(
                     reason = "no step lowers the loss"
                     break
         if not exact:  # the last Jacobian was a secant update: the result carries an exact one
-            jac = None
-            r, jac = residuals_and_jacobian(z)
-            n_jac += 1
+            r, jac, exact = evaluate(z)
     except KeyboardInterrupt:
         interrupted = True
         reason = "interrupted"

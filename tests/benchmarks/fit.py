@@ -99,14 +99,18 @@ def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> di
 
     jax_logs: list[_Log] = []
     sp_logs: list[_Log] = []
-    for _ in range(repeats):  # alternately, so that both sides see the same spells of load on a shared machine
-        jax_log = _Log(shifts)
-        jax_logs.append(jax_log)
 
-        def res(z, log=jax_log):
+    def logged_residuals(log: _Log):
+        def res(z):
             r = problem.residuals(z)
             log.note(r)
             return r
+
+        return res
+
+    for _ in range(repeats):  # alternately, so that both sides see the same spells of load on a shared machine
+        jax_log = _Log(shifts)
+        jax_logs.append(jax_log)
 
         def both(z, log=jax_log):
             r, jac = problem.residuals_and_jacobian(z)
@@ -114,18 +118,12 @@ def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> di
             return r, jac
 
         jax_log.t0 = time.perf_counter()
-        lm = levenberg_marquardt(res, both, z0, max_iterations=max_iterations)
+        lm = levenberg_marquardt(logged_residuals(jax_log), both, z0, max_iterations=max_iterations)
 
         sp_log = _Log(shifts)
         sp_logs.append(sp_log)
-
-        def fun(z, log=sp_log):
-            r = problem.residuals(z)
-            log.note(r)
-            return r
-
         sp_log.t0 = time.perf_counter()
-        sp = least_squares(fun, z0, method="trf", jac="2-point", max_nfev=max_iterations)
+        sp = least_squares(logged_residuals(sp_log), z0, method="trf", jac="2-point", max_nfev=max_iterations)
     final = max(lm.loss, 2.0 * sp.cost)
 
     def best(logs: list[_Log], loss: float) -> tuple[float, int]:
