@@ -186,7 +186,8 @@ def test_link_round_trip_commands_and_feedback() -> None:
             AxisCommand(-5.0, 900.0, 3.0, -0.022, 1.5),
         )
         link.send(commands)
-        link.send_control(True, fault_reset=True, mode=DriveMode.FORCE, rendered_mass_kg=(0.4, 1.2))
+        # 5 kg, the heaviest knob a profile may have (linkage.outer_mass, knob.mass), fits the frame
+        link.send_control(True, fault_reset=True, mode=DriveMode.FORCE, rendered_mass_kg=(0.4, 5.0))
         link.send_heartbeat()
         frames = [drive.decode(drive_bus.recv(1.0)) for _ in range(5)]
         assert [f.name for f in frames] == [*COMMAND_SET, "Control", "Heartbeat"]
@@ -198,7 +199,7 @@ def test_link_round_trip_commands_and_feedback() -> None:
         assert damping["RefVelocity_Select"] == pytest.approx(1.5, abs=1e-4)
         control = frames[3].values
         assert control == {"CRC": control["CRC"], "AliveCounter": 0, "Enable": 1, "FaultReset": 1, "Mode": 1,
-                           "RenderedMass_Shift": pytest.approx(0.4), "RenderedMass_Select": pytest.approx(1.2)}  # fmt: skip
+                           "RenderedMass_Shift": pytest.approx(0.4), "RenderedMass_Select": pytest.approx(5.0)}  # fmt: skip
 
         # Two samples queued: poll returns the newest complete one, once.
         drive_bus.send(drive.encode("DriveStatus", {"DriveState": 2, "Mode": 0, "FaultCode": 1, "RxErrorCount": 3}))
