@@ -68,22 +68,30 @@ class Replay:
 
 
 def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
-    """Run `renderer` (a `physics.render.Renderer` of the profile's kind) on the recorded lever, from the
-    model's initial state, as the rig's loop did: `model_ticks` renderer ticks per record (0: the model was
-    held, more: catch-up with the lever interpolated from the previous record). The mechanism's force at a
-    record's state is the force of the command its last tick renders (before the rig's safety layer)."""
+    """Run `renderer` (a `physics.render.Renderer` of the profile's kind) on the recorded lever (`replay_ticks`)
+    and add the knob's inertia: the knob mass the drive renders times the recorded acceleration."""
     packed = renderer.pack(profile)
+    lever = np.column_stack([records["x_m"], records["y_m"], records["vx_m_s"], records["vy_m_s"]])
+    force, phase = replay_ticks(renderer, packed, lever, records["model_ticks"])
+    acceleration = np.gradient(records["vx_m_s"], records["time_s"]) if len(records) > 1 else np.zeros(1)
+    return Replay(force + renderer.knob_mass(packed) * acceleration, phase)
+
+
+def replay_ticks(renderer, packed: np.ndarray, lever: np.ndarray, model_ticks: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The mechanism's force along x (N) and the phase at each record (each (n,)), ticking `renderer` on the
+    packed parameters from the model's initial state as the rig's loop did: `model_ticks` (n,) renderer ticks
+    per record (0: the model was held, more: catch-up with the lever (n, 4) interpolated from the previous
+    record). The force at a record is the force of the command its last tick renders (before the rig's safety
+    layer), at the recorded state."""
     state = renderer.initial_state(packed)
     i_phase = renderer.signal_names.index("phase")
-    lever = np.column_stack([records["x_m"], records["y_m"], records["vx_m_s"], records["vy_m_s"]])
-    ticks = records["model_ticks"].astype(np.int64)
-    force = np.empty(len(records))
-    phase = np.empty(len(records))
+    force = np.empty(len(lever))
+    phase = np.empty(len(lever))
     prev = lever[0]
     command = np.full((2, 5), np.nan)
     signals = np.full(len(renderer.signal_names), np.nan)
-    for k in range(len(records)):
-        n = int(ticks[k]) if k else 1
+    for k in range(len(lever)):
+        n = int(model_ticks[k]) if k else 1
         if n == 1:
             state, command, signals = renderer.tick(packed, state, lever[k])
         elif n > 1:
@@ -93,8 +101,7 @@ def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
         force[k] = -command[0, 0]
         phase[k] = signals[i_phase]
         prev = lever[k]
-    acceleration = np.gradient(records["vx_m_s"], records["time_s"]) if len(records) > 1 else np.zeros(1)
-    return Replay(force + renderer.knob_mass(packed) * acceleration, phase)
+    return force, phase
 
 
 def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.ndarray) -> list[dict[str, float]]:

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from author.demo_compare import replay_ticks
 from profiles import resolve_profile
 from runtime import rig_cli
 from runtime.can_codec import DRIVE, ActuatorCodec
@@ -92,29 +93,6 @@ def wait_state(rig: Rig, state: State, timeout_s: float = 30.0) -> dict:
     return rig.wait_for(lambda st: st["state_name"] == state.name, timeout_s, f"state {state.name}")
 
 
-def offline_mechanism_force(r, profile, data: np.ndarray) -> np.ndarray:
-    """The model's mechanism force on the shift axis at the recorded knob states, N: the same renderer `r`,
-    ticked offline with the lever states of the recording from its initial state at the entry of INIT (catch-up
-    ticks as the loop ran them); at each record, the force of the command its last tick renders (before the
-    safety layer)."""
-    packed = r.pack(profile)
-    state = r.initial_state(packed)
-    lever_cols = [C["x_m"], C["y_m"], C["vx_m_s"], C["vy_m_s"]]
-    out = np.full(len(data), np.nan)
-    prev = data[0, lever_cols]
-    force = np.nan
-    for i, row in enumerate(data):
-        lever = row[lever_cols]
-        n = int(row[C["model_ticks"]])
-        for k in range(1, n + 1):
-            lv = lever if n == 1 else prev + (lever - prev) * k / n
-            state, command, _ = r.tick(packed, state, lv)
-            force = -command[0, 0]
-        out[i] = force
-        prev = lever
-    return out
-
-
 def after_stalls(data: np.ndarray, settle_s: float = 0.02) -> np.ndarray:
     """Records during and `settle_s` after a stall of this machine: a tick that came more than a period late
     (skipped deadlines) or feedback more than two periods old. The model is held while the loop does not run."""
@@ -139,9 +117,12 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     init_start = np.nonzero(live[:, C["state"]] == State.INIT)[0][0]
     live = live[init_start:]
     assert np.all(np.diff(live[:, C["tick"]]) == 1), "telemetry records were lost"
-    mechanism = offline_mechanism_force(physical_renderer, profile, live)
+    # the model's mechanism force at each recorded state, replayed offline as the loop ticked it
+    packed = physical_renderer.pack(profile)
+    lever = live[:, [C["x_m"], C["y_m"], C["vx_m_s"], C["vy_m_s"]]]
+    mechanism, _ = replay_ticks(physical_renderer, packed, lever, live[:, C["model_ticks"]])
     # the knob's own inertia, which the drive renders: knob mass times the recorded acceleration
-    knob_mass = physical_renderer.knob_mass(physical_renderer.pack(profile))
+    knob_mass = physical_renderer.knob_mass(packed)
     inertia = knob_mass * np.gradient(live[:, C["vx_m_s"]], live[:, C["t_s"]])
     running = live[:, C["state"]] == State.RUNNING
     steady = running & ~after_stalls(live)
