@@ -30,6 +30,7 @@ TIMEOUT_S = 0.05
 FAULT_RAMP_S = 0.1
 PERIOD_S = 1e-3
 DRIVER_FORCE_N = 100.0
+IN_FLIGHT_S = 0.01  # frames sent before a kill, still on their way through the socketcand hub's process
 POLL_S = 0.02  # poll interval of the waits below (each bounded by its own timeout)
 
 
@@ -273,9 +274,11 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     # record of the fault's tick, whose feedback age runs from it
     at_fault = data[np.nonzero(data[:, C["t_s"]] >= t_fault)[0][0]]
     t_last = at_fault[C["t_s"]] - at_fault[C["feedback_age_s"]]
-    assert t_last <= t_kill + 5 * PERIOD_S, "feedback went on after the actuator was killed"
-    # the loop's own stalls (a virtual machine that does not run) count neither as feedback nor as ticks
+    # the loop's own stalls (a virtual machine that does not run) count neither as feedback nor as ticks; frames
+    # sent before the kill may reach the loop that much later, and up to IN_FLIGHT_S through the hub's process
     stalled_s = float(np.sum(window[:, C["elapsed_ticks"]] - 1)) * PERIOD_S
+    assert t_last <= t_kill + stalled_s + IN_FLIGHT_S, ("feedback went on after the actuator was killed",
+                                                        t_last - t_kill, stalled_s)  # fmt: skip
     assert t_fault - t_last <= TIMEOUT_S + stalled_s + 2 * PERIOD_S, (t_fault - t_last, stalled_s)
     after = data[data[:, C["t_s"]] >= t_fault]
     force = np.abs(after[:, C["cmd_shift_force_N"]]) + np.abs(after[:, C["cmd_select_force_N"]])
