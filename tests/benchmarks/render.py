@@ -35,6 +35,8 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=3000)
     ap.add_argument("--cpu", default="auto", help="auto (as the rig loop), none, or a CPU index")
     args = ap.parse_args()
+    if args.cpu not in ("auto", "none") and not args.cpu.isdigit():
+        ap.error(f"--cpu {args.cpu!r}: auto, none or a CPU index such as 1")
 
     from runtime.rt_loop import auto_cpu, pin_process
 
