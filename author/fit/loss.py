@@ -49,6 +49,7 @@ from physics.smooth_metrics import SMOOTH_METRIC_KEYS, force_at_travel
 from profiles import Profile
 from profiles.errors import UserError
 
+from .jacobian import grouped_jacobian
 from .simulation import JACOBIAN_COMPILER_OPTIONS, columns_metrics, phase_columns, simulate_phases
 from .targets import Target, resample
 from .transforms import FreeParam, Transform
@@ -208,16 +209,13 @@ def residuals_jit(z, data, layout: Layout):
 
 
 @partial(jax.jit, static_argnames=("layout",), compiler_options=JACOBIAN_COMPILER_OPTIONS)
-def residuals_and_jacobian(z, data, layout: Layout):
-    """`(r, J)`: the residuals (m,) and their Jacobian (m, n) with respect to z, in one forward-mode pass (the n
-    tangents ride along the simulation's single loop)."""
-
-    def both(v):
-        r = residuals(v, data, layout)
-        return r, r
-
-    jac, r = jax.jacfwd(both, has_aux=True)(z)
-    return r, jac
+def residuals_and_tangents(z, tangents, data, layout: Layout):
+    """`(r, J @ tangents.T)`: the residuals (m,) and their derivatives (m, k) along each of the k rows of
+    `tangents` (k, n), in one forward-mode pass (the k tangents ride along the simulation's single loop)."""
+    r, columns = jax.vmap(lambda t: jax.jvp(lambda v: residuals(v, data, layout), (z,), (t,)), out_axes=(None, 1))(
+        tangents
+    )
+    return r, columns
 
 
 @dataclass
@@ -270,8 +268,14 @@ class Problem:
         return np.asarray(residuals_jit(jnp.asarray(z), self.data, self.layout))
 
     def residuals_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r, jac = residuals_and_jacobian(jnp.asarray(z), self.data, self.layout)
-        return np.asarray(r), np.asarray(jac)
+        """`(r (m,), J (m, n))` at z, the Jacobian's tangents in concurrent groups (`author.fit.jacobian`)."""
+        z = jnp.asarray(z)
+
+        def block(tangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            r, columns = residuals_and_tangents(z, jnp.asarray(tangents), self.data, self.layout)
+            return np.asarray(r), np.asarray(columns)
+
+        return grouped_jacobian(block, z.size, self.layout)
 
     def values(self, z: np.ndarray) -> dict[str, np.ndarray]:
         """Free parameter values by name at z."""
