@@ -2,29 +2,37 @@
 
 Each iteration solves `(J^T J + lam D) step = -J^T r` (as the least-squares problem `[J; sqrt(lam D)] step =
 [-r; 0]`, which stays accurate when `J^T J` is ill-conditioned), with Marquardt's scaling `D` = the largest
-diagonal of `J^T J` seen so far (Moré), raised to at least `isotropy` times its largest element. Marquardt's
-scaling (`isotropy` 0, the default) reaches far-off optima best (feel to design: isotropy 0.01 ended 10 times
-higher). Near the optimum, a variable the data barely see (one that acts only past the horizon, a flat valley)
-gets a long step from it, and the fit then crawls along the valley; isotropic damping (`isotropy` 1: the
-variables are unit-free logits, so one damping for all is sound) keeps that step short, but where one
-variable's curvature is orders of magnitude above the others' it damps them all to nothing (feel to design:
-stopped after 22 steps at 1.6 times lower). A step is taken when the loss falls by some part of what the
-linear model predicts; the damping then follows Nielsen's rule with Marquardt's factor as its floor
-(`lam *= max(1/10, 1 - (2 rho - 1)^3)`, a rejected step doubles the growth): Gauss-Newton steps near a solution,
-gradient-like steps far from it, and out of a run of rejected steps in a few taken ones (with the secant updates
-below, Nielsen's floor of 1/3 took 11 Jacobians and 55 steps to the benchmark's default-set loss, 1/10 6 and 33).
-A step longer than `max_step` in z (a box trust region) is clipped component by component. A trial point whose
-simulation is not finite is a rejected step.
+diagonal of `J^T J` seen so far (Moré), raised to at least `iso` times its largest element. Marquardt's scaling
+(`iso` 0, where a fit starts) converges to float precision and reaches far-off optima. But a variable the data
+barely see (one that acts only past the horizon, a flat valley) gets a long step from it; where such steps fail,
+more damping shortens every variable's step and the fit crawls. So a rejected step on an exact Jacobian first
+raises `iso` (0, then `ISOTROPY_FIRST`, then times `ISOTROPY_GROWTH` up to `isotropy_cap`), which damps the
+barely-seen variables as if they were `iso` times as curved as the most curved one and leaves the others'
+steps alone; only a rejected step at the cap raises the damping, and `iso` stays raised for the rest of the fit.
+Measured against a fixed `iso` 0: the fit benchmark (tests/benchmarks/fit.py) reaches the common loss with 3
+Jacobians and 13 simulations instead of 7 and 44 (default set) and 3 and 15 instead of 5 and 23 (curve set);
+feel to design (tests/test_fit.py) ends 25, 25, 20 times lower at trust regions 0.4, 0.5, 0.6 (fixed: 6, 38,
+32); the 7-parameter recovery comes back to float precision as before, and with 1 % force noise 13 of 15
+noise realisations come back to the true basin (fixed: 14 of 15). A fixed `iso` 0.1 was as fast on the
+benchmark, but left the recovery at a relative loss of 3e-9 and feel to design 5 times lower.
 
-A Jacobian costs as many simulations as there are variables (forward mode: 1.3-1.5 residual evaluations per
-tangent), a trial step one. So after a taken step whose loss fell by at least `SECANT_GAIN` of the prediction
-(the linear model held), the next Jacobian is Broyden's rank-one secant update of the last one
-(`J += (r_new - r - J step) step^T / |step|^2`, exact along the step) instead of a new one (`secant` True, the
-default); a new exact Jacobian is computed where a secant one fails (a step rejected or barely taken), before a
-stop on the loss or the step is accepted, and at the end (the covariance of the report needs it). Measured: the
-benchmark's default set 6 Jacobians instead of 39 to the same loss, the 7-parameter recovery 11 instead of 20,
-feel to design (tests/test_fit.py) 87 instead of 234, and over trust regions 0.4, 0.5, 0.6 it ended 31, 24, 31
-times lower where a Jacobian per step ended 37, 5, 7 times lower (a far-off start's end is a matter of path).
+A step is taken when the loss falls by some part of what the linear model predicts; the damping then follows
+Nielsen's rule with Marquardt's factor as its floor (`lam *= max(1/10, 1 - (2 rho - 1)^3)`, a rejected step doubles
+the growth): Gauss-Newton steps near a solution, gradient-like steps far from it, and out of a run of rejected
+steps in a few taken ones (with the secant updates below, Nielsen's floor of 1/3 took 11 Jacobians and 55 steps to
+the benchmark's default-set loss, 1/10 6 and 33). A step longer than `max_step` in z (a box trust region) is
+clipped component by component. A trial point whose simulation is not finite is a rejected step.
+
+A Jacobian costs as many simulations as there are variables (forward mode: 1.5-1.7 residual evaluations per
+tangent, its tangents spread over the CPUs: author/fit/jacobian.py), a trial step one. So after a taken step whose
+loss fell by at least `SECANT_GAIN` of the prediction (the linear model held), the next Jacobian is Broyden's
+rank-one secant update of the last one (`J += (r_new - r - J step) step^T / |step|^2`, exact along the step)
+instead of a new one (`secant` True, the default); a new exact Jacobian is computed where a secant one fails (a
+step rejected or barely taken), before a stop on the loss or the step is accepted, and at the end (the covariance
+of the report needs it). Measured: the benchmark's default set 6 Jacobians instead of 39 to the same loss, the
+7-parameter recovery 11 instead of 20, feel to design (tests/test_fit.py) 87 instead of 234, and over trust regions
+0.4, 0.5, 0.6 it ended 31, 24, 31 times lower where a Jacobian per step ended 37, 5, 7 times lower (a far-off
+start's end is a matter of path).
 
 Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, a step (taken
 or not, as in scipy's `least_squares`) is below `xtol` of the variables' size, the gradient `|J^T r|_inf` is
@@ -44,7 +52,9 @@ MAX_DAMPING = 1.0e16
 MIN_GAIN = 1.0e-4
 SECANT_GAIN = 0.25
 DAMPING_FLOOR = 0.1  # the smallest factor of the damping after a taken step
-ISOTROPY = 0.0
+ISOTROPY_FIRST = 0.01  # the floor of the scaling after the first rejected step
+ISOTROPY_GROWTH = 10.0
+ISOTROPY_CAP = 0.1
 
 
 @dataclass
@@ -88,7 +98,8 @@ def levenberg_marquardt(
     gtol: float = 1.0e-10,
     damping: float = 1.0e-3,
     max_step: float = 2.0,
-    isotropy: float = ISOTROPY,
+    isotropy: float = 0.0,
+    isotropy_cap: float = ISOTROPY_CAP,
     secant: bool = True,
     on_iteration: Callable[[int, float, float], None] | None = None,
 ) -> LMResult:
@@ -108,8 +119,9 @@ def levenberg_marquardt(
       value from the middle of its range to 73 % of it, 2 to 88 %). Each component of a step is clipped to it,
       so a step never throws a poorly determined value against its bound (where the logit's slope vanishes and
       it would stay) while the well-determined ones take their full Gauss-Newton step.
-    - `isotropy`: the least damping of a variable relative to the most curved one's (`D` above): 0 gives
-      Marquardt's scaling, 1 isotropic damping.
+    - `isotropy`: the least damping of a variable relative to the most curved one's at the start (`iso`
+      above): 0 gives Marquardt's scaling, 1 isotropic damping. Rejected steps raise it up to `isotropy_cap`
+      (at or below `isotropy`: it stays fixed).
     - `secant`: Broyden updates of the Jacobian between exact ones (above); False evaluates one per taken step.
     - `on_iteration(iteration, loss, damping)`: called after every tried step (a progress bar).
     """
@@ -123,7 +135,7 @@ def levenberg_marquardt(
         )
     initial = loss
     history: list[tuple[int, float, float]] = []
-    lam, grow = damping, 2.0
+    lam, grow, iso = damping, 2.0, isotropy
     diag = np.zeros(z.size)  # the largest diagonal of J^T J seen so far (exact Jacobians only)
     reason = f"{max_iterations} iterations"
     interrupted = False
@@ -149,7 +161,7 @@ def levenberg_marquardt(
                 break
             if exact:
                 diag = np.maximum(diag, np.einsum("ij,ij->j", jac, jac))
-            scale = np.sqrt(np.where(diag > 0.0, np.maximum(diag, isotropy * np.max(diag)), 1.0))
+            scale = np.sqrt(np.where(diag > 0.0, np.maximum(diag, iso * np.max(diag)), 1.0))
             it += 1
             step = np.clip(_damped_step(jac, r, lam, scale), -max_step, max_step)  # a box trust region in z
             predicted = loss - float(np.sum((r + jac @ step) ** 2))
@@ -185,8 +197,11 @@ def levenberg_marquardt(
             elif not exact:  # the secant Jacobian failed: evaluate it here and try again, damping unchanged
                 r, jac, exact = evaluate(z)
             else:
-                lam *= grow
-                grow *= 2.0
+                if iso < isotropy_cap:
+                    iso = min(isotropy_cap, max(ISOTROPY_FIRST, iso * ISOTROPY_GROWTH))
+                else:
+                    lam *= grow
+                    grow *= 2.0
                 if small_step:
                     reason = "step below xtol"
                     break

@@ -20,7 +20,8 @@ stopping rule (LM: author/fit/optimizer.py; scipy: its default `ftol`, `xtol`, `
 not included; uncapped, scipy crawled 1497 Jacobians at the curve set's floor), then
 `final_loss` = the larger of their two final losses (the loss both reached), and each one's wall time and
 simulated shifts until its loss first fell to `final_loss`; `ratio` = scipy_s / jax_s. A JAX simulation carries
-the Jacobian's tangents along (one forward pass per Jacobian); scipy simulates once per finite-difference
+tangents of the Jacobian along: one forward pass per tangent group, the groups run at the same time, one per
+CPU (author/fit/jacobian.py; `tangent_groups` in the output); scipy simulates once per finite-difference
 column. Added keys: each side's own final loss, stop reason and iteration count, and the warm time of one
 residual and of one Jacobian (`residual_ms`, `jacobian_ms`, best of 5). Timing ratios, not absolute numbers,
 are the point on a shared machine: both optimisers run `--repeats` times (3), alternately, and each side's
@@ -51,8 +52,8 @@ class _Log:
         self.t0 = time.perf_counter()
         self.records: list[tuple[float, int, float]] = []
 
-    def note(self, r: np.ndarray) -> None:
-        sims = (self.records[-1][1] if self.records else 0) + self.shifts
+    def note(self, r: np.ndarray, passes: int = 1) -> None:
+        sims = (self.records[-1][1] if self.records else 0) + self.shifts * passes
         self.records.append((time.perf_counter() - self.t0, sims, float(r @ r)))
 
     def reached(self, loss: float) -> tuple[float, int]:
@@ -72,6 +73,7 @@ def _best_ms(f, repeats: int = 5) -> float:
 def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> dict[str, object]:
     from scipy.optimize import least_squares
 
+    from author.fit.jacobian import tangent_groups
     from author.fit.loss import build_problem
     from author.fit.optimizer import levenberg_marquardt
     from author.fit.targets import Target
@@ -90,6 +92,7 @@ def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> di
     problem = build_problem(start, [Target("truth", profile=truth)], free, duration_s=0.46, terms={"time": 1.0})
     z0 = problem.transform.to_z(start.all_values())
     shifts = problem.shifts_per_evaluation
+    groups = tangent_groups(z0.size)
     problem.residuals(z0)
     problem.residuals_and_jacobian(z0)  # compile both before timing
     initial = float((lambda r: r @ r)(problem.residuals(z0)))
@@ -114,7 +117,7 @@ def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> di
 
         def both(z, log=jax_log):
             r, jac = problem.residuals_and_jacobian(z)
-            log.note(r)
+            log.note(r, passes=groups)
             return r, jac
 
         jax_log.t0 = time.perf_counter()
@@ -138,6 +141,7 @@ def run_case(free_names: list[str], max_iterations: int, repeats: int = 3) -> di
 
     return {
         "free_values": int(z0.size),
+        "tangent_groups": groups,
         "jax_s": jax_s,
         "scipy_s": scipy_s,
         "jax_sims": int(jax_sims),
