@@ -2,8 +2,10 @@
 
 The runtime (DBC node `Host`) and the virtual actuator (node `Drive`) use the same `ActuatorCodec`, each with
 its own node name: a codec encodes only the messages its node sends and accepts only the messages its node
-receives. Encoding and decoding are cantools' (messages looked up once, `encode(..., strict=True)`); this module
-adds what a DBC cannot express:
+receives. Encoding and decoding are cantools' (messages looked up once); the codec checks every value against
+its signal's DBC range itself, once, before `encode(..., strict=False)` (cantools' own strict check costs more
+than the encoding), and refuses a DBC whose ranges do not fit their signals' bits. This module adds what a DBC
+cannot express:
 
 - **CRC**: CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF) over the message's 16-bit
   `E2E_DataID` attribute (low byte, high byte) and bytes 1..7 of the encoded frame, carried in the `CRC` signal.
@@ -26,6 +28,7 @@ from pathlib import Path
 import can
 import cantools
 from cantools.database.can.message import Message as DbcMessage
+from cantools.database.can.signal import Signal
 
 from runtime.interfaces import BadFrameCounts
 
@@ -93,10 +96,25 @@ class DecodedFrame:
     timestamp: float
 
 
+def _accepted_range(message: str, signal: Signal) -> tuple[float, float]:
+    """The physical values cantools' strict check accepts for `signal` (its DBC range widened by 1e-6 of a
+    scale step); raises ValueError unless every such value rounds to a raw value that fits the signal's bits."""
+    if signal.minimum is None or signal.maximum is None:
+        raise ValueError(f"signal {message}.{signal.name} in the actuator DBC has no range")
+    tolerance = abs(signal.conversion.scale) * 1e-6
+    low, high = signal.minimum - tolerance, signal.maximum + tolerance
+    bits = signal.length
+    raw_low, raw_high = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signal.is_signed else (0, (1 << bits) - 1)
+    to_raw = signal.conversion.numeric_scaled_to_raw
+    if not all(raw_low <= to_raw(value) <= raw_high for value in (low, high)):
+        raise ValueError(f"signal {message}.{signal.name}: its range does not fit its {bits} bits")
+    return low, high
+
+
 class _Spec:
     """What the codec needs of one DBC message, looked up once."""
 
-    __slots__ = ("message", "name", "data_id", "ranges", "tx_counter", "rx_counter")
+    __slots__ = ("message", "name", "data_id", "names", "ranges", "tx_counter", "rx_counter")
 
     def __init__(self, message: DbcMessage):
         self.message = message
@@ -109,11 +127,9 @@ class _Spec:
         counter = message.get_signal_by_name(COUNTER_SIGNAL)
         if message.length != 8 or (crc.start, crc.length) != (0, 8) or (counter.start, counter.length) != (8, 4):
             raise ValueError(f"message {message.name}: expected 8 bytes, CRC in byte 0 and AliveCounter in bits 8..11")
-        self.ranges = tuple(
-            (s.name, s.minimum, s.maximum, abs(s.conversion.scale) * 1e-6)
-            for s in message.signals
-            if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
-        )
+        signals = [s for s in message.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        self.names = frozenset(s.name for s in signals)
+        self.ranges = tuple((s.name, *_accepted_range(message.name, s)) for s in signals)
         self.tx_counter = 0
         self.rx_counter: int | None = None
 
@@ -177,16 +193,20 @@ class ActuatorCodec:
         return frames
 
     def _encode(self, spec: _Spec, values: dict[str, float], counter: int) -> can.Message:
-        for name, value in values.items():
-            if not math.isfinite(value):
-                raise ProtocolError(f"{spec.name}.{name}: {value} is not a finite number")
+        if values.keys() != spec.names:
+            raise ProtocolError(f"{spec.name}: signals {sorted(values)} given, {sorted(spec.names)} expected")
+        for name, low, high in spec.ranges:
+            value = values[name]
+            if not low <= value <= high:
+                if not math.isfinite(value):
+                    raise ProtocolError(f"{spec.name}.{name}: {value} is not a finite number")
+                signal = spec.message.get_signal_by_name(name)
+                raise ProtocolError(f"{spec.name}.{name}: {value} is outside [{signal.minimum}, {signal.maximum}]")
+        # Every value is in its range (checked above), which fits its bits (`_accepted_range`): strict=False
+        # cannot wrap a value into a wrong frame.
         signals = {CRC_SIGNAL: 0, COUNTER_SIGNAL: counter, **values}
-        try:
-            data = spec.message.encode(signals, strict=True)
-        except cantools.database.EncodeError as exc:
-            raise ProtocolError(f"{spec.name}: {exc}") from exc
+        data = spec.message.encode(signals, strict=False)
         signals[CRC_SIGNAL] = crc8_sae_j1850(spec.data_id + data[1:])
-        # Same values, already range-checked by the strict pass above; only the CRC signal differs.
         data = spec.message.encode(signals, strict=False)
         return can.Message(
             arbitration_id=spec.message.frame_id,
@@ -227,9 +247,8 @@ class ActuatorCodec:
         except (cantools.database.DecodeError, ValueError):
             bad.decode += 1
             return None
-        for name, low, high, tolerance in spec.ranges:
-            value = values[name]
-            if not low - tolerance <= value <= high + tolerance:
+        for name, low, high in spec.ranges:
+            if not low <= values[name] <= high:
                 bad.decode += 1
                 return None
         return DecodedFrame(spec.name, counter, values, msg.timestamp)

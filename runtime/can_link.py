@@ -9,9 +9,11 @@ Raw recording (`log_path`, `CanRecorder`) goes through python-can's own `can.Log
 .blf, .asc, .csv, .log, .mf4, .trc, ...) in a separate process, so that formatting, compression (a BLF
 container of 128 KiB takes milliseconds to compress) and file writes never run in the loop process. Every
 received frame (bad ones too) and every sent frame is recorded: the link queues them in `poll()`/`send()`
-and, at the end of `send()` (after the command frames are on the bus), packs them into fixed 22-byte
-records and writes them to a non-blocking pipe in one system call. If the recorder falls behind and the pipe
-is full, frames are dropped and counted (`recording_dropped`); the loop never waits for the disk.
+and, at the end of a `send()` (after the command frames are on the bus) that finds `RECORD_BATCH_FRAMES` or
+more queued (about 12 ticks at 1 kHz), packs them into fixed 22-byte records and writes them to a
+non-blocking pipe in one system call: one write (and one wake-up of the recorder) per batch instead of per
+tick. If the recorder falls behind and the pipe is full, frames are dropped and counted
+(`recording_dropped`); the loop never waits for the disk.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ log = logging.getLogger(__name__)
 
 SOCKETCAND_PROBE_TIMEOUT_S = 2.0
 SOCKETCAND_HANDSHAKE_ATTEMPTS = 3
+RECORD_BATCH_FRAMES = 64  # queued frames that `ActuatorLink.send()` hands to the recorder at once (1408 bytes)
 
 
 class _PartialReadFilter(logging.Filter):
@@ -412,7 +415,8 @@ class ActuatorLink:
             }
         )
         self._send(frames)
-        self.flush_log()
+        if len(self._pending) >= RECORD_BATCH_FRAMES:
+            self.flush_log()
 
     def send_control(
         self,
@@ -446,7 +450,8 @@ class ActuatorLink:
         return self._recorder.dropped if self._recorder is not None else 0
 
     def flush_log(self) -> None:
-        """Hand the queued frames to the recorder (`send()` does it after its frames are on the bus)."""
+        """Hand the queued frames to the recorder (`send()` does it, after its frames are on the bus, once
+        `RECORD_BATCH_FRAMES` are queued; `close()` hands over the rest)."""
         if self._recorder is not None and self._pending:
             self._recorder.write(self._pending)
             self._pending.clear()

@@ -92,6 +92,39 @@ def test_round_trip_of_every_frame(name: str, fraction: float) -> None:
     assert receiver.bad_frames.total == 0
 
 
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_a_value_is_encoded_exactly_or_refused_never_wrapped(data: st.DataObject) -> None:
+    # The codec encodes with strict=False after its own range check: a value outside its signal's DBC range
+    # (beyond cantools' tolerance of 1e-6 of a scale step) raises, anything else comes back as sent.
+    name = data.draw(st.sampled_from([m.name for m in DB.messages if m.signals[2:]]))
+    sender, receiver = _sender_and_receiver(name)
+    message = DB.get_message_by_name(name)
+    values, fits = {}, True
+    for signal in message.signals[2:]:
+        step = abs(signal.conversion.scale)
+        near = st.floats(signal.minimum - 3 * step, signal.maximum + 3 * step)
+        value = values[signal.name] = data.draw(st.one_of(near, st.floats()), label=signal.name)
+        fits = fits and signal.minimum - step * 1e-6 <= value <= signal.maximum + step * 1e-6
+    if not fits:
+        with pytest.raises(ProtocolError):
+            sender.encode(name, values)
+        return
+    frame = receiver.decode(sender.encode(name, values))
+    assert frame is not None, receiver.bad_frames
+    for key, value in values.items():
+        step = abs(message.get_signal_by_name(key).conversion.scale)
+        assert frame.values[key] == pytest.approx(value, abs=step * (0.5 + 1e-6))
+
+
+def test_the_signal_set_must_match_the_dbc() -> None:
+    values = _values_for(DB.get_message_by_name("Command_Shift"), 0.5)
+    with pytest.raises(ProtocolError, match="Stiffness"):
+        HOST_CODEC.encode("Command_Shift", {k: v for k, v in values.items() if k != "Stiffness"})
+    with pytest.raises(ProtocolError, match="Extra"):
+        HOST_CODEC.encode("Command_Shift", {**values, "Extra": 1.0})
+
+
 def test_sets_share_one_counter_and_a_bad_value_leaves_counters_alone() -> None:
     host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
     values = {name: _values_for(DB.get_message_by_name(name), 0.5) for name in COMMAND_SET}
