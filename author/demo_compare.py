@@ -125,6 +125,16 @@ def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.
     return out
 
 
+def rig_synchronizations(records: np.ndarray, kind: str) -> int:
+    """Synchronizations the rig completed in a turn's telemetry (`wire.TELEMETRY_DTYPE`, from the push on), as
+    `compare` counts them: from the first tick of the profile's kind, on the rig's own phase signal."""
+    start = activation_index(records, kind)
+    if start is None:
+        return 0
+    r = records[start:]
+    return len(blocking_metrics(r["time_s"], r["x_m"], r["load_x_N"], r["phase"].astype(np.float64)))
+
+
 def pair(rig: list[dict[str, float]], offline: list[dict[str, float]]) -> list[tuple[dict, dict]]:
     """Rig and offline synchronizations whose blocking intervals overlap, in time order (each used once)."""
     pairs, used = [], set()

@@ -1,14 +1,15 @@
 """`shiftfeel demo`: a virtual rig, library profiles felt in turn over Zenoh, rig metrics against the model.
 
-It starts the edge runtime as its own process (`shiftfeel rig --virtual`, with the scripted driver hand
-shifting N-1-N-2-... and a Zenoh side listening on a free port on 127.0.0.1), then, as an author over
-Zenoh only, pushes the profiles one after the other (an A/B presentation; each push waits until the knob
-is in neutral), records the rig's telemetry during each turn, and prints per profile the synchronization
-metrics measured on the rig (load cell) next to the offline prediction (the same model run on the
-recorded knob motion, `author.demo_compare`). Each push is timed for the moment the knob arrives in
-neutral, so the rig's crossfade is over before the next shift begins. Kinds should alternate (physical,
-behavioural, ...): a profile of another kind starts the model from its initial state, which makes the
-replay like for like.
+It starts the edge runtime as its own process (`shiftfeel rig --virtual`, with the scripted driver hand shifting
+N-1-N-2-... and a Zenoh side listening on a free port on 127.0.0.1), then, as an author over Zenoh only, pushes
+the profiles one after the other (an A/B presentation; each push waits until the knob is in neutral), records
+the rig's telemetry during each turn, and prints per profile the synchronization metrics measured on the rig
+(load cell) next to the offline prediction (the same model run on the recorded knob motion,
+`author.demo_compare`). Each push is timed for the moment the knob arrives in neutral, so the rig's crossfade is
+over before the next shift begins. Each turn takes its share of the time left and, where the rig has not
+completed a synchronization in it by then (a heavy knob, a slow hand on a loaded machine), goes on until it has,
+as long as every later turn keeps `MIN_TURN_S`. Kinds should alternate (physical, behavioural, ...): a profile
+of another kind starts the model from its initial state, which makes the replay like for like.
 
 `--seconds N` bounds the whole run (start-up of the rig included, 10-30 s on two cores); `--json`
 prints `{"profiles": [{"name", "rig_metrics", "offline_metrics", "max_rel_error"}], "faults", "ticks"}`.
@@ -41,6 +42,7 @@ NEUTRAL_M = 0.002
 NEUTRAL_HOLD_RECORDS = 20  # the knob in neutral for 20 ms: it has arrived
 NEUTRAL_FRESH_S = 0.15  # ... and was out of neutral this recently: it has just arrived
 NEUTRAL_WAIT_S = 4.0  # longer than a gear-neutral-gear cycle of the hand
+SYNC_CHECK_S = 0.2  # a turn without a synchronization yet is extended in steps of this
 STOP_TIMEOUT_S = 15.0
 DRIVER_FORCE_N = 100.0  # a determined hand: every library synchronizer releases below it
 TELEMETRY_PERIOD_S = 1e-3
@@ -199,11 +201,11 @@ class _Demo:
         if turn_s < MIN_TURN_S:
             raise DemoError(f"--seconds {self.args.seconds:g} leaves {max(turn_s, 0):.1f} s per profile after the "
                             f"rig's start-up; each needs {MIN_TURN_S:g} s (give a larger --seconds, e.g. 90)")  # fmt: skip
-        start = time.monotonic()
+        end = time.monotonic() + len(self.profiles) * turn_s
         turns = []
         for i, profile in enumerate(self.profiles):
-            self._wait_until(start + i * turn_s)
             self._wait_neutral()
+            first_chunk = len(self.chunks)
             sent = time.perf_counter()
             result = self.client.push(profile, self.args.rig_id, timeout_s=2.0)
             ack = next((r for r in result.replies if r.rig == self.args.rig_id), None)
@@ -211,7 +213,9 @@ class _Demo:
             if not acknowledged:
                 raise DemoError(f"{profile.id}: {ack if ack is not None else 'no answer from the rig'}")
             turns.append((profile, sent, time.perf_counter() - sent))
-        self._wait_until(start + len(self.profiles) * turn_s)
+            later = len(self.profiles) - 1 - i
+            self._wait_until(time.monotonic() + (end - time.monotonic()) / (later + 1))
+            self._wait_synchronization(profile.kind, first_chunk, end - later * MIN_TURN_S)
         self.close()
         records = self._records()
         return self._summary(turns, records, renderers)
@@ -244,6 +248,20 @@ class _Demo:
         while (left := end - time.monotonic()) > 0:
             self._check_rig()
             threading.Event().wait(min(0.1, left))
+
+    def _wait_synchronization(self, kind: str, first_chunk: int, latest: float) -> None:
+        """Until the turn whose telemetry starts at `self.chunks[first_chunk]` holds a completed synchronization,
+        at most until monotonic time `latest` (the time a slow profile takes is the later turns' to give)."""
+        import numpy as np
+
+        from author.demo_compare import rig_synchronizations
+
+        while time.monotonic() < latest:
+            with self.lock:
+                chunks = self.chunks[first_chunk:]
+            if chunks and rig_synchronizations(np.concatenate(chunks), kind):
+                return
+            self._wait_until(min(latest, time.monotonic() + SYNC_CHECK_S))
 
     def _wait_neutral(self) -> None:
         """Until the knob has just arrived in neutral (so the profile change and its crossfade come before the
