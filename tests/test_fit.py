@@ -229,10 +229,9 @@ def feel_fit(tmp_path_factory):
     --json`: the default free set, the force over time, after the alignment stage on the smooth metrics, up to 150
     steps per stage.
 
-    Measured (loss of the force over time, start -> fitted): trust region 0.5: 837 -> 23 (36x); with
-    `--terms time=1,travel=1 --refine time=1,travel=0` 32x (trust region 0.5), 28x (0.6), 2.2x (0.4: the fit
-    stays in a local minimum); the default trust region of 2 with time and travel 2.3x (a far-off start leaves
-    its basin in the first long steps).
+    Measured (loss of the force over time, start -> fitted): trust region 0.5: 837 -> 34 (25x); 0.4: 25x, 0.6:
+    20x, the default 2: 25x; with `--terms time=1,travel=1 --refine time=1,travel=0` 9x (0.5) and 33x (2). Which
+    local minimum a start this far off ends in is a matter of path (author/fit/optimizer.py).
     """
     import contextlib
     import io
