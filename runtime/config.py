@@ -68,6 +68,7 @@ class LoopConfig:
     lock_memory: bool = True
     warm_renderer: bool = True  # a discarded renderer tick in each spin, ending at the deadline
     cpu: str = "auto"  # "auto" (the highest CPU when there are several), "none", or a CPU index as text
+    wakeup_latency_us: int = 0  # PM QoS request for every CPU while the loop runs; -1: idle states left alone
     status_period_s: float = 0.02
 
     @property
@@ -118,6 +119,7 @@ _NUM = {
     "loop.spin_s": (float, 0.0, 0.002),
     "loop.max_catchup_ticks": (int, 1, 50),
     "loop.realtime_priority": (int, 0, 99),
+    "loop.wakeup_latency_us": (int, -1, 1_000_000),
     "loop.status_period_s": (float, 0.001, 1.0),
     "safety.feedback_timeout_s": (float, 0.002, 1.0),
     "safety.crossfade_s": (float, 0.05, 2.0),

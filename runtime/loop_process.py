@@ -755,7 +755,8 @@ def _start(shm: RigShm, cfg: RigConfig, options: LoopOptions, status) -> RigLoop
         _fail(status, str(e))
         return None
     loop = RigLoop(cfg, shm, bus, link, renderers, got, options)
-    realtime = apply_realtime(cfg.loop.realtime_priority, cfg.loop.lock_memory, cpu, all_threads=True)
+    realtime = apply_realtime(cfg.loop.realtime_priority, cfg.loop.lock_memory, cpu, all_threads=True,
+                              wakeup_latency_us=cfg.loop.wakeup_latency_us)  # fmt: skip
     shm.write_info(
         {
             "pid": os.getpid(),

@@ -13,8 +13,12 @@ tick, so the caller can advance its physics by that much (clamped; see `runtime/
 **Statistics.** `LatencyHistogram` keeps lateness and compute times in a fixed array of 1 us bins (no
 allocation per sample); percentiles come from its cumulative sum.
 
-**Real-time settings.** `apply_realtime()` tries SCHED_FIFO, `mlockall`, CPU pinning and a 1 ns timer slack
-for the calling thread, and reports what it applied and what the system refused, and why. `pin_process()`
+**Real-time settings.** `apply_realtime()` tries SCHED_FIFO, `mlockall`, CPU pinning, a 1 ns timer slack and a
+CPU wake-up latency request (PM QoS, `/dev/cpu_dma_latency`, as `cyclictest` holds it) for the calling thread,
+and reports what it applied and what the system refused, and why. The latency request keeps the CPUs out of
+idle states that take longer to leave than it allows (0: none, the idle CPUs poll): on this VM a tick after a
+sleep in the guest's halt state cost twice a tick after a busy wait (its caches gone), 58 against 35 us for the
+physical renderer, and the request brought it to 35-38 us. `pin_process()`
 pins the process to the loop's CPU before JAX starts: XLA sizes its CPU thread pool by the CPUs a process may
 run on when it creates its runtime, and a renderer tick handed between threads on different CPUs costs several
 times the tick itself (tests/benchmarks/render.py).
@@ -31,6 +35,7 @@ import ctypes.util
 import errno
 import gc
 import os
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 _PR_SET_TIMERSLACK = 29
+_CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_latency_requests: list[int] = []  # open descriptors: a PM QoS request lasts while its file is open
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
 
@@ -225,7 +232,25 @@ def _libc() -> ctypes.CDLL | None:
     return ctypes.CDLL(name, use_errno=True) if name else None
 
 
-def apply_realtime(priority: int, lock_memory: bool, cpu: int | None, all_threads: bool = False) -> RealtimeReport:
+def _hold_cpu_latency(us: int) -> str | None:
+    """Request that no CPU takes longer than `us` microseconds to wake, until this process ends; None when held,
+    else why not."""
+    try:
+        fd = os.open(_CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except OSError as e:
+        return f"{_CPU_LATENCY_DEVICE}: {e.strerror}"
+    try:
+        os.write(fd, struct.pack("i", us))
+    except OSError as e:
+        os.close(fd)
+        return f"{_CPU_LATENCY_DEVICE}: {e.strerror}"
+    _latency_requests.append(fd)
+    return None
+
+
+def apply_realtime(
+    priority: int, lock_memory: bool, cpu: int | None, all_threads: bool = False, wakeup_latency_us: int = -1
+) -> RealtimeReport:
     """Try the real-time settings for the calling thread; report each as applied or refused with the reason.
 
     **Arguments:**
@@ -238,6 +263,9 @@ def apply_realtime(priority: int, lock_memory: bool, cpu: int | None, all_thread
     - `all_threads`: scheduler and CPU for every thread of the process, not only the caller: the loop waits
       for the XLA runtime's worker threads during a renderer tick, and a worker at normal priority on a busy
       machine would delay the real-time thread (priority inversion).
+    - `wakeup_latency_us`: hold a PM QoS request that no CPU takes longer than this to wake (module docstring)
+      for the rest of the process; -1 leaves the CPUs' idle states alone. It applies to every CPU of the
+      machine (the kernel has no per-process request), as on a dedicated rig computer.
     """
     report = RealtimeReport()
     libc = _libc()
@@ -265,6 +293,12 @@ def apply_realtime(priority: int, lock_memory: bool, cpu: int | None, all_thread
             err = ctypes.get_errno()
             why = "not permitted or above RLIMIT_MEMLOCK" if err in (errno.EPERM, errno.ENOMEM) else os.strerror(err)
             report.refused.append(f"mlockall: {why}")
+    if wakeup_latency_us >= 0:
+        why = _hold_cpu_latency(wakeup_latency_us)
+        if why is None:
+            report.applied.append(f"CPU wake-up latency at most {wakeup_latency_us} us (PM QoS)")
+        else:
+            report.refused.append(f"CPU wake-up latency: {why}")
     if cpu is not None:
         allowed = sorted(os.sched_getaffinity(0))
         if cpu not in allowed:

@@ -31,9 +31,9 @@ MAX_COMPUTE_FRACTION = 0.8
 
 
 def _bare_loop(conn: Any, period_s: float, spin_s: float, seconds: float, priority: int, lock: bool,
-               cpu: int | None) -> None:  # fmt: skip
+               cpu: int | None, wakeup_latency_us: int) -> None:  # fmt: skip
     """Child process: the scheduler with no work; sends back its statistics."""
-    report = apply_realtime(priority, lock, cpu)
+    report = apply_realtime(priority, lock, cpu, wakeup_latency_us=wakeup_latency_us)
     sched = Scheduler(period_s, spin_s)
     hist = LatencyHistogram()
     sched.start()
@@ -52,7 +52,7 @@ def measure_bare_loop(cfg: RigConfig, seconds: float) -> dict[str, Any]:
     lp = cfg.loop
     p = ctx.Process(target=_bare_loop, name="bare-loop", daemon=True,
                     args=(child, lp.period_s, lp.spin_s, seconds, lp.realtime_priority, lp.lock_memory,
-                          lp.cpu_index(auto_cpu())))  # fmt: skip
+                          lp.cpu_index(auto_cpu()), lp.wakeup_latency_us))  # fmt: skip
     p.start()
     try:
         if not parent.poll(seconds + 60.0):

@@ -156,6 +156,34 @@ def test_apply_realtime_reports_every_setting():
     assert any("CPU 10000 is not in the allowed set" in r for r in bad.refused)
 
 
+_LATENCY_CHILD = """
+import json, struct
+from runtime.rt_loop import apply_realtime
+report = apply_realtime(0, False, None, wakeup_latency_us=7)
+held = None
+if any("wake-up latency" in a for a in report.applied):
+    with open("/dev/cpu_dma_latency", "rb") as f:
+        held = struct.unpack("i", f.read(4))[0]
+print(json.dumps({**report.as_dict(), "held": held}))
+"""
+
+
+def test_wakeup_latency_request_is_held_while_the_process_lives_or_refused_with_a_reason():
+    """In a child process: the request is machine-wide and lasts as long as the process that holds it."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", _LATENCY_CHILD], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1], check=True).stdout  # fmt: skip
+    got = json.loads(out)
+    if "CPU wake-up latency at most 7 us (PM QoS)" in got["applied"]:
+        assert got["held"] <= 7  # the kernel's aggregate: the strictest request of all processes
+    else:
+        assert any(r.startswith("CPU wake-up latency: /dev/cpu_dma_latency: ") for r in got["refused"]), got
+
+
 def test_period_must_be_positive():
     with pytest.raises(ValueError, match="period_s"):
         Scheduler(0.0)

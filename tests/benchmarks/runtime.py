@@ -138,8 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds of the bare and the runtime loop")
     parser.add_argument("--rate-hz", type=float, default=1000.0)
     parser.add_argument("--no-warm", action="store_true", help="without the renderer warm-up in the spin")
+    parser.add_argument("--wakeup-latency-us", type=int, default=0, metavar="US",
+                        help="the loops' CPU wake-up latency request (loop.wakeup_latency_us; -1: none)")  # fmt: skip
     args = parser.parse_args(argv)
-    cfg = load_config(None, {"loop.rate_hz": args.rate_hz, "loop.warm_renderer": not args.no_warm})
+    cfg = load_config(None, {"loop.rate_hz": args.rate_hz, "loop.warm_renderer": not args.no_warm,
+                             "loop.wakeup_latency_us": args.wakeup_latency_us})  # fmt: skip
     bare = measure_bare_loop(cfg, args.seconds)
     runtime = measure_runtime(cfg, args.seconds)
     k_imp = max_stable_stiffness(DriveMode.IMPEDANCE)
@@ -149,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": args.seconds,
         "rate_hz": args.rate_hz,
         "warm_renderer": not args.no_warm,
+        "wakeup_latency_us": args.wakeup_latency_us,
         "tick_compute_us": {k: render[k] for k in ("physical", "behavioural")},
         "loop_tick_compute_us": runtime["tick_compute_us"],
         "lateness_us": runtime["lateness_us"],
