@@ -1,11 +1,16 @@
 """Benchmark of the edge runtime at 1 kHz on the virtual actuator; prints one JSON object.
 
-`python tests/benchmarks/runtime.py [--seconds 60] [--rate-hz 1000] [--no-warm]`
+`python tests/benchmarks/runtime.py [--seconds 60] [--rounds 3] [--rate-hz 1000] [--no-warm] [--wakeup-latency-us US]`
 
-1. **Bare loop** (`--seconds`): the scheduler alone in its own process, same real-time settings: lateness
-   and missed deadlines of this machine.
-2. **Runtime loop** (`--seconds`): the real loop process, socketcand hub and virtual actuator with a hand
-   shifting N-1-2-3-4-3-2-1; the physical profile `fwd-midsize` for the first half, then crossfaded to a
+Steps 1 and 2 alternate in `--rounds` rounds of `--seconds / rounds` each, so that the bare loop and the runtime
+loop see the same spells of a shared machine (measured here: the bare loop's p99 lateness went from 7 to 593 us
+between runs minutes apart). Each percentile printed is the median over the rounds of that round's percentile,
+missed deadlines are summed; `rounds` lists each round's.
+
+1. **Bare loop**: the scheduler alone in its own process, same real-time settings: lateness and missed
+   deadlines of this machine.
+2. **Runtime loop**: the real loop process, socketcand hub and virtual actuator with a hand shifting
+   N-1-2-3-4-3-2-1; the physical profile `fwd-midsize` for the first half, then crossfaded to a
    behavioural profile: lateness, missed deadlines, and the renderer's tick compute time per kind, measured
    inside the loop (`tick_compute_us`; the whole tick, CAN included, is `loop_tick_compute_us`). The loop
    warms its renderer in the spin before each tick (`loop.warm_renderer`); `--no-warm` measures without.
@@ -133,9 +138,50 @@ def faster_drive() -> dict[str, float | None]:
             "max_stiffness_force_only_N_per_m": k_force, "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None}  # fmt: skip
 
 
+def _median(values: list[float]) -> float:
+    return float(np.median(values))
+
+
+def _rounds(cfg, seconds: float, rounds: int) -> dict[str, object]:
+    """Bare and runtime loop alternately, `seconds / rounds` each per round; medians of the rounds' percentiles."""
+    per = []
+    for _ in range(rounds):
+        bare = measure_bare_loop(cfg, seconds / rounds)
+        runtime = measure_runtime(cfg, seconds / rounds)
+        per.append({"bare": bare, "runtime": runtime})
+
+    def med(get) -> dict[str, float]:
+        return {q: _median([get(r)[q] for r in per]) for q in ("p50", "p99")}
+
+    return {
+        "tick_compute_us": {k: med(lambda r, k=k: r["runtime"]["render_us"][k]) for k in ("physical", "behavioural")},
+        "loop_tick_compute_us": med(lambda r: r["runtime"]["tick_compute_us"]),
+        "lateness_us": med(lambda r: r["runtime"]["lateness_us"]),
+        "bare_lateness_us": med(lambda r: r["bare"]["lateness_us"]),
+        "missed_deadlines": sum(r["runtime"]["overruns"] for r in per),
+        "bare_missed_deadlines": sum(r["bare"]["missed_deadlines"] for r in per),
+        "ticks": sum(r["runtime"]["ticks"] for r in per),
+        "bare_ticks": sum(r["bare"]["ticks"] for r in per),
+        "faults": sum(r["runtime"]["faults"] for r in per),
+        "clamped_ticks": sum(r["runtime"]["clamped_ticks"] for r in per),
+        "realtime": per[-1]["runtime"]["realtime"],
+        "rounds": [
+            {
+                "physical_tick_p99_us": r["runtime"]["render_us"]["physical"]["p99"],
+                "lateness_p99_us": r["runtime"]["lateness_us"]["p99"],
+                "bare_lateness_p99_us": r["bare"]["lateness_us"]["p99"],
+                "missed_deadlines": r["runtime"]["overruns"],
+                "bare_missed_deadlines": r["bare"]["missed_deadlines"],
+            }
+            for r in per
+        ],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds of the bare and the runtime loop")
+    parser.add_argument("--rounds", type=int, default=3, help="alternations of bare and runtime loop")
     parser.add_argument("--rate-hz", type=float, default=1000.0)
     parser.add_argument("--no-warm", action="store_true", help="without the renderer warm-up in the spin")
     parser.add_argument("--wakeup-latency-us", type=int, default=0, metavar="US",
@@ -143,36 +189,26 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cfg = load_config(None, {"loop.rate_hz": args.rate_hz, "loop.warm_renderer": not args.no_warm,
                              "loop.wakeup_latency_us": args.wakeup_latency_us})  # fmt: skip
-    bare = measure_bare_loop(cfg, args.seconds)
-    runtime = measure_runtime(cfg, args.seconds)
+    if args.rounds < 1:
+        parser.error(f"--rounds {args.rounds}: must be at least 1")
+    loops = _rounds(cfg, args.seconds, args.rounds)
     k_imp = max_stable_stiffness(DriveMode.IMPEDANCE)
     k_force = max_stable_stiffness(DriveMode.FORCE)
-    render = runtime["render_us"]
     out = {
         "seconds": args.seconds,
         "rate_hz": args.rate_hz,
         "warm_renderer": not args.no_warm,
         "wakeup_latency_us": args.wakeup_latency_us,
-        "tick_compute_us": {k: render[k] for k in ("physical", "behavioural")},
-        "loop_tick_compute_us": runtime["tick_compute_us"],
-        "lateness_us": runtime["lateness_us"],
-        "bare_lateness_us": {k: bare["lateness_us"][k] for k in ("p50", "p99")},
-        "missed_deadlines": runtime["overruns"],
-        "bare_missed_deadlines": bare["missed_deadlines"],
-        "ticks": runtime["ticks"],
-        "bare_ticks": bare["ticks"],
-        "faults": runtime["faults"],
-        "clamped_ticks": runtime["clamped_ticks"],
+        **loops,
         "max_stiffness_impedance_N_per_m": k_imp,
         "max_stiffness_force_only_N_per_m": k_force,
         "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None,
         "faster_drive": faster_drive(),
-        "realtime": runtime["realtime"],
     }
-    bare_p99 = max(bare["lateness_us"]["p99"], 1.0)
+    bare_p99 = max(loops["bare_lateness_us"]["p99"], 1.0)
     out["goals"] = {
-        "physical_tick_p99_le_150_us": render["physical"]["p99"] <= 150.0,
-        "lateness_p99_le_1.5x_bare": runtime["lateness_us"]["p99"] <= 1.5 * bare_p99,
+        "physical_tick_p99_le_150_us": loops["tick_compute_us"]["physical"]["p99"] <= 150.0,
+        "lateness_p99_le_1.5x_bare": loops["lateness_us"]["p99"] <= 1.5 * bare_p99,
         "impedance_ge_10x_force_only": bool(k_force and k_imp >= 10.0 * k_force),
     }
     print(json.dumps(out, indent=2))
