@@ -28,8 +28,9 @@ which the lever's mass and the drive's force bandwidth filter, so the load cell 
 
 The rig's force is its load cell (the hand's force on the knob, `load_x_N`); the model's is its knob force:
 the mechanism's force at each recorded state plus the knob's mass (which the drive renders) times the recorded
-acceleration, as the offline simulation of a position manoeuvre has it. Each side uses its own phase signal. The direction towards the target gear is
-the sign of the knob position during blocking (synchronization happens on the target's side of neutral).
+acceleration, as the offline simulation of a position manoeuvre has it. Each side uses its own phase signal.
+The direction towards the target gear is the sign of the knob position during blocking (synchronization
+happens on the target's side of neutral).
 A synchronization is a blocking phase of at least `MIN_SYNC_S` (shorter ones are chamfer touches while the
 knob passes the ring on its way to or from neutral, not a synchronization). One that starts within
 `SETTLE_S` of the profile change (the crossfade from the previous profile) or is cut off by the end of the
@@ -125,14 +126,16 @@ def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.
     return out
 
 
+def rig_blocking_metrics(records: np.ndarray) -> list[dict[str, float]]:
+    """`blocking_metrics` of the rig's side of telemetry records: the load cell on the rig's own phase signal."""
+    return blocking_metrics(records["time_s"], records["x_m"], records["load_x_N"], records["phase"].astype(np.float64))
+
+
 def rig_synchronizations(records: np.ndarray, kind: str) -> int:
     """Synchronizations the rig completed in a turn's telemetry (`wire.TELEMETRY_DTYPE`, from the push on), as
-    `compare` counts them: from the first tick of the profile's kind, on the rig's own phase signal."""
+    `compare` counts them: from the first tick of the profile's kind."""
     start = activation_index(records, kind)
-    if start is None:
-        return 0
-    r = records[start:]
-    return len(blocking_metrics(r["time_s"], r["x_m"], r["load_x_N"], r["phase"].astype(np.float64)))
+    return 0 if start is None else len(rig_blocking_metrics(records[start:]))
 
 
 def pair(rig: list[dict[str, float]], offline: list[dict[str, float]]) -> list[tuple[dict, dict]]:
@@ -174,7 +177,7 @@ def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object
     t = records["time_s"]
     x = records["x_m"]
     rep = replay(renderer, profile, records)
-    on_rig = blocking_metrics(t, x, records["load_x_N"], records["phase"].astype(np.float64))
+    on_rig = rig_blocking_metrics(records)
     offline = blocking_metrics(t, x, rep.knob_force_x_N, rep.phase)
     pairs = pair(on_rig, offline)
     rig_m = mean_metrics([a for a, _ in pairs])
