@@ -176,6 +176,7 @@ class RigLoop:
         self.status = shm.status_writer()
         self.lateness = LatencyHistogram()
         self.compute = LatencyHistogram()
+        self.command_latency = LatencyHistogram()  # tick start (feedback read) -> command frames sent
         self.render_hist = {kind: LatencyHistogram() for kind in renderers}
         self.render_cost = dict.fromkeys(renderers, 0.0)  # running mean of one renderer tick, s
         self.warm_cost = dict.fromkeys(renderers, 0.0)  # running mean of one warm-up tick (`_warm`), s
@@ -535,6 +536,7 @@ class RigLoop:
         self._step_states(t)
         cmd = self._render(t, elapsed, dt)
         self._io(self.link.send, t, (_axis(cmd, 0), _axis(cmd, 1)))
+        self.command_latency.add(self._clock() - t)
         if t >= self.next_heartbeat:
             self._io(self.link.send_heartbeat, t)
             self.next_heartbeat = t + HEARTBEAT_PERIOD_S
@@ -626,7 +628,7 @@ class RigLoop:
         }  # fmt: skip
         if final or now >= self.next_percentiles:
             self.next_percentiles = now + PERCENTILE_PERIOD_S
-            hists = {"lateness": self.lateness, "compute": self.compute}
+            hists = {"lateness": self.lateness, "compute": self.compute, "command_latency": self.command_latency}
             hists.update({f"render_{k}": h for k, h in self.render_hist.items()})
             for name, h in hists.items():
                 values_f[f"{name}_p50_us"], values_f[f"{name}_p99_us"] = h.percentiles_us((50.0, 99.0))

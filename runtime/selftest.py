@@ -5,7 +5,10 @@ Measured in one run, one after the other:
 1. **bare loop**: the scheduler alone (same period, spin and real-time settings as the rig) in a child
    process: lateness percentiles and missed deadlines with no work at all. This is what the machine (and its
    hypervisor) allows.
-2. **runtime loop**: the real rig loop process on the virtual actuator with a scripted hand shifting, first on
+2. **machine stalls**: a census of the gaps in which the machine does not run a spinning process with the
+   rig's real-time settings (`stall_census`), and the p99 those gaps alone give the runtime's tick: the
+   part of the tick's p99 no code can remove on this machine.
+3. **runtime loop**: the real rig loop process on the virtual actuator with a scripted hand shifting, first on
    a physical profile, then crossfaded to a behavioural one: lateness, tick compute time, missed deadlines,
    and each renderer's tick cost, measured inside the loop.
 
@@ -25,6 +28,7 @@ from profiles import DEFAULT_PROFILE, Profile, parse_profile, resolve_profile
 
 from .config import RigConfig
 from .rt_loop import LatencyHistogram, Scheduler, apply_realtime, auto_cpu
+from .stall_census import measure_stalls, tick_p99_floor_us
 
 MAX_MISSED_FRACTION = 1e-3
 MAX_COMPUTE_FRACTION = 0.8
@@ -99,6 +103,7 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
     bare_s = seconds if seconds is not None else 3.0
     runtime_s = 2 * seconds if seconds is not None else 6.0
     bare = measure_bare_loop(cfg, bare_s)
+    census = measure_stalls(cfg, bare_s)
     runtime = measure_runtime(cfg, runtime_s)
     period_us = cfg.loop.period_s * 1e6
     bare_missed = bare["missed_deadlines"] / max(1, bare["ticks"] + bare["missed_deadlines"])
@@ -138,6 +143,10 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
             "clamped_ticks": runtime["clamped_ticks"],
             "seconds": runtime_s,
         },  # fmt: skip
+        "machine": {
+            **census.summary(),
+            "tick_p99_floor_us": tick_p99_floor_us(census, runtime["tick_compute_us"]["p50"]),
+        },
         "render_us": {k: v for k, v in runtime["render_us"].items() if k in runtime["kinds"]},
         "realtime": runtime["realtime"],
     }
@@ -146,7 +155,7 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
 
 
 def _text(r: dict[str, Any]) -> str:
-    b, rt = r["bare"], r["runtime"]
+    b, rt, m = r["bare"], r["runtime"], r["machine"]
     lines = [
         f"self-test at {r['rate_hz']:g} Hz on {r['cpus']} CPUs",
         f"  bare loop    ({b['seconds']:g} s): lateness p50 {b['lateness_us']['p50']:.0f} us, p99 "
@@ -156,6 +165,10 @@ def _text(r: dict[str, Any]) -> str:
         f"{rt['lateness_us']['p99']:.0f} us; tick compute p50 {rt['tick_compute_us']['p50']:.0f} us, p99 "
         f"{rt['tick_compute_us']['p99']:.0f} us; missed deadlines {rt['missed_deadlines']} "
         f"({rt['missed_deadlines'] / max(1, rt['ticks'] + rt['missed_deadlines']):.2%}); faults {rt['faults']}",
+        f"  machine      ({m['sampled_s']:g} s spinning): gaps of 100 us or more {m['gaps_per_s']['>=100us']:g}/s, "
+        f"of 1 ms or more {m['gaps_per_s']['>=1000us']:g}/s, longest {m['max_gap_us'] / 1e3:.1f} ms, "
+        f"{m['lost_fraction']:.1%} of the time lost; from the gaps alone the tick's p99 is "
+        f"{m['tick_p99_floor_us']:.0f} us",
         "  renderer tick: "
         + "; ".join(
             f"{k} p50 {v['p50']:.0f} us, p99 {v['p99']:.0f} us" for k, v in r["render_us"].items()

@@ -116,6 +116,8 @@ STATUS_FLOATS = (
     "compute_p50_us",
     "compute_p99_us",
     "compute_max_us",
+    "command_latency_p50_us",  # tick start (feedback read) to the command frames sent
+    "command_latency_p99_us",
     *(f"render_{kind}_{q}_us" for kind in KINDS for q in ("p50", "p99")),  # one renderer tick
 )
 STATUS_TEXTS = ("fault_text", "active_hash", "active_id", "reject_text", "exit_text")

@@ -620,6 +620,7 @@ class Rig:
             "bad_frames": sum(bad.values()),
             "tick_compute_us": {"p50": st["compute_p50_us"], "p99": st["compute_p99_us"]},
             "lateness_us": {"p50": st["lateness_p50_us"], "p99": st["lateness_p99_us"]},
+            "command_latency_us": {"p50": st["command_latency_p50_us"], "p99": st["command_latency_p99_us"]},
             "bad_frames_by_cause": bad,
             "state": st["state_name"],
             "fault": next((str(e["text"]) for e in reversed(self._events) if e["event"] == "state" and e["to"] == "FAULT"),

@@ -317,8 +317,26 @@ def test_cli_duration_json_prints_one_summary(capsys):
                 "bad_frames"):  # fmt: skip
         assert key in summary
     assert set(summary["tick_compute_us"]) == {"p50", "p99"} and set(summary["lateness_us"]) == {"p50", "p99"}
+    # the command goes out before the tick's telemetry: its latency is part of the tick's compute time
+    assert 0.0 < summary["command_latency_us"]["p50"] <= summary["tick_compute_us"]["p50"]
     assert summary["ticks"] > 1000 and summary["gear"] == "N"
     assert code == (3 if summary["faults"] else 0)
+
+
+def test_self_test_measures_bare_loop_machine_and_runtime_and_gives_a_verdict(capsys):
+    p = argparse.ArgumentParser()
+    rig_cli.add_parser(p.add_subparsers(dest="command"), "rig")
+    code = rig_cli.run(p.parse_args(["rig", "--self-test", "--seconds", "1", "--json"]))
+    report = json.loads(capsys.readouterr().out)
+    assert code == (0 if report["holds_rate"] else 3)
+    assert report["bare"]["ticks"] + report["bare"]["missed_deadlines"] >= 900
+    assert report["runtime"]["ticks"] > 1000 and report["runtime"]["faults"] == 0
+    assert set(report["render_us"]) == {"physical", "behavioural"}
+    assert all(0.0 < v["p50"] <= v["p99"] for v in report["render_us"].values())
+    machine = report["machine"]
+    assert machine["sampled_s"] == pytest.approx(0.5, abs=0.05)
+    assert machine["tick_p99_floor_us"] >= report["runtime"]["tick_compute_us"]["p50"]
+    assert report["reason"] and "verdict" in report["text"] and "machine" in report["text"]
 
 
 def test_signals_and_raw_can_are_recorded(tmp_path):
