@@ -2,31 +2,40 @@
 
 `python tests/benchmarks/runtime.py [--seconds 60] [--rounds 3] [--rate-hz 1000] [--no-warm] [--wakeup-latency-us US]`
 
-Steps 1 and 2 alternate in `--rounds` rounds of `--seconds / rounds` each, so that the bare loop and the runtime
+Steps 1 to 3 alternate in `--rounds` rounds of `--seconds / rounds` each, so that the bare loop and the runtime
 loop see the same spells of a shared machine (measured here: the bare loop's p99 lateness went from 7 to 593 us
 between runs minutes apart). Each percentile printed is the median over the rounds of that round's percentile,
 missed deadlines are summed; `rounds` lists each round's.
 
 1. **Bare loop**: the scheduler alone in its own process, same real-time settings: lateness and missed
    deadlines of this machine.
-2. **Runtime loop**: the real loop process, socketcand hub and virtual actuator with a hand shifting
+2. **Machine stalls**: a census of the gaps in which this machine does not run a spinning process with the
+   same real-time settings (`runtime/stall_census.py`, as `hwlatdetect` takes one), `--census-seconds` per
+   round, and from it the p99 that the gaps alone give a computation of each measured p50
+   (`tick_p99_floor_us`): the part of the tick percentiles that no code on this machine can remove.
+3. **Runtime loop**: the real loop process, socketcand hub and virtual actuator with a hand shifting
    N-1-2-3-4-3-2-1; the physical profile `fwd-midsize` for the first half, then crossfaded to a
    behavioural profile: lateness, missed deadlines, and the renderer's tick compute time per kind, measured
    inside the loop (`tick_compute_us`; the whole tick, CAN included, is `loop_tick_compute_us`). The loop
    warms its renderer in the spin before each tick (`loop.warm_renderer`); `--no-warm` measures without.
-3. **End-stop stiffness**: the highest stiffness of a one-sided end stop (a spring, no damping; the hand
+4. **End-stop stiffness**: the highest stiffness of a one-sided end stop (a spring, no damping; the hand
    pushes 20 N into it) that the virtual actuator renders without sustained oscillation when the 1 kHz loop
    hands the stiffness to the drive (`DriveMode.IMPEDANCE`: the drive closes it at 10 kHz) versus when the
    loop sends the force only (`DriveMode.FORCE`). The virtual actuator's plant and drive law run in this
-   process with commands through the rig's `OutputStage`, ticked every 1 ms with the state of that instant:
-   no CAN transport and no scheduling jitter, so the force-only case is its best case and the ratio is a
-   lower bound. The shift axis runs without the drive's force loop (`force_loop_gain` 0: the lever's own
-   0.5 kg, as a drive without a load-cell loop renders it): with the loop the lever's mass and friction
-   appear divided by ten, and an undamped stop on such a light knob never settles in either mode, so the
-   comparison would say nothing about the command path. Sustained oscillation: over the last 0.5 s of 1.5 s the knob moves more than 0.2 mm peak to
-   peak or leaves the stop. Found by bisection in log stiffness between the stable and the unstable end of
-   a grid up to the protocol's 327675 N/m. `faster_drive` repeats it on a drive with a 3 kHz force bandwidth
-   (the virtual drive's default is 1 kHz).
+   process with commands through the rig's `OutputStage`, computed every 1 ms from the state of that instant
+   and applied by the drive `command_latency` later: the p50 of the time from the tick's start (the feedback
+   read) to the command frames sent, measured in the runtime loop of step 3 (rounded to the drive's 0.1 ms
+   sub-step). That is the least latency a command can have on this rig (the feedback's own age, 0 to 1 ms
+   on an unsynchronised drive, and the transport are left out), so force-only commands get their best
+   case and the ratio is a lower bound; `zero_latency` repeats the comparison with commands that act at the
+   instant they are computed, which no rig can do. The shift axis runs without the drive's force loop
+   (`force_loop_gain` 0: the lever's own 0.5 kg, as a drive without a load-cell loop renders it): with the
+   loop the lever's mass and friction appear divided by ten, and an undamped stop on such a light knob
+   never settles in either mode, so the comparison would say nothing about the command path. Sustained
+   oscillation: over the last 0.5 s of 1.5 s the knob moves more than 0.2 mm peak to peak or leaves the
+   stop. Found by bisection in log stiffness between the stable and the unstable end of a grid up to the
+   protocol's 327675 N/m. `faster_drive` repeats it on a drive with a 3 kHz force bandwidth (the virtual
+   drive's default is 1 kHz).
 
 Goals (issue 5): physical tick p99 <= 150 us; lateness p99 <= 1.5 x the bare loop's; impedance hand-off
 >= 10 x the stiffness of force-only commands.
@@ -50,6 +59,7 @@ from runtime.config import PROTOCOL_MAX_STIFFNESS_N_PER_M, load_config  # noqa: 
 from runtime.interfaces import AxisCommand, DriveStatus  # noqa: E402
 from runtime.safety import AxisLimits, OutputStage  # noqa: E402
 from runtime.selftest import measure_bare_loop, measure_runtime  # noqa: E402
+from runtime.stall_census import measure_stalls, merged, tick_p99_floor_us  # noqa: E402
 
 WALL_M = 0.02
 PUSH_N = 20.0
@@ -58,13 +68,14 @@ TAIL_S = 0.5
 OSCILLATION_P2P_M = 2e-4
 DRIVE_BANDWIDTH_HZ = 1000.0  # the virtual drive's default force bandwidth
 FASTER_DRIVE_HZ = 3000.0  # for comparison: a drive with a faster current loop
+SUBSTEP_S = 1e-4  # the virtual drive's sub-step: command latencies are whole sub-steps
 
 
-def end_stop_trace(
-    stiffness: float, mode: DriveMode, damping: float = 0.0, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ
-) -> np.ndarray:
+def end_stop_trace(stiffness: float, mode: DriveMode, latency_s: float, damping: float = 0.0,
+                   bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> np.ndarray:  # fmt: skip
     """Knob position (n,) every 1 ms while the hand pushes into an end stop rendered at 1 kHz, on a drive whose
-    force follows its target with `bandwidth_Hz`."""
+    force follows its target with `bandwidth_Hz`; each command acts from `latency_s` (< 1 ms) after the state it
+    was computed from."""
     import can
 
     from runtime.virtual_actuator import SELECT_PLANT, SHIFT_PLANT, VirtualActuator, VirtualActuatorConfig
@@ -96,8 +107,9 @@ def end_stop_trace(
             else:
                 law[0] = (0.0, 0.0, 0.0, x, v)
             cmd = stage.render(law, None, lever, 1e-3)
+            va.advance(latency_s)
             shift.command = AxisCommand(*(float(c) for c in cmd[0]))
-            va.advance(1e-3)
+            va.advance(1e-3 - latency_s)
             xs[i] = shift.x
         return xs
 
@@ -107,12 +119,13 @@ def oscillates(xs: np.ndarray) -> bool:
     return bool(np.ptp(tail) > OSCILLATION_P2P_M or tail.min() < WALL_M - 1e-3)
 
 
-def max_stable_stiffness(mode: DriveMode, damping: float = 0.0, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> float:
+def max_stable_stiffness(mode: DriveMode, latency_s: float, damping: float = 0.0,
+                         bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> float:  # fmt: skip
     """Highest end-stop stiffness without sustained oscillation, N/m (grid, then bisection in log)."""
     grid = np.geomspace(1e3, PROTOCOL_MAX_STIFFNESS_N_PER_M, 13)
     stable = None
     for k in grid:
-        if oscillates(end_stop_trace(k, mode, damping, bandwidth_Hz)):
+        if oscillates(end_stop_trace(k, mode, latency_s, damping, bandwidth_Hz)):
             break
         stable = k
     else:
@@ -122,40 +135,52 @@ def max_stable_stiffness(mode: DriveMode, damping: float = 0.0, bandwidth_Hz: fl
     lo, hi = math.log(stable), math.log(k)
     for _ in range(8):
         mid = 0.5 * (lo + hi)
-        if oscillates(end_stop_trace(math.exp(mid), mode, damping, bandwidth_Hz)):
+        if oscillates(end_stop_trace(math.exp(mid), mode, latency_s, damping, bandwidth_Hz)):
             hi = mid
         else:
             lo = mid
     return float(round(math.exp(lo)))
 
 
-def faster_drive() -> dict[str, float | None]:
-    """The same comparison on a drive with a `FASTER_DRIVE_HZ` force bandwidth: how much of the ratio the
-    virtual drive's own 1 kHz bandwidth takes."""
-    k_imp = max_stable_stiffness(DriveMode.IMPEDANCE, bandwidth_Hz=FASTER_DRIVE_HZ)
-    k_force = max_stable_stiffness(DriveMode.FORCE, bandwidth_Hz=FASTER_DRIVE_HZ)
-    return {"bandwidth_Hz": FASTER_DRIVE_HZ, "max_stiffness_impedance_N_per_m": k_imp,
-            "max_stiffness_force_only_N_per_m": k_force, "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None}  # fmt: skip
+def stiffness_comparison(latency_s: float, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> dict[str, float | None]:
+    """Highest stable end-stop stiffness with the impedance hand-off and with force-only commands, N/m."""
+    k_imp = max_stable_stiffness(DriveMode.IMPEDANCE, latency_s, bandwidth_Hz=bandwidth_Hz)
+    k_force = max_stable_stiffness(DriveMode.FORCE, latency_s, bandwidth_Hz=bandwidth_Hz)
+    return {"max_stiffness_impedance_N_per_m": k_imp, "max_stiffness_force_only_N_per_m": k_force,
+            "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None}  # fmt: skip
 
 
 def _median(values: list[float]) -> float:
     return float(np.median(values))
 
 
-def _rounds(cfg, seconds: float, rounds: int) -> dict[str, object]:
-    """Bare and runtime loop alternately, `seconds / rounds` each per round; medians of the rounds' percentiles."""
-    per = []
+def _rounds(cfg, seconds: float, rounds: int, census_s: float) -> dict[str, object]:
+    """Bare loop, stall census and runtime loop in turn, `seconds / rounds` (census: `census_s`) each per round;
+    medians of the rounds' percentiles."""
+    per, censuses = [], []
     for _ in range(rounds):
         bare = measure_bare_loop(cfg, seconds / rounds)
+        censuses.append(measure_stalls(cfg, census_s))
         runtime = measure_runtime(cfg, seconds / rounds)
         per.append({"bare": bare, "runtime": runtime})
+    census = merged(censuses)
 
     def med(get) -> dict[str, float]:
         return {q: _median([get(r)[q] for r in per]) for q in ("p50", "p99")}
 
+    ticks = {k: med(lambda r, k=k: r["runtime"]["render_us"][k]) for k in ("physical", "behavioural")}
+    loop_tick = med(lambda r: r["runtime"]["tick_compute_us"])
     return {
-        "tick_compute_us": {k: med(lambda r, k=k: r["runtime"]["render_us"][k]) for k in ("physical", "behavioural")},
-        "loop_tick_compute_us": med(lambda r: r["runtime"]["tick_compute_us"]),
+        "tick_compute_us": ticks,
+        "loop_tick_compute_us": loop_tick,
+        "machine_stalls": {
+            **census.summary(),
+            "tick_p99_floor_us": {
+                **{k: tick_p99_floor_us(census, v["p50"]) for k, v in ticks.items()},
+                "loop_tick": tick_p99_floor_us(census, loop_tick["p50"]),
+            },  # fmt: skip
+        },
+        "command_latency_us": med(lambda r: r["runtime"]["command_latency_us"]),
         "lateness_us": med(lambda r: r["runtime"]["lateness_us"]),
         "bare_lateness_us": med(lambda r: r["bare"]["lateness_us"]),
         "missed_deadlines": sum(r["runtime"]["overruns"] for r in per),
@@ -183,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds of the bare and the runtime loop")
     parser.add_argument("--rounds", type=int, default=3, help="alternations of bare and runtime loop")
     parser.add_argument("--rate-hz", type=float, default=1000.0)
+    parser.add_argument("--census-seconds", type=float, default=6.0, metavar="S",
+                        help="seconds of the stall census per round (it spins half of each second)")  # fmt: skip
     parser.add_argument("--no-warm", action="store_true", help="without the renderer warm-up in the spin")
     parser.add_argument("--wakeup-latency-us", type=int, default=0, metavar="US",
                         help="the loops' CPU wake-up latency request (loop.wakeup_latency_us; -1: none)")  # fmt: skip
@@ -191,25 +218,25 @@ def main(argv: list[str] | None = None) -> int:
                              "loop.wakeup_latency_us": args.wakeup_latency_us})  # fmt: skip
     if args.rounds < 1:
         parser.error(f"--rounds {args.rounds}: must be at least 1")
-    loops = _rounds(cfg, args.seconds, args.rounds)
-    k_imp = max_stable_stiffness(DriveMode.IMPEDANCE)
-    k_force = max_stable_stiffness(DriveMode.FORCE)
+    loops = _rounds(cfg, args.seconds, args.rounds, args.census_seconds)
+    latency_s = SUBSTEP_S * max(1, round(loops["command_latency_us"]["p50"] * 1e-6 / SUBSTEP_S))
+    stiffness = stiffness_comparison(latency_s)
     out = {
         "seconds": args.seconds,
         "rate_hz": args.rate_hz,
         "warm_renderer": not args.no_warm,
         "wakeup_latency_us": args.wakeup_latency_us,
         **loops,
-        "max_stiffness_impedance_N_per_m": k_imp,
-        "max_stiffness_force_only_N_per_m": k_force,
-        "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None,
-        "faster_drive": faster_drive(),
+        "stiffness_command_latency_s": latency_s,
+        **stiffness,
+        "zero_latency": stiffness_comparison(0.0),
+        "faster_drive": {"bandwidth_Hz": FASTER_DRIVE_HZ, **stiffness_comparison(latency_s, FASTER_DRIVE_HZ)},
     }
     bare_p99 = max(loops["bare_lateness_us"]["p99"], 1.0)
     out["goals"] = {
         "physical_tick_p99_le_150_us": loops["tick_compute_us"]["physical"]["p99"] <= 150.0,
         "lateness_p99_le_1.5x_bare": loops["lateness_us"]["p99"] <= 1.5 * bare_p99,
-        "impedance_ge_10x_force_only": bool(k_force and k_imp >= 10.0 * k_force),
+        "impedance_ge_10x_force_only": bool((stiffness["stiffness_ratio"] or 0.0) >= 10.0),
     }
     print(json.dumps(out, indent=2))
     return 0
