@@ -137,12 +137,12 @@ class Studio:
             session.close()
 
     def close(self) -> None:
-        """Stop serving, close every session and the Zenoh link."""
-        self.server.stop()
+        """Close every session (so none draws into a stopped server), stop serving, close the Zenoh link."""
         with self._lock:
             sessions, self._sessions = list(self._sessions.values()), {}
         for session in sessions:
             session.close()
+        self.server.stop()
         if self.link is not None:
             self.link.close()
             self.link = None

@@ -194,9 +194,9 @@ class ClientSession:
             self.simulate_panel.set_status(f"not simulated: {e}", error=True)
             self.user_error("Simulation refused", e)
             return
-        if self._closed.is_set() or not self.state.accept_result(snap.revision, snap.epoch):
-            return
         with self._ui_lock, self.client.atomic():
+            if self._closed.is_set() or not self.state.accept_result(snap.revision, snap.epoch):
+                return
             self._last_result = result
             self._draw()
             what = "compiled and simulated" if result.compiled else "simulated"
@@ -244,7 +244,7 @@ class ClientSession:
             self.user_error(f"Cannot simulate {label}", e)
             return
         with self._ui_lock, self.client.atomic():
-            if self._compare is None or self._compare[0] is not profile:
+            if self._closed.is_set() or self._compare is None or self._compare[0] is not profile:
                 return
             self._compare_result = result
             self._draw()
@@ -294,7 +294,9 @@ class ClientSession:
     # ------------------------------------------------------------------ lifecycle
 
     def close(self) -> None:
-        self._closed.set()
+        """Stop drawing: once this returns, no thread of the session sends the client anything."""
+        with self._ui_lock:  # every drawing path checks `_closed` under this lock
+            self._closed.set()
         self._sim_worker.close(0.0)
         self._compare_worker.close(0.0)
         self.fit_panel.close()
