@@ -46,7 +46,7 @@ from .can_codec import FaultCode as DriveFault
 from .can_link import ActuatorLink, LinkError, open_bus
 from .config import RigConfig
 from .interfaces import AxisCommand, DriveStatus
-from .rt_loop import GcControl, LatencyHistogram, Scheduler, apply_realtime, auto_cpu, pin_process
+from .rt_loop import GcControl, LatencyHistogram, Scheduler, WarmUpLead, apply_realtime, auto_cpu, pin_process
 from .safety import FeedbackWatchdog, OutputStage
 from .shm import (
     CMD_ESTOP,
@@ -75,7 +75,6 @@ PARENT_CHECK_PERIOD_S = 0.1
 HOUSEKEEPING_MIN_SLACK_S = 1.5e-4
 PERCENTILE_PERIOD_S = 0.25
 RENDER_BUDGET = 0.5  # catch-up renderer ticks may use up to this fraction of a period
-WARM_MARGIN = 1.5  # the warm-up tick starts this many times its running cost before the deadline
 
 _I = {name: i for i, name in enumerate(STATUS_INTS)}
 _F = {name: i for i, name in enumerate(STATUS_FLOATS)}
@@ -179,7 +178,7 @@ class RigLoop:
         self.command_latency = LatencyHistogram()  # tick start (feedback read) -> command frames sent
         self.render_hist = {kind: LatencyHistogram() for kind in renderers}
         self.render_cost = dict.fromkeys(renderers, 0.0)  # running mean of one renderer tick, s
-        self.warm_cost = dict.fromkeys(renderers, 0.0)  # running mean of one warm-up tick (`_warm`), s
+        self.warm_lead = {kind: WarmUpLead() for kind in renderers}  # when a warm-up tick (`_warm`) starts
         # telemetry: signal columns are the union of every kind's signal names
         names: list[str] = []
         for r in renderers.values():
@@ -578,19 +577,22 @@ class RigLoop:
     # --------------------------------------------------------------------------------------- slack
 
     def _warm(self, remaining_s: float) -> None:
-        """A tick of the active renderer on its current inputs, result discarded, timed to end just before the
-        deadline (it spins until then, as the scheduler would): the next tick's renderer call finds its code and
-        data in the caches (tests/benchmarks/runtime.py measures the tick cost with and without)."""
+        """A tick of the active renderer on its current inputs, result discarded, started its p99 cost before the
+        deadline (`WarmUpLead`; it spins until then, as the scheduler would): the next tick's renderer call finds
+        its code and data in the caches (tests/benchmarks/runtime.py measures the tick cost with and without).
+        Skipped when less time is left than that."""
         slot = self.active
-        lead = WARM_MARGIN * self.warm_cost[slot.kind]  # its own running cost: a cold call's, about twice a tick's
+        timing = self.warm_lead[slot.kind]
+        lead = timing.lead_s
         if not (self.model_live and self.cfg.loop.warm_renderer and remaining_s > lead):
             return
-        start = self._clock() + remaining_s - lead
+        deadline = self._clock() + remaining_s
+        start = deadline - lead
         while self._clock() < start:
             pass
         slot.renderer.tick(slot.packed, slot.state, self.lever)
-        cost, mean = self._clock() - start, self.warm_cost[slot.kind]
-        self.warm_cost[slot.kind] = cost if mean == 0.0 else mean + 0.05 * (cost - mean)
+        end = self._clock()
+        timing.add(end - start, end > deadline)
 
     def _idle(self, remaining_s: float) -> None:
         now = self._clock()
@@ -618,6 +620,8 @@ class RigLoop:
             "bad_counter": bad.counter, "bad_unknown_id": bad.unknown_id, "bad_length": bad.length,
             "bad_decode": bad.decode, "bad_other": sum(bad.extra.values()), "gc_collections": self.gc.collections,
             "clamped_ticks": self.clamped_ticks, "can_errors": self.can_errors,
+            "warm_ups": sum(t.costs.count for t in self.warm_lead.values()),
+            "warm_ups_late": sum(t.late for t in self.warm_lead.values()),
         }  # fmt: skip
         for name, v in values_i.items():
             ints[_I[name]] = v
@@ -632,6 +636,8 @@ class RigLoop:
             hists.update({f"render_{k}": h for k, h in self.render_hist.items()})
             for name, h in hists.items():
                 values_f[f"{name}_p50_us"], values_f[f"{name}_p99_us"] = h.percentiles_us((50.0, 99.0))
+            for timing in self.warm_lead.values():
+                timing.refresh()
         for name, v in values_f.items():
             floats[_F[name]] = v
         self.status.set_text("exit_text", self.exit_text)

@@ -186,6 +186,41 @@ class Scheduler:
         return 1 + skipped
 
 
+class WarmUpLead:
+    """How long before a deadline a warm-up call (`Scheduler.warm`) must start so that it ends before it.
+
+    The lead is the `quantile` of the call's measured cost, so at most 1 - quantile / 100 of the warm-ups
+    run past the deadline and make the tick late; until `min_samples` costs are known it is `margin` times
+    their mean. A warm-up is a cold call (after the sleep), and its cost spreads wide on a shared machine:
+    in 10 s runs of the rig loop on this VM a lead of 1.5 times the mean let 2-10 % of the warm-ups end
+    after the deadline. `refresh()` recomputes the quantile (a cumulative sum over the histogram, tens of
+    us): call it in the slack, not in the spin.
+    """
+
+    def __init__(self, quantile: float = 99.0, min_samples: int = 100, margin: float = 1.5):
+        self.quantile = quantile
+        self.min_samples = min_samples
+        self.margin = margin
+        self.costs = LatencyHistogram()
+        self._quantile_s = 0.0
+        self.late = 0  # warm-ups that ended after their deadline
+
+    @property
+    def lead_s(self) -> float:
+        if self._quantile_s > 0.0:
+            return self._quantile_s
+        return self.margin * self.costs.sum_s / self.costs.count if self.costs.count else 0.0
+
+    def add(self, cost_s: float, late: bool) -> None:
+        """One warm-up's cost, s, and whether it ended after the deadline."""
+        self.costs.add(cost_s)
+        self.late += late
+
+    def refresh(self) -> None:
+        if self.costs.count >= self.min_samples:
+            self._quantile_s = self.costs.percentile_us(self.quantile) * 1e-6
+
+
 class GcControl:
     """Garbage collection kept out of the ticks.
 

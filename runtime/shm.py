@@ -104,6 +104,8 @@ STATUS_INTS = (
     "gc_collections",
     "clamped_ticks",  # overruns longer than the catch-up bound (model time held)
     "can_errors",
+    "warm_ups",  # renderer warm-up ticks in the spin (`loop.warm_renderer`)
+    "warm_ups_late",  # ... that ended after their deadline
 )
 STATUS_FLOATS = (
     "time_s",

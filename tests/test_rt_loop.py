@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from runtime.rt_loop import GcControl, LatencyHistogram, Scheduler, apply_realtime
+from runtime.rt_loop import GcControl, LatencyHistogram, Scheduler, WarmUpLead, apply_realtime
 
 
 class FakeClock:
@@ -80,6 +80,23 @@ def test_warm_hook_runs_once_after_the_sleep_with_the_time_left():
     fc.now += 1.2e-3  # a tick that ran past the next deadline: no time left, no warm-up
     assert s.wait() == 1 and s.lateness_s > 1e-4
     assert len(calls) == 1
+
+
+def test_warm_up_lead_is_the_p99_of_its_cost_once_enough_are_known():
+    timing = WarmUpLead(quantile=99.0, min_samples=100, margin=1.5)
+    assert timing.lead_s == 0.0  # nothing known: the first warm-up starts at once
+    for _ in range(10):
+        timing.add(100e-6, late=False)
+    timing.refresh()  # too few samples for a quantile: 1.5 times the mean
+    assert timing.lead_s == pytest.approx(150e-6)
+    # a wide spread, as on a shared machine: 98 % cost 60 us, 2 % 400 us (late)
+    for i in range(990):
+        slow = i % 50 == 0
+        timing.add(400e-6 if slow else 60e-6, late=slow)
+    assert timing.lead_s == pytest.approx(1.5 * timing.costs.sum_s / timing.costs.count)  # until refreshed
+    timing.refresh()
+    assert timing.lead_s == pytest.approx(401e-6)  # the p99 falls among the slow 2 %: the upper edge of its bin
+    assert timing.late == 20
 
 
 def test_stall_while_sleeping_is_skipped_too():
