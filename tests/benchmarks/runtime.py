@@ -2,7 +2,7 @@
 
 `python tests/benchmarks/runtime.py [--seconds 60] [--rounds 3] [--rate-hz 1000] [--no-warm] [--wakeup-latency-us US]`
 
-Steps 1 to 3 alternate in `--rounds` rounds of `--seconds / rounds` each, so that the bare loop and the runtime
+Steps 1 to 4 alternate in `--rounds` rounds of `--seconds / rounds` each, so that the bare loop and the runtime
 loop see the same spells of a shared machine (measured here: the bare loop's p99 lateness went from 7 to 593 us
 between runs minutes apart). Each percentile printed is the median over the rounds of that round's percentile,
 missed deadlines are summed; `rounds` lists each round's.
@@ -13,18 +13,23 @@ missed deadlines are summed; `rounds` lists each round's.
    same real-time settings (`runtime/stall_census.py`, as `hwlatdetect` takes one), `--census-seconds` per
    round, and from it the p99 that the gaps alone give a computation of each measured p50
    (`tick_p99_floor_us`): the part of the tick percentiles that no code on this machine can remove.
-3. **Runtime loop**: the real loop process, socketcand hub and virtual actuator with a hand shifting
+3. **Renderer alone**: each renderer in a process set up as the loop process (pinned before JAX starts, async
+   dispatch off, the same real-time settings), paced by the loop's scheduler, with no CAN and no other
+   work: per period it ticks twice on a lever moving along a shift, `first` straight after the wait and
+   `hot` straight after the first. `hot` is the best a tick can do on this machine at that time (code and
+   data in the caches); the runtime loop's warm-up in the spin aims at it.
+4. **Runtime loop**: the real loop process, socketcand hub and virtual actuator with a hand shifting
    N-1-2-3-4-3-2-1; the physical profile `fwd-midsize` for the first half, then crossfaded to a
    behavioural profile: lateness, missed deadlines, and the renderer's tick compute time per kind, measured
    inside the loop (`tick_compute_us`; the whole tick, CAN included, is `loop_tick_compute_us`). The loop
    warms its renderer in the spin before each tick (`loop.warm_renderer`); `--no-warm` measures without.
-4. **End-stop stiffness**: the highest stiffness of a one-sided end stop (a spring, no damping; the hand
+5. **End-stop stiffness**: the highest stiffness of a one-sided end stop (a spring, no damping; the hand
    pushes 20 N into it) that the virtual actuator renders without sustained oscillation when the 1 kHz loop
    hands the stiffness to the drive (`DriveMode.IMPEDANCE`: the drive closes it at 10 kHz) versus when the
    loop sends the force only (`DriveMode.FORCE`). The virtual actuator's plant and drive law run in this
    process with commands through the rig's `OutputStage`, computed every 1 ms from the state of that instant
    and applied by the drive `command_latency` later: the p50 of the time from the tick's start (the feedback
-   read) to the command frames sent, measured in the runtime loop of step 3 (rounded to the drive's 0.1 ms
+   read) to the command frames sent, measured in the runtime loop of step 4 (rounded to the drive's 0.1 ms
    sub-step). That is the least latency a command can have on this rig (the feedback's own age, 0 to 1 ms
    on an unsynchronised drive, and the transport are left out), so force-only commands get their best
    case and the ratio is a lower bound; `zero_latency` repeats the comparison with commands that act at the
@@ -45,9 +50,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import math
+import multiprocessing
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +65,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from runtime.can_codec import DriveMode  # noqa: E402
 from runtime.config import PROTOCOL_MAX_STIFFNESS_N_PER_M, load_config  # noqa: E402
 from runtime.interfaces import AxisCommand, DriveStatus  # noqa: E402
+from runtime.rt_loop import LatencyHistogram, Scheduler, apply_realtime, auto_cpu, pin_process  # noqa: E402
 from runtime.safety import AxisLimits, OutputStage  # noqa: E402
-from runtime.selftest import measure_bare_loop, measure_runtime  # noqa: E402
+from runtime.selftest import behavioural_profile, measure_bare_loop, measure_runtime  # noqa: E402
 from runtime.stall_census import measure_stalls, merged, tick_p99_floor_us  # noqa: E402
 
 WALL_M = 0.02
@@ -150,19 +159,75 @@ def stiffness_comparison(latency_s: float, bandwidth_Hz: float = DRIVE_BANDWIDTH
             "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None}  # fmt: skip
 
 
+def _renderer_alone(conn, cfg, periods: int) -> None:
+    """Child process: step 3 of the module docstring; sends `{kind: {first, hot}}`, each `{p50, p99}` in us."""
+    cpu = cfg.loop.cpu_index(auto_cpu())
+    pin_process(cpu)
+    import jax
+
+    from physics.render import compile_renderer
+    from profiles import resolve_profile
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    profiles = {"physical": resolve_profile("fwd-midsize"), "behavioural": behavioural_profile()}
+    renderers = {kind: compile_renderer(kind) for kind in profiles}
+    lp = cfg.loop
+    apply_realtime(lp.realtime_priority, lp.lock_memory, cpu, all_threads=True, wakeup_latency_us=lp.wakeup_latency_us)
+    gc.freeze()
+    out = {}
+    for kind, renderer in renderers.items():
+        profile = profiles[kind]
+        packed = renderer.pack(profile)
+        state = renderer.initial_state(packed)
+        y = -float(profile.gate["gate.plane_pitch"]) * float(profile.gate["gate.home_plane"])
+        first, hot = LatencyHistogram(), LatencyHistogram()
+        sched = Scheduler(lp.period_s, lp.spin_s)
+        sched.start()
+        for i in range(periods):
+            sched.wait()
+            lever = np.array([-0.055 + 0.11 * ((i % 1000) / 1000.0), y, 0.11, 0.0])
+            t0 = time.perf_counter()
+            state, _, _ = renderer.tick(packed, state, lever)
+            t1 = time.perf_counter()
+            state, _, _ = renderer.tick(packed, state, lever)
+            t2 = time.perf_counter()
+            first.add(t1 - t0)
+            hot.add(t2 - t1)
+        out[kind] = {name: dict(zip(("p50", "p99"), h.percentiles_us((50.0, 99.0)), strict=True))
+                     for name, h in (("first", first), ("hot", hot))}  # fmt: skip
+    conn.send(out)
+
+
+def measure_renderer_alone(cfg, periods: int) -> dict[str, dict[str, dict[str, float]]]:
+    """Step 3 in its own process: `{kind: {first: {p50, p99}, hot: {p50, p99}}}`, us."""
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_renderer_alone, name="renderer-alone", daemon=True, args=(child, cfg, periods))
+    p.start()
+    try:
+        if not parent.poll(300.0):
+            raise TimeoutError("the renderer-alone process did not report")
+        return parent.recv()
+    finally:
+        p.join(5.0)
+        if p.is_alive():
+            p.terminate()
+
+
 def _median(values: list[float]) -> float:
     return float(np.median(values))
 
 
-def _rounds(cfg, seconds: float, rounds: int, census_s: float) -> dict[str, object]:
-    """Bare loop, stall census and runtime loop in turn, `seconds / rounds` (census: `census_s`) each per round;
-    medians of the rounds' percentiles."""
+def _rounds(cfg, seconds: float, rounds: int, census_s: float, alone_s: float) -> dict[str, object]:
+    """Bare loop, stall census, renderer alone and runtime loop in turn, `seconds / rounds` (census: `census_s`,
+    renderer alone: `alone_s` for both kinds) each per round; medians of the rounds' percentiles."""
     per, censuses = [], []
     for _ in range(rounds):
         bare = measure_bare_loop(cfg, seconds / rounds)
         censuses.append(measure_stalls(cfg, census_s))
+        alone = measure_renderer_alone(cfg, round(alone_s * cfg.loop.rate_hz / 2))
         runtime = measure_runtime(cfg, seconds / rounds)
-        per.append({"bare": bare, "runtime": runtime})
+        per.append({"bare": bare, "alone": alone, "runtime": runtime})
     census = merged(censuses)
 
     def med(get) -> dict[str, float]:
@@ -173,6 +238,10 @@ def _rounds(cfg, seconds: float, rounds: int, census_s: float) -> dict[str, obje
     return {
         "tick_compute_us": ticks,
         "loop_tick_compute_us": loop_tick,
+        "renderer_alone_us": {
+            k: {w: med(lambda r, k=k, w=w: r["alone"][k][w]) for w in ("first", "hot")}
+            for k in ("physical", "behavioural")
+        },  # fmt: skip
         "machine_stalls": {
             **census.summary(),
             "tick_p99_floor_us": {
@@ -193,6 +262,7 @@ def _rounds(cfg, seconds: float, rounds: int, census_s: float) -> dict[str, obje
         "rounds": [
             {
                 "physical_tick_p99_us": r["runtime"]["render_us"]["physical"]["p99"],
+                "physical_alone_hot_p99_us": r["alone"]["physical"]["hot"]["p99"],
                 "lateness_p99_us": r["runtime"]["lateness_us"]["p99"],
                 "bare_lateness_p99_us": r["bare"]["lateness_us"]["p99"],
                 "missed_deadlines": r["runtime"]["overruns"],
@@ -210,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate-hz", type=float, default=1000.0)
     parser.add_argument("--census-seconds", type=float, default=6.0, metavar="S",
                         help="seconds of the stall census per round (it spins half of each second)")  # fmt: skip
+    parser.add_argument("--alone-seconds", type=float, default=6.0, metavar="S",
+                        help="seconds of the renderer-alone baseline per round (both kinds)")  # fmt: skip
     parser.add_argument("--no-warm", action="store_true", help="without the renderer warm-up in the spin")
     parser.add_argument("--wakeup-latency-us", type=int, default=0, metavar="US",
                         help="the loops' CPU wake-up latency request (loop.wakeup_latency_us; -1: none)")  # fmt: skip
@@ -218,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                              "loop.wakeup_latency_us": args.wakeup_latency_us})  # fmt: skip
     if args.rounds < 1:
         parser.error(f"--rounds {args.rounds}: must be at least 1")
-    loops = _rounds(cfg, args.seconds, args.rounds, args.census_seconds)
+    loops = _rounds(cfg, args.seconds, args.rounds, args.census_seconds, args.alone_seconds)
     latency_s = SUBSTEP_S * max(1, round(loops["command_latency_us"]["p50"] * 1e-6 / SUBSTEP_S))
     stiffness = stiffness_comparison(latency_s)
     out = {
