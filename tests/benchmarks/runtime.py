@@ -257,6 +257,7 @@ def _rounds(cfg, seconds: float, rounds: int, census_s: float, alone_s: float) -
         "ticks": sum(r["runtime"]["ticks"] for r in per),
         "bare_ticks": sum(r["bare"]["ticks"] for r in per),
         "faults": sum(r["runtime"]["faults"] for r in per),
+        "fault_reasons": [t["reason"] for r in per for t in r["runtime"]["transitions"] if t["to"] == "FAULT"],
         "clamped_ticks": sum(r["runtime"]["clamped_ticks"] for r in per),
         "realtime": per[-1]["runtime"]["realtime"],
         "rounds": [
