@@ -140,6 +140,7 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
             "missed_deadlines": runtime["overruns"],
             "ticks": runtime["ticks"],
             "faults": runtime["faults"],
+            "fault": runtime["fault"],
             "clamped_ticks": runtime["clamped_ticks"],
             "seconds": runtime_s,
         },  # fmt: skip

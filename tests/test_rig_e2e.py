@@ -330,7 +330,8 @@ def test_self_test_measures_bare_loop_machine_and_runtime_and_gives_a_verdict(ca
     report = json.loads(capsys.readouterr().out)
     assert code == (0 if report["holds_rate"] else 3)
     assert report["bare"]["ticks"] + report["bare"]["missed_deadlines"] >= 900
-    assert report["runtime"]["ticks"] > 1000 and report["runtime"]["faults"] == 0
+    assert report["runtime"]["ticks"] > 1000
+    assert report["runtime"]["faults"] == 0, report["runtime"]["fault"]
     assert set(report["render_us"]) == {"physical", "behavioural"}
     assert all(0.0 < v["p50"] <= v["p99"] for v in report["render_us"].values())
     machine = report["machine"]
