@@ -74,6 +74,8 @@ CONTROL_RETRY_S = 0.1  # Control is an event frame: repeated until the drive's s
 PARENT_CHECK_PERIOD_S = 0.1
 HOUSEKEEPING_MIN_SLACK_S = 1.5e-4
 PERCENTILE_PERIOD_S = 0.25
+WARM_SLEEP_MARGIN_S = 1e-4  # the sleep ends this long before a warm-up's start (its overshoot here: p99 60-90 us)
+MAX_WARM_FRACTION = 0.4  # of the period: the most the sleep is shortened for a warm-up (RT throttling: see _warm)
 RENDER_BUDGET = 0.5  # catch-up renderer ticks may use up to this fraction of a period
 
 _I = {name: i for i, name in enumerate(STATUS_INTS)}
@@ -179,6 +181,7 @@ class RigLoop:
         self.render_hist = {kind: LatencyHistogram() for kind in renderers}
         self.render_cost = dict.fromkeys(renderers, 0.0)  # running mean of one renderer tick, s
         self.warm_lead = {kind: WarmUpLead() for kind in renderers}  # when a warm-up tick (`_warm`) starts
+        self.warm_skipped = False  # this period's warm-up did not fit (set in `_warm`, cleared after the tick)
         # telemetry: signal columns are the union of every kind's signal names
         names: list[str] = []
         for r in renderers.values():
@@ -496,6 +499,8 @@ class RigLoop:
                         lever_i = self.prev_lever + step * i
                         slot.state, slot.command, slot.signals = slot.renderer.tick(slot.packed, slot.state, lever_i)
                 cost = (self._clock() - t0) / n
+                if self.warm_skipped and slot is self.active and n == 1:
+                    self.warm_lead[slot.kind].observe(cost)
                 self.render_hist[slot.kind].add(cost)
                 self.render_cost[slot.kind] += 0.05 * (cost - self.render_cost[slot.kind])
         old = self.previous.command if self.previous is not None else None
@@ -534,6 +539,7 @@ class RigLoop:
         self._check_mail(t)
         self._step_states(t)
         cmd = self._render(t, elapsed, dt)
+        self.warm_skipped = False
         self._io(self.link.send, t, (_axis(cmd, 0), _axis(cmd, 1)))
         self.command_latency.add(self._clock() - t)
         if t >= self.next_heartbeat:
@@ -577,14 +583,22 @@ class RigLoop:
     # --------------------------------------------------------------------------------------- slack
 
     def _warm(self, remaining_s: float) -> None:
-        """A tick of the active renderer on its current inputs, result discarded, started its p99 cost before the
+        """A tick of the active renderer on its current inputs, result discarded, started its lead before the
         deadline (`WarmUpLead`; it spins until then, as the scheduler would): the next tick's renderer call finds
         its code and data in the caches (tests/benchmarks/runtime.py measures the tick cost with and without).
-        Skipped when less time is left than that."""
+        The scheduler's next sleep ends `WARM_SLEEP_MARGIN_S` before that start; skipped when less time is left
+        than the lead (a sleep that overshot). The sleep is never shortened by more than `MAX_WARM_FRACTION`
+        of the period: a SCHED_FIFO loop that spins more than the kernel's RT share of a CPU
+        (sched_rt_runtime_us, 95 %) is stopped for the rest of each second (here: 40 overruns a second)."""
+        if not (self.model_live and self.cfg.loop.warm_renderer):
+            self.sched.warm_s = 0.0
+            return
         slot = self.active
         timing = self.warm_lead[slot.kind]
         lead = timing.lead_s
-        if not (self.model_live and self.cfg.loop.warm_renderer and remaining_s > lead):
+        self.sched.warm_s = min(lead + WARM_SLEEP_MARGIN_S, MAX_WARM_FRACTION * self.period_s)
+        if remaining_s <= lead:
+            self.warm_skipped = True  # the tick's call is the cold one: its cost goes to the lead
             return
         deadline = self._clock() + remaining_s
         start = deadline - lead
@@ -620,7 +634,7 @@ class RigLoop:
             "bad_counter": bad.counter, "bad_unknown_id": bad.unknown_id, "bad_length": bad.length,
             "bad_decode": bad.decode, "bad_other": sum(bad.extra.values()), "gc_collections": self.gc.collections,
             "clamped_ticks": self.clamped_ticks, "can_errors": self.can_errors,
-            "warm_ups": sum(t.costs.count for t in self.warm_lead.values()),
+            "warm_ups": sum(t.count for t in self.warm_lead.values()),
             "warm_ups_late": sum(t.late for t in self.warm_lead.values()),
         }  # fmt: skip
         for name, v in values_i.items():
@@ -636,8 +650,9 @@ class RigLoop:
             hists.update({f"render_{k}": h for k, h in self.render_hist.items()})
             for name, h in hists.items():
                 values_f[f"{name}_p50_us"], values_f[f"{name}_p99_us"] = h.percentiles_us((50.0, 99.0))
-            for timing in self.warm_lead.values():
+            for kind, timing in self.warm_lead.items():
                 timing.refresh()
+                values_f[f"warm_lead_{kind}_us"] = timing.lead_s * 1e6
         for name, v in values_f.items():
             floats[_F[name]] = v
         self.status.set_text("exit_text", self.exit_text)

@@ -75,6 +75,20 @@ class LatencyHistogram:
         if value_s > self.max_s:
             self.max_s = value_s
 
+    def clear(self) -> None:
+        """Forget every sample (no allocation)."""
+        self.counts[:] = 0
+        self.count = 0
+        self.max_s = 0.0
+        self.sum_s = 0.0
+
+    def set_sum(self, a: LatencyHistogram, b: LatencyHistogram) -> None:
+        """Become the union of `a` and `b` (same bins; no allocation)."""
+        np.add(a.counts, b.counts, out=self.counts)
+        self.count = a.count + b.count
+        self.max_s = max(a.max_s, b.max_s)
+        self.sum_s = a.sum_s + b.sum_s
+
     def percentile_us(self, q: float) -> float:
         """The q-th percentile (0..100), us, at 1 us resolution (upper edge of its bin); 0 when empty."""
         return self.percentiles_us((q,))[0]
@@ -128,6 +142,8 @@ class Scheduler:
     Hooks: `idle(remaining_s)` runs before the sleep (housekeeping in the slack); `warm(remaining_s)` once
     after it, at the start of the spin: work that brings the next tick's code and data back into the caches
     that the sleep let other processes (and, on a VM, other guests) take, if it fits in `remaining_s`.
+    `warm_s`, s: how long before the deadline that work needs the sleep to end (its lead and a margin for
+    the sleep's overshoot); the sleep ends the longer of `spin_s` and `warm_s` before the deadline.
     """
 
     def __init__(
@@ -150,6 +166,7 @@ class Scheduler:
         self.overruns = 0
         self.idle: Callable[[float], None] | None = None
         self.warm: Callable[[float], None] | None = None
+        self.warm_s = 0.0
 
     def start(self, now_s: float | None = None) -> None:
         """Make `now_s` (default: the clock) the deadline of tick 0; the first `wait()` returns a period later."""
@@ -167,8 +184,9 @@ class Scheduler:
                 self.idle(target - now)
                 now = self._clock()
             remaining = target - now
-            if remaining > self.spin_s:
-                self._sleep(remaining - self.spin_s)
+            wake = max(self.spin_s, self.warm_s) if self.warm is not None else self.spin_s
+            if remaining > wake:
+                self._sleep(remaining - wake)
             now = self._clock()
             if self.warm is not None and now < target:
                 self.warm(target - now)
@@ -187,38 +205,65 @@ class Scheduler:
 
 
 class WarmUpLead:
-    """How long before a deadline a warm-up call (`Scheduler.warm`) must start so that it ends before it.
+    """How long before a deadline a warm-up call (`Scheduler.warm`) must start so that it ends `guard_s` before it.
 
-    The lead is the `quantile` of the call's measured cost, so at most 1 - quantile / 100 of the warm-ups
-    run past the deadline and make the tick late; until `min_samples` costs are known it is `margin` times
-    their mean. A warm-up is a cold call (after the sleep), and its cost spreads wide on a shared machine:
-    in 10 s runs of the rig loop on this VM a lead of 1.5 times the mean let 2-10 % of the warm-ups end
-    after the deadline. `refresh()` recomputes the quantile (a cumulative sum over the histogram, tens of
-    us): call it in the slack, not in the spin.
+    The lead is the `quantile` of the cost of a cold call (one after the sleep) plus `guard_s` (the return to
+    the scheduler's clock read, which is the tick's start): the warm-up is the last work before a tick, so
+    each one that ends late makes its tick late, and the p99 of the loop's lateness stays the machine's only
+    if far fewer than 1 % do. Costs come from the warm-ups (`add`) and, when a warm-up was skipped because
+    its lead did not fit, from the tick's own call, then the cold one (`observe`). The quantile is taken over
+    the last one or two `window` costs, so a lead that grew in a bad spell (in one here, 15 stalls of 1 ms
+    or more a second put the p99.9 at 10 ms and the warm-ups stopped) comes down again after it. Until
+    `min_samples` costs are known the lead is `margin` times their mean (`prior_s` before the first).
+    Measured in 10 s runs of the rig loop on this VM: a lead of 1.5 times the mean let 2-10 % of the
+    warm-ups end late, the p99 of the cost 1.0-1.3 % (loop lateness p99 14-21 us against 1-8 without
+    warm-ups), the p99.9 0-0.2 % (1 us). `refresh()` recomputes the quantile (a cumulative sum over the
+    histogram, tens of us): call it in the slack, not in the spin.
     """
 
-    def __init__(self, quantile: float = 99.0, min_samples: int = 100, margin: float = 1.5):
+    def __init__(self, quantile: float = 99.9, min_samples: int = 1000, margin: float = 2.0,
+                 guard_s: float = 2e-5, prior_s: float = 1e-4, window: int = 10_000):  # fmt: skip
         self.quantile = quantile
         self.min_samples = min_samples
         self.margin = margin
-        self.costs = LatencyHistogram()
+        self.guard_s = guard_s
+        self.prior_s = prior_s
+        self.window = window
+        self._current = LatencyHistogram()
+        self._previous = LatencyHistogram()
+        self.costs = LatencyHistogram()  # the costs the lead comes from (current and previous window)
         self._quantile_s = 0.0
-        self.late = 0  # warm-ups that ended after their deadline
+        self.count = 0  # warm-ups run
+        self.late = 0  # ... that ended after their deadline
 
     @property
     def lead_s(self) -> float:
         if self._quantile_s > 0.0:
-            return self._quantile_s
-        return self.margin * self.costs.sum_s / self.costs.count if self.costs.count else 0.0
+            cost = self._quantile_s
+        elif self._current.count:
+            cost = self.margin * self._current.sum_s / self._current.count
+        else:
+            cost = self.margin * self.prior_s
+        return cost + self.guard_s
 
     def add(self, cost_s: float, late: bool) -> None:
         """One warm-up's cost, s, and whether it ended after the deadline."""
-        self.costs.add(cost_s)
+        self._current.add(cost_s)
+        self.count += 1
         self.late += late
 
+    def observe(self, cost_s: float) -> None:
+        """The cost, s, of a tick's call that had no warm-up before it: a cold call, as a warm-up is."""
+        self._current.add(cost_s)
+
     def refresh(self) -> None:
-        if self.costs.count >= self.min_samples:
-            self._quantile_s = self.costs.percentile_us(self.quantile) * 1e-6
+        costs = self.costs
+        costs.set_sum(self._current, self._previous)
+        if costs.count >= self.min_samples:
+            self._quantile_s = costs.percentile_us(self.quantile) * 1e-6
+        if self._current.count >= self.window:
+            self._current, self._previous = self._previous, self._current
+            self._current.clear()
 
 
 class GcControl:

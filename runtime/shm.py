@@ -121,6 +121,7 @@ STATUS_FLOATS = (
     "command_latency_p50_us",  # tick start (feedback read) to the command frames sent
     "command_latency_p99_us",
     *(f"render_{kind}_{q}_us" for kind in KINDS for q in ("p50", "p99")),  # one renderer tick
+    *(f"warm_lead_{kind}_us" for kind in KINDS),  # how long before a deadline a warm-up starts (WarmUpLead)
 )
 STATUS_TEXTS = ("fault_text", "active_hash", "active_id", "reject_text", "exit_text")
 

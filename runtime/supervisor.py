@@ -626,7 +626,8 @@ class Rig:
             "fault": next((str(e["text"]) for e in reversed(self._events) if e["event"] == "state" and e["to"] == "FAULT"),
                           ""),  # fmt: skip
             "clamped_ticks": int(st["clamped_ticks"]),
-            "warm_ups": {"count": int(st["warm_ups"]), "late": int(st["warm_ups_late"])},
+            "warm_ups": {"count": int(st["warm_ups"]), "late": int(st["warm_ups_late"]),
+                         "lead_us": {k: round(float(st[f"warm_lead_{k}_us"]), 1) for k in KINDS}},  # fmt: skip
             "render_us": {k: {"p50": st[f"render_{k}_p50_us"], "p99": st[f"render_{k}_p99_us"]} for k in KINDS},
             "lateness_max_us": round(float(st["lateness_max_us"]), 1),
             "transitions": [

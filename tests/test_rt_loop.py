@@ -82,21 +82,64 @@ def test_warm_hook_runs_once_after_the_sleep_with_the_time_left():
     assert len(calls) == 1
 
 
-def test_warm_up_lead_is_the_p99_of_its_cost_once_enough_are_known():
-    timing = WarmUpLead(quantile=99.0, min_samples=100, margin=1.5)
-    assert timing.lead_s == 0.0  # nothing known: the first warm-up starts at once
+def test_sleep_ends_early_enough_for_the_warm_up():
+    fc = FakeClock()
+    s = Scheduler(1e-3, spin_s=3e-4, clock=fc.clock, sleep=fc.sleep)
+    seen: list[float] = []
+    s.warm = lambda remaining_s: seen.append(remaining_s)
+    s.start()
+    s.warm_s = 4.5e-4  # a warm-up lead and its sleep margin, longer than the spin
+    assert s.wait() == 1
+    assert seen[-1] == pytest.approx(4.5e-4, abs=3e-6)
+    s.warm_s = 1e-4  # shorter than the spin: the spin wins
+    assert s.wait() == 1
+    assert seen[-1] == pytest.approx(3e-4, abs=3e-6)
+    s.warm = None  # no warm hook: warm_s is ignored
+    s.warm_s = 9e-4
+    assert s.wait() == 1
+    assert fc.sleeps[-1] == pytest.approx(7e-4, abs=3e-6)
+
+
+def test_warm_up_lead_is_a_high_quantile_of_its_cost_plus_the_guard():
+    timing = WarmUpLead(quantile=99.9, min_samples=1000, margin=2.0, guard_s=2e-5, prior_s=1e-4)
+    assert timing.lead_s == pytest.approx(2e-4 + 2e-5)  # nothing known: the prior, with the margin
     for _ in range(10):
         timing.add(100e-6, late=False)
-    timing.refresh()  # too few samples for a quantile: 1.5 times the mean
-    assert timing.lead_s == pytest.approx(150e-6)
-    # a wide spread, as on a shared machine: 98 % cost 60 us, 2 % 400 us (late)
-    for i in range(990):
-        slow = i % 50 == 0
+    timing.refresh()  # too few samples for the quantile: twice the mean
+    assert timing.lead_s == pytest.approx(2e-4 + 2e-5)
+    # a wide spread, as on a shared machine: 99.5 % cost 60 us, 0.5 % 400 us (late)
+    for i in range(1990):
+        slow = i % 200 == 0
         timing.add(400e-6 if slow else 60e-6, late=slow)
-    assert timing.lead_s == pytest.approx(1.5 * timing.costs.sum_s / timing.costs.count)  # until refreshed
     timing.refresh()
-    assert timing.lead_s == pytest.approx(401e-6)  # the p99 falls among the slow 2 %: the upper edge of its bin
-    assert timing.late == 20
+    # the p99.9 falls among the slow 0.5 %: the upper edge of its bin (a p99 lead would let them all end late)
+    assert timing.lead_s == pytest.approx(401e-6 + 2e-5)
+    assert timing.costs.percentile_us(99.0) == 61.0
+    assert (timing.count, timing.late) == (2000, 10)
+
+
+def test_warm_up_lead_comes_down_from_the_ticks_calls_while_warm_ups_do_not_fit():
+    timing = WarmUpLead(quantile=99.9, min_samples=1000, margin=2.0, guard_s=2e-5)
+    timing.add(300e-6, late=False)  # one slow warm-up: a 620 us lead, which no sleep leaves room for
+    assert timing.lead_s == pytest.approx(620e-6)
+    for _ in range(2000):  # the ticks' own (cold) calls while the warm-ups are skipped
+        timing.observe(60e-6)
+    timing.refresh()
+    assert timing.lead_s == pytest.approx(61e-6 + 2e-5)
+    assert (timing.count, timing.late) == (1, 0)  # observed calls are not warm-ups
+
+
+def test_warm_up_lead_forgets_a_bad_spell_after_two_windows():
+    timing = WarmUpLead(quantile=99.9, min_samples=100, guard_s=0.0, window=1000)
+    for i in range(1000):  # a spell: 1 % of the calls stalled for 5 ms
+        timing.add(5e-3 if i % 100 == 0 else 60e-6, late=i % 100 == 0)
+    timing.refresh()
+    assert timing.lead_s == pytest.approx(5e-3, rel=0.01)
+    for _ in range(2):  # two quiet windows later the spell has left the quantile
+        for _ in range(1000):
+            timing.observe(60e-6)
+        timing.refresh()
+    assert timing.lead_s == pytest.approx(61e-6)
 
 
 def test_stall_while_sleeping_is_skipped_too():

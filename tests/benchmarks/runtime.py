@@ -259,6 +259,7 @@ def _rounds(cfg, seconds: float, rounds: int, census_s: float, alone_s: float) -
         "faults": sum(r["runtime"]["faults"] for r in per),
         "fault_reasons": [t["reason"] for r in per for t in r["runtime"]["transitions"] if t["to"] == "FAULT"],
         "clamped_ticks": sum(r["runtime"]["clamped_ticks"] for r in per),
+        "warm_ups": {w: sum(r["runtime"]["warm_ups"][w] for r in per) for w in ("count", "late")},
         "realtime": per[-1]["runtime"]["realtime"],
         "rounds": [
             {
@@ -268,6 +269,7 @@ def _rounds(cfg, seconds: float, rounds: int, census_s: float, alone_s: float) -
                 "bare_lateness_p99_us": r["bare"]["lateness_us"]["p99"],
                 "missed_deadlines": r["runtime"]["overruns"],
                 "bare_missed_deadlines": r["bare"]["missed_deadlines"],
+                "warm_lead_us": r["runtime"]["warm_ups"]["lead_us"],
             }
             for r in per
         ],
