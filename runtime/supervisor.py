@@ -32,6 +32,7 @@ from profiles import GEAR_NAMES, Profile, UserError, wire
 
 from .config import CanSettings, RigConfig, with_can
 from .loop_process import LoopOptions, loop_main
+from .rt_loop import auto_cpu
 from .shm import (
     CMD_ESTOP,
     CMD_FAULT_RESET,
@@ -169,22 +170,40 @@ class SignalRecorder:
         self._chunks.clear()
 
 
-def realtime_process(pid: int, priority: int) -> str:
-    """SCHED_FIFO for every thread of another process (the virtual rig's hub and actuator, one step below the
-    loop, so a busy machine does not stall the simulated drive); one line saying what was done."""
-    if priority <= 0:
+def companion_cpus(cfg: RigConfig) -> set[int] | None:
+    """The CPUs for the virtual rig's hub and actuator: those allowed here except the loop's (None when the loop
+    is not pinned or has the only CPU)."""
+    loop_cpu = cfg.loop.cpu_index(auto_cpu())
+    others = set(os.sched_getaffinity(0)) - {loop_cpu}
+    return others if loop_cpu is not None and others else None
+
+
+def realtime_process(pid: int, priority: int, cpus: set[int] | None = None) -> str:
+    """SCHED_FIFO for every thread of another process, pinned to `cpus` when given; one line saying what was
+    done. The virtual rig's hub runs one step below the loop and the actuator two (so a busy machine does not
+    stall the simulated drive, and the hub, the bus, forwards a frame even while the drive computes), both on
+    the CPUs the loop does not use: unpinned and at one priority, the hub stayed on the loop's CPU and each
+    frame waited for the loop's next sleep (feedback 50 ms stale, rig faults, in test runs here)."""
+    if priority <= 0 and cpus is None:
         return f"process {pid}: left at SCHED_OTHER"
+    done: list[str] = []
     try:
         tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-        for tid in tids:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        if cpus is not None:
+            for tid in tids:
+                os.sched_setaffinity(tid, cpus)
+            done.append(f"pinned to CPUs {','.join(map(str, sorted(cpus)))}")
+        if priority > 0:
+            for tid in tids:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done.insert(0, f"SCHED_FIFO priority {priority}")
     except PermissionError:
-        return f"process {pid}: SCHED_FIFO not permitted"
+        done.append("SCHED_FIFO not permitted")
     except (FileNotFoundError, ProcessLookupError):
         return f"process {pid}: gone"
     except OSError as e:
-        return f"process {pid}: SCHED_FIFO priority {priority}: {e.strerror}"
-    return f"process {pid}: SCHED_FIFO priority {priority} ({len(tids)} threads)"
+        done.append(f"{e.strerror}")
+    return f"process {pid}: {', '.join(done)} ({len(tids)} threads)"
 
 
 def _hub_main(conn: Any, stop: Any) -> None:
@@ -320,7 +339,7 @@ class Rig:
                 raise RigError("the socketcand hub process did not start within 30 s")
         self.hub_port = int(parent.recv())
         log.info("socketcand hub on 127.0.0.1:%d, %s", self.hub_port,
-                 realtime_process(self._hub.pid, self.cfg.loop.realtime_priority - 1))  # fmt: skip
+                 realtime_process(self._hub.pid, self.cfg.loop.realtime_priority - 1, companion_cpus(self.cfg)))  # fmt: skip
 
     def _start_actuator(self) -> None:
         from .driver_hand import DriverParams, gate_positions
@@ -344,7 +363,8 @@ class Rig:
         self.actuator = VirtualActuatorProcess(va_cfg, self._ctx)
         self.actuator.start()
         log.info(
-            "virtual actuator %s", realtime_process(self.actuator._process.pid, self.cfg.loop.realtime_priority - 1)
+            "virtual actuator %s",
+            realtime_process(self.actuator._process.pid, self.cfg.loop.realtime_priority - 2, companion_cpus(self.cfg)),
         )
 
     def restart_actuator(self) -> None:
