@@ -20,10 +20,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(250)
 def test_demo_feels_four_profiles_and_matches_the_model():
+    # 60 s of presentation after the rig's start-up (10-50 s here)
     proc = subprocess.run([sys.executable, "-m", "author.cli", "demo", "--seconds", "60", "--json"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=140)  # fmt: skip
+                          capture_output=True, text=True, timeout=240)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads(proc.stdout)
     assert summary["faults"] == 0 and summary["ticks"] > 20_000
@@ -72,3 +73,12 @@ def test_short_blocking_touches_are_not_synchronizations_and_pairs_need_overlap(
     offline = blocking_metrics(t, x, np.full(2000, 40.0), shifted)
     pairs = pair(rig, offline)
     assert [(round(a["start_s"], 3), round(b["start_s"], 3)) for a, b in pairs] == [(0.4, 0.43), (1.5, 1.53)]
+
+
+def test_too_few_seconds_for_the_profiles_is_a_user_error_before_anything_starts():
+    proc = subprocess.run([sys.executable, "-m", "author.cli", "demo", "--seconds", "20"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [
+        "error: --seconds 20: 4 profiles need at least 27 s (3 s each and 15 s for the replay and the rig's stop)"
+    ]

@@ -11,7 +11,8 @@ completed a synchronization in it by then (a heavy knob, a slow hand on a loaded
 as long as every later turn keeps `MIN_TURN_S`. Kinds should alternate (physical, behavioural, ...): a profile
 of another kind starts the model from its initial state, which makes the replay like for like.
 
-`--seconds N` bounds the whole run (start-up of the rig included, 10-30 s on two cores); `--json`
+`--seconds N` is the time of the presentation, from the moment the rig runs and the offline renderers are
+compiled (the start-up before it took 10-50 s on two cores and is bounded by its own timeout); `--json`
 prints `{"profiles": [{"name", "rig_metrics", "offline_metrics", "max_rel_error"}], "faults", "ticks"}`.
 Exit status: 0, 3 when the rig faulted or a profile was not acknowledged, 1 or 2 for bad input.
 """
@@ -60,7 +61,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, metavar="N",
-                   help=f"bound on the whole run, s (default {DEFAULT_SECONDS:g})")  # fmt: skip
+                   help=f"time of the presentation after the rig's start-up, s (default {DEFAULT_SECONDS:g})")  # fmt: skip
     p.add_argument("--profiles", default=",".join(DEFAULT_PROFILES), metavar="A,B,...",
                    help=f"library names or files, in order (default {','.join(DEFAULT_PROFILES)})")  # fmt: skip
     p.add_argument("--rig-id", default="demo", metavar="ID", help="id of the demo rig (default demo)")
@@ -92,6 +93,10 @@ def run(args: argparse.Namespace) -> int:
     if not names:
         raise UserError("--profiles: give at least one profile, like fwd-midsize,crisp-sport")
     profiles = [resolve_profile(n) for n in names]
+    need = OFFLINE_RESERVE_S + MIN_TURN_S * len(profiles)
+    if args.seconds < need:
+        raise UserError(f"--seconds {args.seconds:g}: {len(profiles)} profiles need at least {need:g} s "
+                        f"({MIN_TURN_S:g} s each and {OFFLINE_RESERVE_S:g} s for the replay and the rig's stop)")  # fmt: skip
     if args.port is not None and not 1 <= args.port <= 65535:
         raise UserError(f"--port {args.port}: must be 1-65535")
     port = args.port or _free_port()
@@ -121,7 +126,7 @@ class _Demo:
         self.args = args
         self.profiles = profiles
         self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.deadline = time.monotonic() + args.seconds
+        self.deadline = time.monotonic() + RIG_START_TIMEOUT_S + args.seconds  # until the start-up is over
         self.proc: subprocess.Popen | None = None
         self.session = None
         self.client = None
@@ -135,9 +140,10 @@ class _Demo:
     # ------------------------------------------------------------------ processes
 
     def _start_rig(self) -> None:
-        cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", _driver_sequence(self.args.seconds),
+        bound = RIG_START_TIMEOUT_S + self.args.seconds  # the rig's own stop, should this process not stop it
+        cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", _driver_sequence(bound),
                "--profile", WARM_UP_PROFILE, "--rig-id", self.args.rig_id, "--listen", self.endpoint,
-               "--driver-force", f"{DRIVER_FORCE_N:g}", "--duration", f"{self.args.seconds:g}", "--json"]  # fmt: skip
+               "--driver-force", f"{DRIVER_FORCE_N:g}", "--duration", f"{bound:g}", "--json"]  # fmt: skip
         root = Path(__file__).resolve().parents[2]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
         self.proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=self._stdout, stderr=self._stderr,
@@ -197,10 +203,8 @@ class _Demo:
         self.sub = self.session.declare_subscriber(wire.Keys(self.args.rig_id).telemetry, self._on_telemetry)
         self._wait_running()
         renderers = self._compile_renderers()  # after the rig's: no race for the CPU, and its compilations cached
-        turn_s = (self._left() - OFFLINE_RESERVE_S) / len(self.profiles)
-        if turn_s < MIN_TURN_S:
-            raise DemoError(f"--seconds {self.args.seconds:g} leaves {max(turn_s, 0):.1f} s per profile after the "
-                            f"rig's start-up; each needs {MIN_TURN_S:g} s (give a larger --seconds, e.g. 90)")  # fmt: skip
+        self.deadline = time.monotonic() + self.args.seconds
+        turn_s = (self._left() - OFFLINE_RESERVE_S) / len(self.profiles)  # at least MIN_TURN_S: checked in run()
         end = time.monotonic() + len(self.profiles) * turn_s
         turns = []
         for i, profile in enumerate(self.profiles):
@@ -231,7 +235,7 @@ class _Demo:
         return out
 
     def _wait_running(self) -> None:
-        limit = min(RIG_START_TIMEOUT_S, self._left())
+        limit = RIG_START_TIMEOUT_S
         end = time.monotonic() + limit
         last = None
         while time.monotonic() < end:
@@ -241,7 +245,7 @@ class _Demo:
                 return
             last = got or last
         seen = f"its last status: {last.state}" if last is not None else "no status from it"
-        raise DemoError(f"the rig was not RUNNING within {limit:.0f} s of --seconds {self.args.seconds:g} ({seen})")
+        raise DemoError(f"the rig was not RUNNING within {limit:.0f} s of its start ({seen})")
 
     def _wait_until(self, end: float) -> None:
         """Let the rig run (the current turn) until monotonic time `end`, checking that it lives."""
