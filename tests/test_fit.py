@@ -225,13 +225,14 @@ FEEL_S = 0.6
 
 @pytest.fixture(scope="session")
 def feel_fit(tmp_path_factory):
-    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --terms time=1 --max-step 0.5 --report DIR
-    --json`: the default free set, the force over time, after the alignment stage on the smooth metrics, up to 150
-    steps per stage.
+    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --terms time=1 --report DIR --json`: the
+    default free set and trust region, the force over time, after the alignment stage on the smooth metrics, up
+    to 150 steps per stage (the README's example).
 
-    Measured (loss of the force over time, start -> fitted): trust region 0.5: 837 -> 34 (25x); 0.4: 25x, 0.6:
-    20x, the default 2: 25x; with `--terms time=1,travel=1 --refine time=1,travel=0` 9x (0.5) and 33x (2). Which
-    local minimum a start this far off ends in is a matter of path (author/fit/optimizer.py).
+    Measured (loss of the force over time, start -> fitted), the default trust region 2: 837 -> 34 (25x) on two
+    machines. Which local minimum a start this far off ends in is a matter of path (author/fit/optimizer.py),
+    and the path depends on the CPU's rounding: trust region 0.5 gave 25x on one and 7.7x on an AMD EPYC with
+    AVX-512 (stopped in a local minimum); 0.4 22-25x, 0.6 20-27x.
     """
     import contextlib
     import io
@@ -250,8 +251,6 @@ def feel_fit(tmp_path_factory):
                 str(FEEL_S),
                 "--terms",
                 "time=1",
-                "--max-step",
-                "0.5",
                 "--max-iterations",
                 "150",
                 "--no-progress",
