@@ -126,8 +126,8 @@ def test_open_bus_retries_a_handshake_that_read_frames_with_its_ok() -> None:
                 conn.sendall(b"< ok >")
                 conn.recv(64)
                 glued = not handshakes
+                handshakes.append(glued)  # before the reply: the client returns as soon as it has read it
                 conn.sendall(b"< ok >< frame 181 1.000000 0011223344556677 >" if glued else b"< ok >")
-                handshakes.append(glued)
                 if not glued:
                     conn.recv(64)  # until the client shuts down
 
