@@ -187,6 +187,7 @@ def realtime_process(pid: int, priority: int, cpus: set[int] | None = None) -> s
     if priority <= 0 and cpus is None:
         return f"process {pid}: left at SCHED_OTHER"
     done: list[str] = []
+    tids: list[int] = []
     try:
         tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
         if cpus is not None:
