@@ -88,8 +88,6 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
     }
     if args.virtual and args.config is None:
         out.update(VIRTUAL_SAFETY)
-    if args.self_test:  # it always starts a virtual actuator, whatever drive the configuration is for
-        out["safety.setup_timeout_s"] = VIRTUAL_SETUP_TIMEOUT_S
     return out
 
 

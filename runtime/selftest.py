@@ -19,6 +19,7 @@ misses deadlines (the machine stalls: a virtual machine, CPU contention) or the 
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import os
 import time
@@ -76,9 +77,16 @@ def behavioural_profile() -> Profile:
 
 def measure_runtime(cfg: RigConfig, seconds: float, profile: Profile | None = None,
                     kinds: tuple[str, ...] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The rig loop on the virtual actuator for `seconds` (physical, then behavioural for the second half)."""
+    """The rig loop on the virtual actuator for `seconds` (physical, then behavioural for the second half).
+
+    The virtual actuator's process starts once the loop is up; it gets the virtual rig's setup time whatever
+    drive `cfg` is for (a loaded 2-core machine took more than a real drive's default 5 s to start it)."""
+    from .rig_cli import VIRTUAL_SETUP_TIMEOUT_S
     from .shm import KINDS
     from .supervisor import Rig, VirtualOptions
+
+    setup_s = max(cfg.safety.setup_timeout_s, VIRTUAL_SETUP_TIMEOUT_S)
+    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, setup_timeout_s=setup_s))
 
     kinds = kinds or KINDS
     first = profile or resolve_profile(DEFAULT_PROFILE)

@@ -126,7 +126,7 @@ class _Demo:
         self.args = args
         self.profiles = profiles
         self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.deadline = time.monotonic() + RIG_START_TIMEOUT_S + args.seconds  # until the start-up is over
+        self.deadline = math.inf  # the end of the presentation, set once the rig runs (`run`)
         self.proc: subprocess.Popen | None = None
         self.session = None
         self.client = None
