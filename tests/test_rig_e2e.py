@@ -199,7 +199,8 @@ def test_live_parameter_change_is_acknowledged_and_crossfades(fault_rig):
     assert np.all(np.diff(fade) > 0), "the crossfade weight must rise monotonically"
     assert fade[0] <= 0.05 and 2 <= len(fade) <= 201  # from ~0 to 1 in 0.2 s: 200 ticks, fewer if some skipped
     t_start = trace.data[np.argmax(trace.data[:, C["crossfade"]] < 1.0), C["t_s"]]
-    trace.wait(lambda rows: rows[-1, C["t_s"]] > t_start + 0.35, 5.0, "0.35 s after the change")
+    # more than 50 ticks from 0.25 s after the change: counted, not timed (a stall of the machine skips ticks)
+    trace.wait(lambda rows: np.sum(trace.data[:, C["t_s"]] > t_start + 0.25) > 50, 5.0, "50 ticks after the fade")
     data = trace.data
     settled = data[data[:, C["t_s"]] > t_start + 0.25]
     assert len(settled) > 50
