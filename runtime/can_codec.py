@@ -12,8 +12,9 @@ cannot express:
 - **Alive counter**: 4 bits, +1 (mod 16) per frame of a message; the frames of one set (`COMMAND_SET`,
   `FEEDBACK_SET`) are encoded together and share one counter value, so a receiver can pair them.
 - **Receive checks**, in this order: frame kind and id (`unknown_id`, or `extra["error_frame"]`,
-  `extra["remote_frame"]`), length (`length`), CRC (`crc`), counter (`counter`: anything but +1; the
-  receiver resynchronises on that frame, so one lost frame costs one more dropped frame), decoding and the
+  `extra["remote_frame"]`), length (`length`), CRC (`crc`), counter (`counter`: anything but +1 is dropped
+  and the receiver keeps its place, so a stray or forged frame costs only itself; two frames in sequence
+  after a jump resynchronise it, so lost frames cost one more dropped frame), decoding and the
   signal ranges of the DBC (`decode`). A dropped frame is counted in `bad_frames` and never raises.
 """
 
@@ -114,7 +115,7 @@ def _accepted_range(message: str, signal: Signal) -> tuple[float, float]:
 class _Spec:
     """What the codec needs of one DBC message, looked up once."""
 
-    __slots__ = ("message", "name", "data_id", "names", "ranges", "tx_counter", "rx_counter")
+    __slots__ = ("message", "name", "data_id", "names", "ranges", "tx_counter", "rx_counter", "rx_candidate")
 
     def __init__(self, message: DbcMessage):
         self.message = message
@@ -132,6 +133,7 @@ class _Spec:
         self.ranges = tuple((s.name, *_accepted_range(message.name, s)) for s in signals)
         self.tx_counter = 0
         self.rx_counter: int | None = None
+        self.rx_candidate: int | None = None  # counter of the last frame dropped for a jump
 
 
 class ActuatorCodec:
@@ -238,10 +240,18 @@ class ActuatorCodec:
             return None
         counter = data[1] & 0x0F
         last = spec.rx_counter
-        spec.rx_counter = counter
-        if last is not None and counter != (last + 1) % COUNTER_MODULO:
+        in_sequence = last is None or counter == (last + 1) % COUNTER_MODULO
+        if not in_sequence and not (
+            spec.rx_candidate is not None and counter == (spec.rx_candidate + 1) % COUNTER_MODULO
+        ):
+            # dropped, and the receiver keeps its place: the sender's next frame (last + 1) still counts. Only
+            # a frame that follows on a dropped one (the sender really skipped ahead: frames were lost) moves
+            # the receiver there.
             bad.counter += 1
+            spec.rx_candidate = counter
             return None
+        spec.rx_counter = counter
+        spec.rx_candidate = None
         try:
             values = spec.message.decode(data, decode_choices=False)
         except (cantools.database.DecodeError, ValueError):

@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 
 SOCKETCAND_PROBE_TIMEOUT_S = 2.0
 SOCKETCAND_HANDSHAKE_ATTEMPTS = 3
+BLF_CONTAINER_BYTES = 64 * 1024
 RECORD_BATCH_FRAMES = 64  # queued frames that `ActuatorLink.send()` hands to the recorder at once (1408 bytes)
 
 
@@ -135,6 +136,7 @@ def open_bus(interface: str, channel: str | None, bitrate: int | None, **kwargs:
 def error_line(exc: BaseException) -> str:
     """An exception's message without the traceback some python-can backends put into it."""
     text = str(exc).strip()
+    text = text.split("Traceback (most recent call last)", 1)[0].strip()  # socketcand puts it on the same line
     return text.splitlines()[0].strip() if text else type(exc).__name__
 
 
@@ -189,6 +191,7 @@ class CanRecorder:
         self._writer: Connection | None = writer
         self.path = path
         self.dropped = 0
+        self.failed = False  # the recorder process died; what was written up to then stays readable
 
     def write(self, messages: list[can.Message]) -> None:
         """Queue frames for the recording without blocking (dropped and counted if the pipe is full)."""
@@ -213,6 +216,12 @@ class CanRecorder:
                 os.write(fd, chunk)
             except BlockingIOError:
                 self.dropped += len(chunk) // _RECORD.size
+            except OSError:  # the recorder process is gone (broken pipe): the rig goes on, the frames are counted
+                self.dropped += (len(payload) - start) // _RECORD.size
+                self.failed = True
+                self._writer.close()
+                self._writer = None
+                return
 
     def close(self, timeout_s: float = 30.0) -> None:
         """End the recording: the recorder writes what is queued and closes the file (bounded wait)."""
@@ -231,8 +240,11 @@ class CanRecorder:
 
 def _record_main(reader: Connection, status: Connection, path: str) -> None:
     """The recorder process: open the logger, report, then write records until the pipe closes."""
+    # a BLF container is compressed and written once full: 64 KiB hold about 0.25 s of the rig's traffic, so a
+    # kill -9 of this process loses at most that (python-can's default of 128 KiB: 0.5 s)
+    options = {"max_container_size": BLF_CONTAINER_BYTES} if path.lower().endswith(".blf") else {}
     try:
-        writer = can.Logger(path)
+        writer = can.Logger(path, **options)
     except (ValueError, OSError) as exc:
         status.send(str(exc))
         return
@@ -261,6 +273,9 @@ def _record_main(reader: Connection, status: Connection, path: str) -> None:
                     )
                 )
             buffer = buffer[whole:]
+            file = getattr(writer, "file", None)  # python-can's file writers: what they wrote goes to the OS
+            if file is not None and not file.closed:
+                file.flush()
     finally:
         writer.stop()
 
@@ -316,7 +331,7 @@ class ActuatorLink:
 
         A sample is complete when `Feedback_Shift` and `Feedback_Select` with one alive counter value have
         arrived; it is returned once. `status` is the drive state those frames carry (FAULT if either says
-        so); `fault_code` comes from the latest `DriveStatus` frame (0 before the first one);
+        so, or the latest `DriveStatus` frame does: the drive's own report of a fault); `fault_code` comes from the latest `DriveStatus` frame (0 before the first one);
         `time_s` is the bus timestamp of the later frame (the interface's clock).
 
         With `timeout_s` > 0 it waits up to that long for a new sample; with 0 (the loop's case) it
@@ -369,14 +384,16 @@ class ActuatorLink:
             return None
         self._feedback = [None, None]
         a, b = shift.values, select.values
+        report = self.drive_report
         states = (a["DriveState"], b["DriveState"])
+        if report is not None and report.state is DriveStatus.FAULT:
+            states += (DriveStatus.FAULT,)  # a drive that reports a fault in DriveStatus has faulted
         if DriveStatus.FAULT in states:
             status = DriveStatus.FAULT
         elif DriveStatus.DISABLED in states:
             status = DriveStatus.DISABLED
         else:
             status = DriveStatus.ENABLED
-        report = self.drive_report
         return Feedback(
             time_s=max(shift.timestamp, select.timestamp),
             position_m=np.array((a["Position"], b["Position"]), dtype=np.float64),

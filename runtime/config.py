@@ -54,6 +54,7 @@ class AxisConfig:
     max_damping_Ns_per_m: float = 150.0
     slew_N_per_s: float = 1.0e5  # 100 N per 1 ms tick: a synchronizer's release comes through
     travel_m: float = 0.1
+    max_velocity_m_s: float = 3.0  # feedback faster than this is implausible (the protocol carries 3.2767)
 
     def limits(self) -> AxisLimits:
         return AxisLimits(self.max_force_N, self.max_stiffness_N_per_m, self.max_damping_Ns_per_m, self.slew_N_per_s)
@@ -92,6 +93,9 @@ class SafetyConfig:
     fault_ramp_s: float = 0.1
     setup_timeout_s: float = 5.0
     enable_timeout_s: float = 1.0
+    implausible_count: int = 5  # this many implausible feedback samples within the window are a FAULT
+    implausible_window_s: float = 0.1
+    position_step_tolerance_m: float = 0.005  # position step vs the reported velocity (runtime.safety)
 
 
 @dataclass(frozen=True)
@@ -128,6 +132,9 @@ _NUM = {
     "safety.fault_ramp_s": (float, 0.0, 1.0),
     "safety.setup_timeout_s": (float, 0.01, 120.0),
     "safety.enable_timeout_s": (float, 0.01, 10.0),
+    "safety.implausible_count": (int, 1, 1000),
+    "safety.implausible_window_s": (float, 0.001, 10.0),
+    "safety.position_step_tolerance_m": (float, 1e-5, 0.1),
 }
 for _axis in ("shift", "select"):
     _NUM.update(
@@ -137,6 +144,7 @@ for _axis in ("shift", "select"):
             f"{_axis}.max_damping_Ns_per_m": (float, 0.0, PROTOCOL_MAX_DAMPING_NS_PER_M),
             f"{_axis}.slew_N_per_s": (float, 1.0, 1.0e6),
             f"{_axis}.travel_m": (float, 0.001, 0.13),
+            f"{_axis}.max_velocity_m_s": (float, 0.01, 3.2767),
         }
     )
 _BOOL = {"loop.lock_memory", "loop.warm_renderer"}

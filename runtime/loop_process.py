@@ -46,12 +46,22 @@ from .can_codec import FaultCode as DriveFault
 from .can_link import ActuatorLink, LinkError, open_bus
 from .config import RigConfig
 from .interfaces import AxisCommand, DriveStatus
-from .rt_loop import GcControl, LatencyHistogram, Scheduler, WarmUpLead, apply_realtime, auto_cpu, pin_process
-from .safety import FeedbackWatchdog, OutputStage
+from .rt_loop import (
+    GcControl,
+    LatencyHistogram,
+    Scheduler,
+    WarmUpLead,
+    apply_realtime,
+    auto_cpu,
+    die_with_parent,
+    pin_process,
+)
+from .safety import FeedbackPlausibility, FeedbackWatchdog, OutputStage, PlausibilityLimits
 from .shm import (
     CMD_ESTOP,
     CMD_FAULT_RESET,
     CMD_INJECT_NAN,
+    CMD_PROCESS_DIED,
     CMD_STOP,
     EV_APPLIED,
     EV_COMMAND,
@@ -174,6 +184,7 @@ class RigLoop:
         self.output = OutputStage(cfg.axis_limits())
         self.watchdog = FeedbackWatchdog(cfg.safety.feedback_timeout_s,
                                          math.ceil(cfg.safety.feedback_timeout_s / self.period_s))  # fmt: skip
+        self.plausibility = FeedbackPlausibility(plausibility_limits(cfg))
         self.status = shm.status_writer()
         self.lateness = LatencyHistogram()
         self.compute = LatencyHistogram()
@@ -233,6 +244,7 @@ class RigLoop:
         self.mailbox_applied = first_msg.request_id
         self.mailbox_rejected = 0
         self.stop_requested = ""
+        self.process_died = ""  # a rig process the supervisor saw die: no reset while it stays dead
         self.finished = False
         self.exit_text = ""
         self.status.set_text("active_hash", first_msg.content_hash)
@@ -294,6 +306,7 @@ class RigLoop:
     # --------------------------------------------------------------------------------------- states
 
     def _enter_setup(self, t: float) -> None:
+        self.plausibility.reset()
         self.output.reset(self.lever)
         self.model_live = False
         self.enabled = False
@@ -438,6 +451,9 @@ class RigLoop:
                     self._enter_setup(t)
             elif code == CMD_STOP:
                 self.terminate(text or "stop requested", t)
+            elif code == CMD_PROCESS_DIED:
+                self.process_died = text or "a process of the rig died"
+                self.fault(FaultCode.PROCESS_DIED, self.process_died, t)
             elif code == CMD_INJECT_NAN:
                 if self.options.test_hooks and isinstance(self.active.renderer, NanInjector):
                     self.active.renderer.armed = True
@@ -455,6 +471,12 @@ class RigLoop:
             self.fault(FaultCode.CAN_ERROR, f"CAN bus failed: {e}", t)
             return
         if fb is None:
+            return
+        if self.plausibility.check(t, fb.time_s, fb.position_m, fb.velocity_m_s):
+            # dropped: neither rendered nor fed to the watchdog; enough of them in the window are a FAULT
+            why = self.plausibility.fault_reason(t)
+            if why:
+                self.fault(FaultCode.IMPLAUSIBLE_FEEDBACK, why, t)
             return
         lv = self.lever
         lv[0] = fb.position_m[0]
@@ -636,6 +658,7 @@ class RigLoop:
             "clamped_ticks": self.clamped_ticks, "can_errors": self.can_errors,
             "warm_ups": sum(t.count for t in self.warm_lead.values()),
             "warm_ups_late": sum(t.late for t in self.warm_lead.values()),
+            "implausible_feedback": self.plausibility.implausible,
         }  # fmt: skip
         for name, v in values_i.items():
             ints[_I[name]] = v
@@ -674,6 +697,18 @@ class RigLoop:
         self.publish_status(clock(), final=True)
 
 
+def plausibility_limits(cfg: RigConfig) -> PlausibilityLimits:
+    """The feedback plausibility limits of a rig configuration (travel and velocity per axis, window)."""
+    sf = cfg.safety
+    return PlausibilityLimits(
+        travel_m=(cfg.shift.travel_m, cfg.select.travel_m),
+        max_velocity_m_s=(cfg.shift.max_velocity_m_s, cfg.select.max_velocity_m_s),
+        step_tolerance_m=sf.position_step_tolerance_m,
+        count=sf.implausible_count,
+        window_s=sf.implausible_window_s,
+    )
+
+
 def _axis(cmd: np.ndarray, a: int) -> AxisCommand:
     row = cmd[a]
     return AxisCommand(float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]))
@@ -706,6 +741,8 @@ def _drive_fault_name(code: int) -> str:
 def loop_main(shm_name: str, cfg: RigConfig, options: LoopOptions) -> None:
     """Target of the loop process (spawn). Start-up failures are published as `exit_text` with exit code 2."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor coordinates the stop
+    if options.parent_pid:
+        die_with_parent(options.parent_pid, signal.SIGTERM)  # TERMINATION (SIGTERM's handler) with the supervisor
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s rig-loop %(name)s: %(message)s")
     logging.getLogger("runtime").setLevel(options.log_level)  # ours (the resolved CAN settings); not JAX's
     shm = RigShm.attach(shm_name)

@@ -178,11 +178,15 @@ def _supervise(args: argparse.Namespace, rig, stop: threading.Event, reason: lis
         now = time.monotonic()
         if end is not None and now >= end:
             break
-        if not rig.loop_alive:
-            reason[0] = "loop process ended"
+        if rig.process_fault:
+            reason[0] = f"FAULT: {rig.process_fault}"  # the rest shuts down (Rig.stop, bounded)
             break
         if end is None and args.driver and rig.actuator is not None:
-            snap = rig.actuator.snapshot()
+            try:
+                snap = rig.actuator.snapshot()
+            except RuntimeError as e:  # the actuator died mid-write: the next poll sees it gone
+                log.warning("%s", e)
+                continue
             if snap.driver_finished and driver_done_at is None:
                 driver_done_at = now
             if driver_done_at is not None and now - driver_done_at > DRIVER_SETTLE_S:
@@ -207,4 +211,5 @@ def _text_summary(s: dict) -> str:
     ]
     if s.get("fault"):
         lines.append(f"fault: {s['fault']}")
+    lines += [f"process: {text}" for text in s.get("process_exits", ()) if text != s.get("fault")]
     return "\n".join(lines)

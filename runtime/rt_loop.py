@@ -414,3 +414,18 @@ def auto_cpu() -> int | None:
     """The CPU a rig loop pins to by default: the highest allowed one, or None on a single-CPU machine."""
     allowed = sorted(os.sched_getaffinity(0))
     return allowed[-1] if len(allowed) > 1 else None
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent_pid: int, sig: int) -> bool:
+    """Have the kernel send `sig` to this process when its parent dies (`PR_SET_PDEATHSIG`), and send it now
+    when the parent is already gone (it may have died before the call: then `getppid()` is no longer
+    `parent_pid`). True when the kernel took the request. Call it first thing in a child process of the rig:
+    no process of the rig outlives the supervisor, even after a kill -9 of it."""
+    libc = _libc()
+    armed = libc is not None and libc.prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0) == 0
+    if parent_pid and os.getppid() != parent_pid:
+        os.kill(os.getpid(), sig)
+    return armed

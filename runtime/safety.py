@@ -223,6 +223,92 @@ class FeedbackWatchdog:
         return now_s - self.last_s > self.timeout_s and (self.ticks_since >= self.min_ticks or self.last_s == -math.inf)
 
 
+@dataclass(frozen=True)
+class PlausibilityLimits:
+    """What feedback the rig believes, per axis (shift, select) where a pair.
+
+    - `travel_m`: largest |position| (m), the rig's configured travel.
+    - `max_velocity_m_s`: largest |velocity| (m/s).
+    - `step_tolerance_m`: how far a position step between two samples may differ from the step the reported
+      velocities give (their mean times the time between the samples), m. It covers the bus timestamps'
+      jitter (a frame stamped late by a busy interface or hub: about `max_velocity` times that jitter) and the
+      acceleration within a sample period; 5 mm at 3 m/s leaves 1.6 ms of jitter.
+    - `step_gap_s`: the step is checked only between samples at most this far apart (s): over a longer gap
+      (lost frames, a stall) the velocity changed too much to predict the position.
+    - `count`, `window_s`: `count` implausible samples within `window_s` seconds are a FAULT; fewer are
+      dropped and counted only (a single corrupted sample that passed the CRC does not stop the rig).
+    """
+
+    travel_m: tuple[float, float] = (0.1, 0.1)
+    max_velocity_m_s: tuple[float, float] = (3.0, 3.0)
+    step_tolerance_m: float = 0.005
+    step_gap_s: float = 0.005
+    count: int = 5
+    window_s: float = 0.1
+
+
+class FeedbackPlausibility:
+    """Checks each feedback sample against `PlausibilityLimits`; implausible samples are dropped by the caller.
+
+    `check(t_s, sample_time_s, position, velocity)` returns "" for a plausible sample, else why not (one line,
+    SI values in mm and m/s); `fault_reason(t_s)` is non-empty once `count` implausible samples fell within the
+    window ending at `t_s`. `implausible` counts them all. Pure: times are passed in.
+    """
+
+    def __init__(self, limits: PlausibilityLimits):
+        self.limits = limits
+        self.implausible = 0
+        self.last_reason = ""
+        self._times: list[float] = []  # loop times of the latest implausible samples, at most `count`
+        self._prev: tuple[float, float, float, float, float] | None = None  # time, x, y, vx, vy
+
+    def reset(self) -> None:
+        """Forget the history (after a fault reset)."""
+        self._times.clear()
+        self._prev = None
+        self.last_reason = ""
+
+    def check(self, t_s: float, sample_time_s: float, position: np.ndarray, velocity: np.ndarray) -> str:
+        lim = self.limits
+        x, y = float(position[0]), float(position[1])
+        vx, vy = float(velocity[0]), float(velocity[1])
+        reason = ""
+        for name, p, v, travel, vmax in (("shift", x, vx, lim.travel_m[0], lim.max_velocity_m_s[0]),
+                                         ("select", y, vy, lim.travel_m[1], lim.max_velocity_m_s[1])):  # fmt: skip
+            if not (math.isfinite(p) and abs(p) <= travel):
+                reason = f"{name} position {p * 1e3:.1f} mm outside the travel of +-{travel * 1e3:.1f} mm"
+                break
+            if not (math.isfinite(v) and abs(v) <= vmax):
+                reason = f"{name} velocity {v:.3f} m/s beyond the limit of {vmax:g} m/s"
+                break
+        prev = self._prev
+        if not reason and prev is not None:
+            dt = sample_time_s - prev[0]
+            if 0.0 <= dt <= lim.step_gap_s:
+                for name, p0, p1, v0, v1 in (("shift", prev[1], x, prev[3], vx), ("select", prev[2], y, prev[4], vy)):
+                    step, predicted = p1 - p0, 0.5 * (v0 + v1) * dt
+                    if abs(step - predicted) > lim.step_tolerance_m:
+                        reason = (f"{name} position step {step * 1e3:.1f} mm in {dt * 1e3:.1f} ms where the reported "
+                                  f"velocity gives {predicted * 1e3:.1f} mm")  # fmt: skip
+                        break
+        if not reason:
+            self._prev = (sample_time_s, x, y, vx, vy)
+            return ""
+        self.implausible += 1
+        self.last_reason = reason
+        self._times.append(t_s)
+        if len(self._times) > lim.count:
+            del self._times[0]
+        return reason
+
+    def fault_reason(self, t_s: float) -> str:
+        lim = self.limits
+        times = self._times
+        if len(times) < lim.count or t_s - times[0] > lim.window_s:
+            return ""
+        return f"implausible feedback: {len(times)} samples within {lim.window_s * 1e3:.0f} ms ({self.last_reason})"
+
+
 class OutputStage:
     """The per-tick path from renderer output to drive command: finite check, re-reference, crossfade, output
     scale, clamp and slew (`SafetyLayer`). The loop process owns one; it is pure, so tests drive it alone.

@@ -27,10 +27,13 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import secrets
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from multiprocessing import shared_memory
+from pathlib import Path
 
 import numpy as np
 
@@ -106,6 +109,7 @@ STATUS_INTS = (
     "can_errors",
     "warm_ups",  # renderer warm-up ticks in the spin (`loop.warm_renderer`)
     "warm_ups_late",  # ... that ended after their deadline
+    "implausible_feedback",  # feedback samples dropped as implausible (runtime.safety.FeedbackPlausibility)
 )
 STATUS_FLOATS = (
     "time_s",
@@ -163,7 +167,9 @@ CMD_FAULT_RESET = 1
 CMD_ESTOP = 2
 CMD_STOP = 3
 CMD_INJECT_NAN = 4  # honoured only by a loop started with test hooks
-COMMAND_NAMES = {CMD_FAULT_RESET: "fault_reset", CMD_ESTOP: "estop", CMD_STOP: "stop", CMD_INJECT_NAN: "inject_nan"}
+CMD_PROCESS_DIED = 5  # the supervisor saw a process of the rig die; text = which and how
+COMMAND_NAMES = {CMD_FAULT_RESET: "fault_reset", CMD_ESTOP: "estop", CMD_STOP: "stop", CMD_INJECT_NAN: "inject_nan",
+                 CMD_PROCESS_DIED: "process_died"}  # fmt: skip
 
 # event codes (loop -> supervisor)
 EV_STATE = 1  # a = from state, b = to state, text = reason
@@ -385,6 +391,38 @@ def decode_status(rec: np.ndarray) -> dict[str, object]:
     return out
 
 
+NAME_PREFIX = "shiftfeel-rig-"
+SHM_DIR = Path("/dev/shm")
+
+
+def remove_orphans(directory: Path = SHM_DIR) -> list[str]:
+    """Unlink rig segments whose creating process is gone (`shiftfeel-rig-<pid>-<token>`): what a kill -9 of a
+    supervisor can leave behind is removed at the next start at the latest. The names removed."""
+    removed: list[str] = []
+    try:
+        entries = list(directory.glob(f"{NAME_PREFIX}*"))
+    except OSError:
+        return removed
+    for path in entries:
+        pid_text = path.name[len(NAME_PREFIX) :].split("-", 1)[0]
+        if not pid_text.isdigit() or _alive(int(pid_text)):
+            continue
+        with contextlib.suppress(FileNotFoundError, PermissionError):
+            path.unlink()
+            removed.append(path.name)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
+
+
 class RigShm:
     """The rig's shared-memory segment: create it in the supervisor, attach by name in the loop process.
 
@@ -434,7 +472,10 @@ class RigShm:
     def create(cls, telemetry_capacity: int = 8192, command_capacity: int = 64, event_capacity: int = 512) -> RigShm:
         """A new, zeroed segment. `telemetry_capacity` records cover that many ticks of history (8.2 s at 1 kHz)."""
         size = cls.size(telemetry_capacity, command_capacity, event_capacity)
-        shm = shared_memory.SharedMemory(create=True, size=size)
+        remove_orphans()
+        shm = shared_memory.SharedMemory(
+            create=True, size=size, name=f"{NAME_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+        )
         shm.buf[:size] = bytes(size)
         header = np.ndarray((1,), _HEADER_DTYPE, shm.buf, 0)
         header["telemetry_capacity"] = telemetry_capacity

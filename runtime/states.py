@@ -46,6 +46,8 @@ class FaultCode(IntEnum):
     ENABLE_TIMEOUT = 6
     LEVER_OUT_OF_RANGE = 7
     CAN_ERROR = 8
+    PROCESS_DIED = 9
+    IMPLAUSIBLE_FEEDBACK = 10
 
 
 ALLOWED: dict[State, frozenset[State]] = {

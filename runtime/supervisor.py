@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -32,11 +33,12 @@ from profiles import GEAR_NAMES, Profile, UserError, wire
 
 from .config import CanSettings, RigConfig, with_can
 from .loop_process import LoopOptions, loop_main
-from .rt_loop import auto_cpu
+from .rt_loop import auto_cpu, die_with_parent
 from .shm import (
     CMD_ESTOP,
     CMD_FAULT_RESET,
     CMD_INJECT_NAN,
+    CMD_PROCESS_DIED,
     CMD_STOP,
     KINDS,
     STATES,
@@ -120,8 +122,98 @@ def unit_of(name: str) -> str:
     return ""
 
 
+class Mf4Stream:
+    """An MDF 4.10 file that grows as records come: every `append` is on disk at once (one `write`), and the file
+    is readable with asammdf at any moment, also after a kill -9 of the writing process.
+
+    The file is written *unfinalised* (MDF 4.10, section 4.3: identification `UnFinMF `, flags "update the cycle
+    counter" and "update the length of the last DT block"): its one data block is the last block of the file and
+    simply grows, and a reader (asammdf) takes the record count from the file's length. `close()` finalises it
+    (block length, cycle count, identification), three writes in place. asammdf writes the header blocks (one
+    data group: a master channel `time` in s and one float64 channel per name, with units), then this class
+    moves the data block to the end of the file and learns the record layout from that first record.
+
+    **Arguments:**
+
+    - `path`: the `.mf4` file (overwritten).
+    - `names`, `units`: the channels besides time, float64 each.
+    - `first`: (1 + len(names),) the first record, time first.
+    """
+
+    def __init__(self, path: Path, names: tuple[str, ...], units: tuple[str, ...], first: np.ndarray):
+        import struct
+
+        from asammdf import MDF, Signal  # heavy import, only when recording MF4
+
+        n = len(names)
+        marker = np.arange(1.0, n + 1.0)  # the first record as written by asammdf: channel i holds i + 1
+        t = np.zeros(1)
+        signals = [
+            Signal(marker[i : i + 1], t, name=nm, unit=u) for i, (nm, u) in enumerate(zip(names, units, strict=True))
+        ]
+        with MDF(version="4.10") as mdf:
+            mdf.append(signals, comment="shiftfeel rig signals, one record per tick")
+            mdf.save(path, overwrite=True, compression=0)
+        head = path.read_bytes()
+        (dg,) = struct.unpack_from("<Q", head, 64 + 24)  # HD's first link: the first data group
+        next_dg, cg, old_dt = struct.unpack_from("<QQQ", head, dg + 24)
+        (next_cg,) = struct.unpack_from("<Q", head, cg + 24)
+        if next_dg or next_cg or head[old_dt : old_dt + 4] != b"##DT":
+            raise RigError(f"--log {path}: asammdf wrote an unexpected layout (several groups or no DT block)")
+        (old_len,) = struct.unpack_from("<Q", head, old_dt + 8)
+        record = np.frombuffer(head, np.float64, (old_len - 24) // 8, old_dt + 24)
+        if len(record) != n + 1 or sorted(record.tolist()) != [0.0, *marker.tolist()]:
+            raise RigError(f"--log {path}: asammdf wrote an unexpected record layout")
+        # column j of the file's record holds input column order[j] (input: time, then the names)
+        self._order = np.array([0 if v == 0.0 else int(v) for v in record])
+        self.record_bytes = 8 * (n + 1)
+        self.path = path
+        (cg_links,) = struct.unpack_from("<Q", head, cg + 16)
+        self._cycles_at = cg + 24 + 8 * cg_links + 8  # cg_cycle_count follows cg_record_id
+        self._dt = _align8(len(head))
+        self._fd = os.open(path, os.O_WRONLY)
+        self._struct = struct
+        self.records = 0
+        pad = self._dt - len(head)
+        # the data block at the end of the file; the data group links to it; the file is now unfinalised
+        os.pwrite(self._fd, bytes(pad) + b"##DT" + bytes(4) + struct.pack("<QQ", 24, 0), len(head))
+        os.pwrite(self._fd, struct.pack("<Q", self._dt), dg + 24 + 16)
+        os.pwrite(self._fd, b"UnFinMF ", 0)
+        os.pwrite(self._fd, struct.pack("<HH", 0x1 | 0x4, 0), 60)
+        os.lseek(self._fd, 0, os.SEEK_END)
+        self.append(first.reshape(1, -1))
+
+    def append(self, rows: np.ndarray) -> None:
+        """(k, 1 + len(names)) records, time first, written with one system call."""
+        if self._fd < 0 or len(rows) == 0:
+            return
+        data = np.ascontiguousarray(rows[:, self._order], dtype="<f8").tobytes()
+        view = memoryview(data)
+        while view:  # a regular file takes it in one write; the loop covers a signal's short write
+            view = view[os.write(self._fd, view) :]
+        self.records += len(rows)
+
+    def close(self) -> None:
+        """Finalise: the data block's length, the cycle count, then the identification."""
+        if self._fd < 0:
+            return
+        pack = self._struct.pack
+        os.pwrite(self._fd, pack("<Q", 24 + self.records * self.record_bytes), self._dt + 8)
+        os.pwrite(self._fd, pack("<Q", self.records), self._cycles_at)
+        os.pwrite(self._fd, pack("<HH", 0, 0), 60)
+        os.pwrite(self._fd, b"MDF     ", 0)
+        os.close(self._fd)
+        self._fd = -1
+
+
+def _align8(n: int) -> int:
+    return (n + 7) // 8 * 8
+
+
 class SignalRecorder:
-    """Every telemetry column of every tick to `.mf4` (asammdf, written at `close`) or `.csv` (streamed).
+    """Every telemetry column of every tick to `.mf4` (`Mf4Stream`) or `.csv`, streamed: each `add` is on disk
+    when it returns (the supervisor calls it every poll, a few 10 ms), so a kill -9 of any rig process loses at
+    most the records of the last poll interval, and memory stays flat however long the rig runs.
 
     Time is seconds since the first record; the rig's monotonic time is kept in column `t_s`.
     """
@@ -131,43 +223,47 @@ class SignalRecorder:
         self.names = names
         self.records = 0
         self._t0: float | None = None
-        self._chunks: list[np.ndarray] = []
+        self._mf4: Mf4Stream | None = None
         self._csv = None
-        if path.suffix.lower() == ".csv":
-            try:
-                self._csv = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
-            except OSError as e:
-                raise RigError(f"--log {path}: cannot write: {e.strerror}") from None
-            self._csv.write(",".join(("time_s", *names)) + "\n")
+        try:
+            if path.suffix.lower() == ".csv":
+                self._csv = open(path, "w", encoding="utf-8", buffering=1 << 16)  # noqa: SIM115 (closed in close())
+                self._csv.write(",".join(("time_s", *names)) + "\n")
+                self._csv.flush()
+            else:
+                path.write_bytes(b"")  # writable? (the file itself is written with the first records)
+        except OSError as e:
+            raise RigError(f"--log {path}: cannot write: {e.strerror}") from None
 
     def add(self, data: np.ndarray) -> None:
-        """(n, len(names)) rows."""
+        """(n, len(names)) rows, on disk when this returns."""
         if len(data) == 0:
             return
         if self._t0 is None:
             self._t0 = float(data[0, 0])
         block = np.column_stack([data[:, 0] - self._t0, data])
-        self.records += len(block)
         if self._csv is not None:
             np.savetxt(self._csv, block, fmt="%.9g", delimiter=",")
+            self._csv.flush()
+        elif self._mf4 is None:
+            self._mf4 = Mf4Stream(self.path, self.names, tuple(unit_of(n) for n in self.names), block[0])
+            self._mf4.append(block[1:])
         else:
-            self._chunks.append(block)
+            self._mf4.append(block)
+        self.records += len(block)
 
     def close(self) -> None:
         if self._csv is not None:
             self._csv.close()
             self._csv = None
-            return
-        from asammdf import MDF, Signal  # heavy import, only when writing MF4
+        if self._mf4 is not None:
+            self._mf4.close()
+            self._mf4 = None
+        elif self._t0 is None and self.path.suffix.lower() == ".mf4":
+            from asammdf import MDF  # no record at all: an empty but valid file
 
-        data = np.concatenate(self._chunks) if self._chunks else np.zeros((0, len(self.names) + 1))
-        t = data[:, 0]
-        signals = [Signal(data[:, i + 1], t, name=n, unit=unit_of(n)) for i, n in enumerate(self.names)]
-        with MDF(version="4.10") as mdf:
-            if len(t):
-                mdf.append(signals, comment="shiftfeel rig signals, one record per tick")
-            mdf.save(self.path, overwrite=True)
-        self._chunks.clear()
+            with MDF(version="4.10") as mdf:
+                mdf.save(self.path, overwrite=True)
 
 
 def companion_cpus(cfg: RigConfig) -> set[int] | None:
@@ -207,16 +303,33 @@ def realtime_process(pid: int, priority: int, cpus: set[int] | None = None) -> s
     return f"process {pid}: {', '.join(done)} ({len(tids)} threads)"
 
 
-def _hub_main(conn: Any, stop: Any) -> None:
-    """Target of the hub process: a socketcand hub on 127.0.0.1, its port sent through `conn`."""
-    import signal
-
+def _hub_main(conn: Any, stop: Any, parent_pid: int) -> None:
+    """Target of the hub process: a socketcand hub on 127.0.0.1, its port sent through `conn`; it runs until
+    `stop` (the read end of a pipe) reads the end of file: the supervisor closed its end, or died. It dies with
+    the supervisor in any case (`die_with_parent`). A pipe, not a `multiprocessing.Event`: an Event's `set()`
+    waits for every waiter to wake, forever when a waiter was killed."""
     from .socketcand_hub import SocketcandHub
 
+    die_with_parent(parent_pid, signal.SIGKILL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     with SocketcandHub() as hub:
         conn.send(hub.port)
-        stop.wait()
+        while not stop.poll(0.5):  # True at the end of file
+            if os.getppid() != parent_pid:
+                break
+
+
+def exit_reason(name: str, exitcode: int | None) -> str:
+    """`name` process died ... : how a process ended, in words (`exitcode` as `multiprocessing` gives it)."""
+    if exitcode is None:
+        return f"the {name} process is gone"
+    if exitcode < 0:
+        try:
+            how = f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            how = f"killed by signal {-exitcode}"
+        return f"the {name} process died ({how})"
+    return f"the {name} process exited with code {exitcode}"
 
 
 class Rig:
@@ -281,6 +394,10 @@ class Rig:
         self.final_status: dict[str, object] | None = None
         self.actuator_final: dict[str, object] | None = None
         self.lost_records = 0
+        self.process_exits: list[str] = []  # deaths of the rig's processes, in words, in the order noticed
+        self.loop_death = ""
+        self._loop_ready = False  # the loop ticks (and so takes commands)
+        self._watched: dict[str, Any] = {}  # name -> process whose death is a FAULT (cleared when stopped on purpose)
         self.on_event: Callable[[dict[str, object]], None] | None = None
 
     # ------------------------------------------------------------------------------------------ lifetime
@@ -312,6 +429,7 @@ class Rig:
             # this process is gone (it checks its parent)
             self._loop = self._ctx.Process(target=loop_main, args=(self._shm.name, cfg, options), name="rig-loop")
             self._loop.start()
+            self._watched["rig loop"] = self._loop
             self._wait_ready()
             self.info = self._shm.read_info() or {}
             rt = self.info.get("realtime", {})
@@ -328,10 +446,12 @@ class Rig:
 
     def _start_hub(self) -> None:
         parent, child = self._ctx.Pipe(duplex=False)
-        self._hub_stop = self._ctx.Event()
-        self._hub = self._ctx.Process(target=_hub_main, args=(child, self._hub_stop), name="socketcand-hub",
-                                      daemon=True)  # fmt: skip
+        stop_reader, self._hub_stop = self._ctx.Pipe(duplex=False)
+        self._hub = self._ctx.Process(target=_hub_main, args=(child, stop_reader, os.getpid()),
+                                      name="socketcand-hub", daemon=True)  # fmt: skip
         self._hub.start()
+        stop_reader.close()
+        child.close()
         deadline = time.monotonic() + 30.0
         while not parent.poll(0.05):
             if not self._hub.is_alive():
@@ -339,6 +459,7 @@ class Rig:
             if time.monotonic() > deadline:
                 raise RigError("the socketcand hub process did not start within 30 s")
         self.hub_port = int(parent.recv())
+        self._watched["socketcand hub"] = self._hub
         log.info("socketcand hub on 127.0.0.1:%d, %s", self.hub_port,
                  realtime_process(self._hub.pid, self.cfg.loop.realtime_priority - 1, companion_cpus(self.cfg)))  # fmt: skip
 
@@ -363,6 +484,7 @@ class Rig:
         )
         self.actuator = VirtualActuatorProcess(va_cfg, self._ctx)
         self.actuator.start()
+        self._watched["virtual actuator"] = self.actuator
         log.info(
             "virtual actuator %s",
             realtime_process(self.actuator._process.pid, self.cfg.loop.realtime_priority - 2, companion_cpus(self.cfg)),
@@ -374,6 +496,7 @@ class Rig:
             raise RigError("not a virtual rig")
         if self.actuator is not None and self.actuator.is_alive():
             self.actuator.stop()
+        self._watched.pop("virtual actuator", None)
         self._start_actuator()
 
     def _wait_ready(self) -> None:
@@ -383,6 +506,7 @@ class Rig:
             if st is not None and st["finished"]:
                 raise RigError(f"rig loop did not start: {st['exit_text'] or 'unknown reason'}")
             if st is not None and st["ready"]:
+                self._loop_ready = True
                 return
             assert self._loop is not None
             if not self._loop.is_alive():
@@ -391,15 +515,46 @@ class Rig:
                 raise RigError(f"rig loop not ready within {self.start_timeout_s:g} s")
             self._loop.join(0.05)
 
+    def check_processes(self) -> str:
+        """Notice the death of a rig process (`poll()` calls it): the first one noticed is a FAULT with its reason
+        (the loop is told; a dead loop is the rig's FAULT itself, `summary()` says so). The new deaths' reasons
+        ("" when none); all of them stay in `process_exits`."""
+        new: list[str] = []
+        for name, proc in list(self._watched.items()):
+            if proc.is_alive():
+                continue
+            del self._watched[name]
+            reason = exit_reason(name, proc.exitcode)
+            self.process_exits.append(reason)
+            new.append(reason)
+            log.error("%s", reason)
+            if name == "rig loop":
+                self.loop_death = reason
+            elif self._shm is not None and self.loop_alive:
+                self._shm.send_command(CMD_PROCESS_DIED, text=reason)
+        return "; ".join(new)
+
+    @property
+    def process_fault(self) -> str:
+        """The first death of a rig process noticed ("" while all run)."""
+        return self.process_exits[0] if self.process_exits else ""
+
     def stop(self, timeout_s: float = 10.0) -> None:
-        """TERMINATION (ramp down, disable), then stop the processes and release the shared memory."""
+        """TERMINATION (ramp down, disable), then stop the processes and release the shared memory. Bounded:
+        each process gets `timeout_s` (the loop) or 5 s to end by itself, then it is terminated and killed."""
         shm = self._shm
+        if shm is not None:
+            self.check_processes()
+        self._watched.clear()  # from here on the processes end on purpose
         if self._loop is not None and self._loop.pid is not None and self._loop.is_alive() and shm is not None:
             shm.send_command(CMD_STOP, text="rig stopped")
-            self._loop.join(timeout_s)
+            self._loop.join(timeout_s if self._loop_ready else 0.0)  # one that never ticked takes no command
             if self._loop.is_alive():
                 log.error("rig loop did not stop within %g s; terminating it", timeout_s)
                 self._loop.terminate()
+                self._loop.join(2.0)
+            if self._loop.is_alive():
+                self._loop.kill()
                 self._loop.join(2.0)
         if shm is not None:
             self.poll()
@@ -409,7 +564,7 @@ class Rig:
             self.actuator.stop()
             self.actuator = None
         if self._hub is not None and self._hub.pid is not None:
-            self._hub_stop.set()
+            self._hub_stop.close()  # the hub reads the end of file and stops
             self._hub.join(5.0)
             if self._hub.is_alive():
                 self._hub.terminate()
@@ -583,9 +738,12 @@ class Rig:
         return {n: len(TELEMETRY_BASE) + i for i, n in enumerate(cols)}
 
     def poll(self) -> None:
-        """Move new telemetry to the recorders and new events to `events` (call every few 10 ms)."""
+        """Notice dead processes, move new telemetry to the recorders and new events to `events` (call every
+        few 10 ms: a death is a FAULT within one call's interval)."""
         if self._shm is None:
             return
+        if self._watched:
+            self.check_processes()
         recs, self._event_cursor, _ = self._shm.events.read(self._event_cursor)
         for rec in recs:
             ev = event_dict(rec)
@@ -647,6 +805,7 @@ class Rig:
             "fault": next((str(e["text"]) for e in reversed(self._events) if e["event"] == "state" and e["to"] == "FAULT"),
                           ""),  # fmt: skip
             "clamped_ticks": int(st["clamped_ticks"]),
+            "implausible_feedback": int(st["implausible_feedback"]),
             "warm_ups": {"count": int(st["warm_ups"]), "late": int(st["warm_ups_late"]),
                          "lead_us": {k: round(float(st[f"warm_lead_{k}_us"]), 1) for k in KINDS}},  # fmt: skip
             "render_us": {k: {"p50": st[f"render_{k}_p50_us"], "p99": st[f"render_{k}_p99_us"]} for k in KINDS},
@@ -657,6 +816,18 @@ class Rig:
             ],
             "realtime": self.info.get("realtime", {}),
         }  # fmt: skip
+        if out["state"] == "TERMINATION" and any(e["to"] == "TERMINATION" and e["from"] == "FAULT"
+                                                  for e in self._events if e["event"] == "state"):  # fmt: skip
+            out["state"] = "FAULT"  # stopped while in FAULT: what the rig was in, not how it was shut down
+        if self.process_exits:
+            out["process_exits"] = list(self.process_exits)
+            first_fault = out["fault"]
+            if self.loop_death:
+                # the loop's last status still says what it was doing; the rig itself is in FAULT
+                out["state"] = "FAULT"
+                out["faults"] = int(out["faults"]) + 1
+            extra = f"; first fault: {first_fault}" if first_fault and first_fault != self.process_exits[0] else ""
+            out["fault"] = self.process_exits[0] + extra
         if self.actuator_final:
             out["driver"] = self.actuator_final
         return out
@@ -690,9 +861,9 @@ def to_wire(seq: np.ndarray, data: np.ndarray, signal_index: Mapping[str, int]) 
     out["state"] = data[:, c["state"]].astype(np.uint8)
     out["gear"] = np.clip(np.nan_to_num(data[:, c["gear"]]), 0, 255).astype(np.uint8)
     out["model_ticks"] = np.clip(np.nan_to_num(data[:, c["model_ticks"]]), 0, 255).astype(np.uint8)
-    for field_name, signal in _WIRE_SIGNALS.items():
-        if signal in signal_index:
-            out[field_name] = data[:, signal_index[signal]]
+    for field_name, sig_name in _WIRE_SIGNALS.items():
+        if sig_name in signal_index:
+            out[field_name] = data[:, signal_index[sig_name]]
     if "phase" in signal_index:
         out["phase"] = np.clip(np.nan_to_num(data[:, signal_index["phase"]]), 0, 255).astype(np.uint8)
     return out

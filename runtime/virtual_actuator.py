@@ -39,6 +39,7 @@ import json
 import logging
 import math
 import multiprocessing
+import os
 import random
 import signal
 import sys
@@ -55,6 +56,7 @@ from runtime.can_codec import COMMAND_SET, DRIVE, FEEDBACK_SET, ActuatorCodec, D
 from runtime.can_link import BusOpenError, LinkError, error_line, open_bus
 from runtime.driver_hand import DriverHand, DriverParams, gate_positions, parse_sequence
 from runtime.interfaces import AxisCommand, DriveStatus
+from runtime.rt_loop import die_with_parent
 from runtime.socketcand_hub import SocketcandHub
 
 log = logging.getLogger(__name__)
@@ -207,16 +209,36 @@ class ActuatorSnapshot:
 
 
 class SharedStatus:
-    """Status of the actuator process in shared memory, plus its `ready` and `stop` events.
+    """Status of the actuator process in shared memory, plus its `ready` and `stop` flags.
 
     Create it in the parent with the context that spawns the process and pass it as a process argument.
     One writer (the actuator process), any number of readers; a sequence lock makes `snapshot()` consistent.
+    Nothing here takes a lock: a process killed at any instruction leaves nothing that the other side waits
+    for (a `multiprocessing.Event` whose holder died blocks every later `set()` for good).
     """
+
+    SNAPSHOT_TIMEOUT_S = 2.0
+    """How long `snapshot()` waits for a write in progress (a writer preempted mid-write on a loaded machine
+    holds the record for a scheduler slice or a stall of the machine, 100 ms and more here)."""
 
     def __init__(self, ctx: multiprocessing.context.BaseContext):
         self._array = ctx.RawArray("d", len(_FIELDS))
-        self.ready = ctx.Event()
-        self.stop = ctx.Event()
+        self._flags = ctx.RawArray("b", 2)  # ready, stop: single bytes, written by one side each
+
+    @property
+    def ready(self) -> bool:
+        """The actuator's bus is open and the first status is written."""
+        return bool(self._flags[0])
+
+    def set_ready(self) -> None:
+        self._flags[0] = 1
+
+    @property
+    def stop_requested(self) -> bool:
+        return bool(self._flags[1])
+
+    def request_stop(self) -> None:
+        self._flags[1] = 1
 
     def write(self, values: dict[str, float]) -> None:
         array = self._array
@@ -226,16 +248,24 @@ class SharedStatus:
             array[_INDEX[name]] = value
         array[0] = seq + 2.0
 
-    def snapshot(self, retries: int = 100) -> ActuatorSnapshot:
-        """A consistent copy; raises RuntimeError if the writer kept it busy for `retries` attempts."""
+    def snapshot(self, timeout_s: float = SNAPSHOT_TIMEOUT_S) -> ActuatorSnapshot:
+        """A consistent copy; raises RuntimeError if a write stayed in progress for `timeout_s` (the writer
+        died mid-write). Between tries it yields the CPU, so a preempted writer gets to finish."""
         array = self._array
-        for _ in range(retries):
+        deadline = None
+        pause = 1e-5
+        while True:
             before = array[0]
             values = array[:]
             if before == array[0] and int(before) % 2 == 0:
                 break
-        else:
-            raise RuntimeError("actuator status stayed busy")
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + timeout_s
+            elif now > deadline:
+                raise RuntimeError(f"actuator status stayed busy for {timeout_s:g} s (writer gone mid-write?)")
+            time.sleep(pause)
+            pause = min(2 * pause, 1e-3)
         v = dict(zip(_FIELDS, values, strict=True))
         target = int(v["target"])
         return ActuatorSnapshot(
@@ -576,10 +606,11 @@ def run(
     status: SharedStatus | None = None,
     on_ready: Callable[[int], None] | None = None,
     stop_signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM),
+    parent_pid: int = 0,
 ) -> dict[str, float]:
     """Host or join the hub, open the bus, run the drive until stopped; returns the final status values.
 
-    Stops on `status.stop`, one of `stop_signals` (handlers are installed when called in the main thread)
+    Stops on `status.request_stop()`, when the parent is no longer `parent_pid` (0: not checked), one of `stop_signals` (handlers are installed when called in the main thread)
     or after `config.duration_s`. `on_ready(port)` is called once the bus is open. Raises `BusOpenError`
     when the hub cannot be reached and `LinkError` when the bus fails while running.
     """
@@ -601,13 +632,15 @@ def run(
             publish = (lambda values: status.write(values)) if status is not None else None
             if status is not None:
                 status.write({"port": port, **actuator.status_values()})
-                status.ready.set()
+                status.set_ready()
             if on_ready is not None:
                 on_ready(port)
             end = math.inf if config.duration_s is None else time.monotonic() + config.duration_s
 
             def should_stop() -> bool:
-                return signalled.is_set() or time.monotonic() >= end or (status is not None and status.stop.is_set())
+                if parent_pid and os.getppid() != parent_pid:
+                    return True
+                return signalled.is_set() or time.monotonic() >= end or (status is not None and status.stop_requested)
 
             final: dict[str, float] = {}
 
@@ -626,15 +659,19 @@ def run(
             hub.stop()
 
 
-def process_main(config: VirtualActuatorConfig, status: SharedStatus) -> None:
+def process_main(config: VirtualActuatorConfig, status: SharedStatus, parent_pid: int = 0) -> None:
     """Target of the actuator process (`multiprocessing`, spawn): `run()`, exit code 2 on a user error.
 
     Ctrl-C in a terminal reaches the whole process group; this process ignores SIGINT so that its parent
-    can still ramp down and disable the drive before it sets `status.stop`. SIGTERM stops it cleanly.
+    can still ramp down and disable the drive before it asks this process to stop. SIGTERM stops it cleanly.
+    The process dies with its parent (`parent_pid`, `runtime.rt_loop.die_with_parent`), and stops when it sees
+    another parent (a check every cycle).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid:
+        die_with_parent(parent_pid, signal.SIGKILL)
     try:
-        run(config, status, stop_signals=(signal.SIGTERM,))
+        run(config, status, stop_signals=(signal.SIGTERM,), parent_pid=parent_pid)
     except (UserError, LinkError) as exc:
         print(f"error: {exc}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
@@ -656,14 +693,15 @@ class VirtualActuatorProcess:
         self._ctx = ctx if ctx is not None else multiprocessing.get_context("spawn")
         self.status = SharedStatus(self._ctx)
         self._process = self._ctx.Process(
-            target=process_main, args=(config, self.status), name="virtual-actuator", daemon=True
+            target=process_main, args=(config, self.status, os.getpid()), name="virtual-actuator", daemon=True
         )
         self.port = 0
 
     def start(self, timeout_s: float = 20.0) -> int:
         self._process.start()
         deadline = time.monotonic() + timeout_s
-        while not self.status.ready.wait(0.05):
+        while not self.status.ready:
+            self._process.join(0.02)  # returns at once when the process ends
             if not self._process.is_alive():
                 raise VirtualActuatorError(
                     f"virtual actuator process exited with code {self._process.exitcode} before it was ready"
@@ -702,7 +740,7 @@ class VirtualActuatorProcess:
         """Ask the process to stop and wait; returns its exit code."""
         if self._process.pid is None:
             return None
-        self.status.stop.set()
+        self.status.request_stop()
         self._process.join(timeout_s)
         if self._process.is_alive():
             self._process.terminate()

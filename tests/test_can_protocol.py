@@ -186,6 +186,45 @@ def test_bad_frames_are_counted_and_dropped() -> None:
     assert host.bad_frames.total == 9
 
 
+def test_a_counter_jump_drops_that_frame_only_and_the_next_genuine_frame_counts() -> None:
+    drive, host = ActuatorCodec(DRIVE), ActuatorCodec(HOST)
+    assert host.decode(_valid_feedback_frame(drive)) is not None  # counter 0
+    forger = ActuatorCodec(DRIVE)
+    for _ in range(9):
+        forger.encode(FEEDBACK_SET[0], _values_for(DB.get_message_by_name(FEEDBACK_SET[0]), 0.1))
+    forged = forger.encode(FEEDBACK_SET[0], _values_for(DB.get_message_by_name(FEEDBACK_SET[0]), 0.1))  # counter 9
+    assert host.decode(forged) is None and host.bad_frames.counter == 1  # valid CRC, counter 9 after 0
+    for _ in range(20):  # every genuine frame after it counts: 1, 2, ... (and through the wrap-around)
+        assert host.decode(_valid_feedback_frame(drive)) is not None
+    assert host.bad_frames.counter == 1
+    # frames really lost on the way: the first after the gap is dropped, the one after it resynchronises
+    for _ in range(3):
+        _valid_feedback_frame(drive)
+    assert host.decode(_valid_feedback_frame(drive)) is None
+    assert host.decode(_valid_feedback_frame(drive)) is not None
+    assert host.decode(_valid_feedback_frame(drive)) is not None and host.bad_frames.counter == 2
+
+
+def test_link_reports_a_drive_fault_from_drive_status_alone() -> None:
+    host_bus, drive_bus = _bus_pair()
+    drive = ActuatorCodec(DRIVE)
+    with host_bus, drive_bus, ActuatorLink(host_bus) as link:
+        for msg in drive.encode_set(_feedback_values(0.0, 0.0, DriveStatus.ENABLED)):
+            drive_bus.send(msg)
+        assert link.poll(timeout_s=1.0).status == DriveStatus.ENABLED
+        # the feedback frames still say ENABLED; DriveStatus says FAULT (heartbeat timeout)
+        drive_bus.send(drive.encode("DriveStatus", {"DriveState": 2, "Mode": 0, "FaultCode": 2, "RxErrorCount": 0}))
+        for msg in drive.encode_set(_feedback_values(0.0, 0.0, DriveStatus.ENABLED)):
+            drive_bus.send(msg)
+        fb = link.poll(timeout_s=1.0)
+        assert fb.status == DriveStatus.FAULT and fb.fault_code == FaultCode.HEARTBEAT_TIMEOUT
+        # cleared by the drive (a fault reset): DriveStatus DISABLED, the feedback frames' state counts again
+        drive_bus.send(drive.encode("DriveStatus", {"DriveState": 0, "Mode": 0, "FaultCode": 0, "RxErrorCount": 0}))
+        for msg in drive.encode_set(_feedback_values(0.0, 0.0, DriveStatus.ENABLED)):
+            drive_bus.send(msg)
+        assert link.poll(timeout_s=1.0).status == DriveStatus.ENABLED
+
+
 @settings(max_examples=300, deadline=None)
 @given(
     ident=st.one_of(st.sampled_from([0x181, 0x182, 0x201]), st.integers(0, 0x1FFFFFFF)),

@@ -15,8 +15,10 @@ from runtime.safety import (
     STIFFNESS,
     AxisLimits,
     Crossfade,
+    FeedbackPlausibility,
     FeedbackWatchdog,
     OutputStage,
+    PlausibilityLimits,
     Ramp,
     SafetyLayer,
     effective_limits,
@@ -195,3 +197,70 @@ def test_ramp_crossfade_and_watchdog():
     assert w.age(1.01) == pytest.approx(0.01)
     w.feed(1.03)
     assert w.ticks_since == 0 and not w.stale(1.2)
+
+
+# --- feedback plausibility ------------------------------------------------------------------------------------
+
+PLAUSIBLE = PlausibilityLimits(travel_m=(0.1, 0.1), max_velocity_m_s=(3.0, 3.0), step_tolerance_m=0.005,
+                               step_gap_s=0.005, count=5, window_s=0.1)  # fmt: skip
+
+
+def _sample(check: FeedbackPlausibility, t: float, x: float, vx: float, y: float = 0.0, vy: float = 0.0) -> str:
+    return check.check(t, t, np.array([x, y]), np.array([vx, vy]))
+
+
+def test_plausible_motion_passes_at_any_speed_up_to_the_limit():
+    check = FeedbackPlausibility(PLAUSIBLE)
+    x, v, t = -0.09, 0.0, 0.0
+    for _ in range(300):  # accelerate at 50 m/s^2 up to 2.9 m/s, 1 ms samples
+        t += 1e-3
+        v_new = min(v + 0.05, 2.9)
+        x += 0.5 * (v + v_new) * 1e-3
+        v = v_new
+        if x > 0.095:
+            break
+        assert _sample(check, t, x, v) == ""
+    assert check.implausible == 0 and check.fault_reason(t) == ""
+
+
+@pytest.mark.parametrize(
+    ("x", "vx", "why"),
+    [(0.131, 0.0, "outside the travel"), (-0.131, 0.0, "outside the travel"), (0.0, 3.2767, "beyond the limit"),
+     (math.nan, 0.0, "outside the travel"), (0.0, -math.inf, "beyond the limit"), (0.02, 0.0, "position step")],
+)  # fmt: skip
+def test_implausible_samples_are_named_and_counted_then_fault_in_the_window(x, vx, why):
+    check = FeedbackPlausibility(PLAUSIBLE)
+    assert _sample(check, 0.0, 0.0, 0.0) == ""
+    for i in range(1, 5):
+        assert why in _sample(check, i * 1e-3, x, vx)
+        assert check.fault_reason(i * 1e-3) == "", "fewer than `count` implausible samples are dropped only"
+    assert why in _sample(check, 5e-3, x, vx)
+    reason = check.fault_reason(5e-3)
+    assert reason.startswith("implausible feedback: 5 samples within 100 ms") and why in reason
+    assert check.implausible == 5
+
+
+def test_implausible_samples_spread_wider_than_the_window_never_fault():
+    check = FeedbackPlausibility(PLAUSIBLE)
+    for i in range(50):
+        t = i * 0.03  # one bad sample every 30 ms: at most 4 in any 100 ms
+        assert _sample(check, t, 0.0, 0.0) == ""
+        assert _sample(check, t + 1e-3, 0.2, 0.0) != ""
+        assert check.fault_reason(t + 1e-3) == ""
+    assert check.implausible == 50
+
+
+def test_alternating_full_scale_feedback_of_the_attack_is_implausible():
+    # +-131 mm and +-3.3 m/s alternating every millisecond (the protocol's largest values): every sample
+    check = FeedbackPlausibility(PLAUSIBLE)
+    reasons = [_sample(check, i * 1e-3, 0.131 * (-1) ** i, 3.2767 * (-1) ** i, -0.131 * (-1) ** i) for i in range(5)]
+    assert all(reasons) and check.fault_reason(4e-3)
+
+
+def test_a_step_after_a_gap_is_not_judged_and_a_reset_forgets():
+    check = FeedbackPlausibility(PLAUSIBLE)
+    assert _sample(check, 0.0, 0.0, 0.0) == ""
+    assert _sample(check, 0.05, 0.03, 0.0) == ""  # 50 ms later: the velocity may have changed meanwhile
+    assert _sample(check, 0.051, 0.06, 0.0) != ""
+    check.reset()
+    assert _sample(check, 0.052, 0.06, 0.0) == "" and check.fault_reason(0.052) == ""
