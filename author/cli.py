@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "set": "author.commands.set",
     "record": "author.commands.record",
     "estop": "author.commands.estop",
+    "reset": "author.commands.reset",
     "rig": "runtime.rig_cli",
     "demo": "author.commands.demo",
     "fit": "author.commands.fit",

@@ -143,12 +143,16 @@ class RigClient:
         check_updates(updates)
         return self._query("params", rig, wire.encode_params(updates), timeout_s)
 
+    def reset(self, rig: str, timeout_s: float = 2.0) -> PushResult:
+        """Clear the latched FAULT of one rig (or `"*"`): each rig acks (ramping in again) or says why not."""
+        return self._query("reset", rig, b"{}", timeout_s)
+
     def _query(self, op: str, rig: str, payload: bytes, timeout_s: float) -> PushResult:
         keys = self.keys(rig)
         replies: dict[str, Reply] = {}
         extra: list[Reply] = []
         handler = self._session.get(
-            keys.profile if op == "profile" else keys.params,
+            {"profile": keys.profile, "params": keys.params, "reset": keys.reset}[op],
             payload=payload,
             encoding=zenoh.Encoding.APPLICATION_JSON,
             target=zenoh.QueryTarget.ALL,

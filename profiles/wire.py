@@ -60,7 +60,7 @@ MAX_TEXT = 300
 RIG_STATES = ("SETUP", "INIT", "RUNNING", "FAULT", "TERMINATION")
 """States of the rig's state machine; telemetry carries the index."""
 
-OPS = ("profile", "params")
+OPS = ("profile", "params", "reset")
 
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -128,6 +128,10 @@ class Keys:
     def estop(self) -> str:
         return self._key("estop")
 
+    @property
+    def reset(self) -> str:
+        return self._key("reset")
+
     def rig_of(self, key_expr: object) -> str | None:
         """The rig id in a concrete key of this prefix (`<prefix>/rig/<id>/...`), or None."""
         parts = str(key_expr).split("/")
@@ -179,6 +183,8 @@ class Ack:
         return json.dumps(d).encode()
 
     def __str__(self) -> str:
+        if self.op == "reset":
+            return f"{self.rig}: reset: FAULT cleared, ramping in {self.id} (hash {self.hash[:12]})"
         what = "profile" if self.op == "profile" else "parameters of"
         return f'{self.rig}: accepted {what} {self.id} ({self.kind}, "{self.name}") hash {self.hash[:12]}'
 

@@ -66,6 +66,7 @@ from .shm import (
     EV_APPLIED,
     EV_COMMAND,
     EV_REJECTED,
+    EV_RESET,
     EV_SHIFT,
     EV_STATE,
     KINDS,
@@ -244,7 +245,6 @@ class RigLoop:
         self.mailbox_applied = first_msg.request_id
         self.mailbox_rejected = 0
         self.stop_requested = ""
-        self.process_died = ""  # a rig process the supervisor saw die: no reset while it stays dead
         self.finished = False
         self.exit_text = ""
         self.status.set_text("active_hash", first_msg.content_hash)
@@ -430,6 +430,28 @@ class RigLoop:
 
     # --------------------------------------------------------------------------------------- commands
 
+    def reset_refusal(self, t: float) -> str:
+        """Why a fault reset is refused now ("" when the FAULT may be cleared): only in FAULT, and only once its
+        cause is gone. An e-stop, a non-finite output, a drive fault (SETUP clears it in the drive, and faults
+        again if the drive stays faulted) or an enable timeout are gone when asked; feedback must be fresh,
+        plausible and inside the travel (stale feedback, a dead actuator or a failed bus do not reset; the supervisor
+        refuses a reset while a process of the rig is dead)."""
+        sm = self.sm
+        if sm.state is not State.FAULT:
+            return f"not in FAULT (state {sm.state.name}): nothing to reset"
+        if not self.have_feedback or self.watchdog.stale(t):
+            age = self.watchdog.age(t)
+            return f"the cause remains: no valid feedback from the actuator for {min(age, 1e6) * 1e3:.0f} ms"
+        why = self.plausibility.fault_reason(t)
+        if why:
+            return f"the cause remains: {why}"
+        travel = (self.cfg.shift.travel_m, self.cfg.select.travel_m)
+        for axis, name in ((0, "shift"), (1, "select")):
+            if abs(self.lever[axis]) > travel[axis]:
+                return (f"the cause remains: lever {name} position {self.lever[axis] * 1e3:.1f} mm is outside the "
+                        f"travel of +-{travel[axis] * 1e3:.1f} mm; move it to the centre")  # fmt: skip
+        return ""
+
     def _check_commands(self, t: float) -> None:
         ring = self.shm.commands
         if ring.head == self.command_cursor:
@@ -442,18 +464,19 @@ class RigLoop:
             if code == CMD_ESTOP:
                 self.fault(FaultCode.ESTOP, text or "estop", t)
             elif code == CMD_FAULT_RESET:
+                refused = self.reset_refusal(t)
+                if refused:
+                    self._emit(t, EV_RESET, int(c["seq"]), 0, refused)
+                    continue
                 tr = self.sm.reset(t)
-                if tr is None:
-                    self._emit(t, EV_COMMAND, code, 0, f"fault reset ignored in {self.sm.state.name}")
-                else:
-                    self.status.set_text("fault_text", "")
-                    self._transition(tr, t)
-                    self._enter_setup(t)
+                self.status.set_text("fault_text", "")
+                self._transition(tr, t)
+                self._enter_setup(t)
+                self._emit(t, EV_RESET, int(c["seq"]), 1, tr.reason)
             elif code == CMD_STOP:
                 self.terminate(text or "stop requested", t)
             elif code == CMD_PROCESS_DIED:
-                self.process_died = text or "a process of the rig died"
-                self.fault(FaultCode.PROCESS_DIED, self.process_died, t)
+                self.fault(FaultCode.PROCESS_DIED, text or "a process of the rig died", t)
             elif code == CMD_INJECT_NAN:
                 if self.options.test_hooks and isinstance(self.active.renderer, NanInjector):
                     self.active.renderer.armed = True

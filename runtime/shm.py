@@ -177,12 +177,14 @@ EV_SHIFT = 2  # a = gear left (0 = N), b = gear engaged
 EV_APPLIED = 3  # a = request id, b = kind, text = content hash
 EV_REJECTED = 4  # a = request id, text = reason
 EV_COMMAND = 5  # a = command code, text = what was done
+EV_RESET = 6  # answer to a fault reset: a = the command's sequence number, b = 1 done / 0 refused, text = why
 EVENT_NAMES = {
     EV_STATE: "state",
     EV_SHIFT: "shift",
     EV_APPLIED: "applied",
     EV_REJECTED: "rejected",
     EV_COMMAND: "command",
+    EV_RESET: "reset",
 }
 
 

@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 SIGNAL_SUFFIXES = (".mf4", ".csv")
 RAW_CAN_SUFFIXES = (".blf", ".asc", ".trc", ".log")
 ACK_TIMEOUT_S = 1.0
+RESET_TIMEOUT_S = 1.0
 VIRTUAL_CHANNEL = "can0"
 
 
@@ -396,6 +397,7 @@ class Rig:
         self.lost_records = 0
         self.process_exits: list[str] = []  # deaths of the rig's processes, in words, in the order noticed
         self.loop_death = ""
+        self._dead: dict[str, str] = {}  # name -> reason, of processes dead now (restart_actuator revives one)
         self._loop_ready = False  # the loop ticks (and so takes commands)
         self._watched: dict[str, Any] = {}  # name -> process whose death is a FAULT (cleared when stopped on purpose)
         self.on_event: Callable[[dict[str, object]], None] | None = None
@@ -497,6 +499,7 @@ class Rig:
         if self.actuator is not None and self.actuator.is_alive():
             self.actuator.stop()
         self._watched.pop("virtual actuator", None)
+        self._dead.pop("virtual actuator", None)
         self._start_actuator()
 
     def _wait_ready(self) -> None:
@@ -525,6 +528,7 @@ class Rig:
                 continue
             del self._watched[name]
             reason = exit_reason(name, proc.exitcode)
+            self._dead[name] = reason
             self.process_exits.append(reason)
             new.append(reason)
             log.error("%s", reason)
@@ -658,14 +662,24 @@ class Rig:
     # ------------------------------------------------------------------------------------------ RigBackend
 
     def load_profile(self, profile: Profile, crossfade_s: float = 0.0) -> None:
-        """Hand a validated profile to the loop and wait (bounded) for its acknowledgement; it crossfades."""
+        """Hand a validated profile to the loop and wait (bounded) for its acknowledgement; it crossfades.
+        Refused while the rig is in FAULT (the reason says so and how to reset): a profile takes effect on a
+        rig that renders, never silently after a later reset."""
+        self._refuse_in_fault()
         self._post(profile, wait=True, crossfade_s=crossfade_s)
+
+    def _refuse_in_fault(self) -> None:
+        st = self.shm.read_status()
+        if st is not None and st["state_name"] == "FAULT":
+            why = f" ({st['fault_text']})" if st["fault_text"] else ""
+            raise RigError(f"the rig is in FAULT{why}: reset it first (shiftfeel reset --rig ID)")
 
     def set_params(self, updates: dict[str, object]) -> Profile:
         """Apply `{dotted name: value}` to the active profile and load the result (same kind: new data only)."""
         active = self._active
         if active is None:
             raise RigError("no active profile to change")
+        self._refuse_in_fault()
         profile = active.with_values(updates, where="params")
         self.load_profile(profile)
         return profile
@@ -704,9 +718,33 @@ class Rig:
 
     # ------------------------------------------------------------------------------------------ more controls
 
-    def fault_reset(self) -> None:
-        """Explicit fault reset: the loop leaves FAULT through SETUP and INIT (only this re-enables)."""
-        self.shm.send_command(CMD_FAULT_RESET, text="fault reset")
+    def fault_reset(self) -> int:
+        """Explicit fault reset, not waited for: the loop leaves FAULT through SETUP and INIT (only this
+        re-enables) when the cause is gone. The command's sequence number (its answer: `reset_answer`)."""
+        return self.shm.send_command(CMD_FAULT_RESET, text="fault reset")
+
+    def reset_fault(self, timeout_s: float = RESET_TIMEOUT_S) -> str:
+        """Clear a latched FAULT once its cause is gone, through SETUP and INIT with the ramp-in: the loop's
+        answer, in words. Raises `RigError` with the reason when it refuses (not in FAULT, the cause remains,
+        a process of the rig is dead) or does not answer within `timeout_s`."""
+        self.check_processes()
+        dead = [name for name in self._dead if name != "rig loop"]
+        if self._dead:
+            raise RigError(f"reset refused: {self._dead[dead[0] if dead else 'rig loop']}; restart the rig")
+        seq = self.fault_reset()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll()
+            for ev in reversed(self._events):
+                if ev["event"] == "reset" and int(ev["a"]) == seq:
+                    if int(ev["b"]):
+                        return f"FAULT cleared ({ev['text']}); SETUP, then INIT with the ramp-in"
+                    raise RigError(f"reset refused: {ev['text']}")
+            if not self.loop_alive:
+                raise RigError("reset refused: the rig loop is not running")
+            if time.monotonic() > deadline:
+                raise RigError(f"the rig loop did not answer the reset within {timeout_s:g} s")
+            time.sleep(0.002)  # polling shared memory for the loop's answer, bounded above
 
     def inject_nan(self) -> None:
         """Test hook: the active renderer's next tick returns NaN (refused by a loop without test hooks)."""

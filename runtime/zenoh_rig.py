@@ -65,6 +65,11 @@ class RigBackend(Protocol):
         """Go to FAULT now (force ramps to zero), with `reason` published in the faults."""
         ...
 
+    def reset_fault(self) -> str:
+        """Clear a latched FAULT once its cause is gone (back through INIT with the ramp-in); what was done.
+        Raises `profiles.UserError(reason)` when refused (not in FAULT, the cause remains)."""
+        ...
+
 
 @dataclass
 class NodeCounters:
@@ -143,6 +148,7 @@ class RigNode:
         self._declared.append(s.declare_subscriber(self.keys.estop, self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.profile, self._on_profile))
         self._declared.append(s.declare_queryable(self.keys.params, self._on_params))
+        self._declared.append(s.declare_queryable(self.keys.reset, self._on_reset))
         self._status_pub = ext.declare_advanced_publisher(
             s,
             self.keys.status,
@@ -204,6 +210,21 @@ class RigNode:
                 self._reject(query, "params", e)
                 return
             self._accept(query, self.keys.params, wire.Ack.of(self.rig_id, "params", profile))
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        """`reset`: any payload (it is not read); ack with the profile that ramps in, or the refusal's reason."""
+        with query:
+            try:
+                with self._apply_lock:
+                    done = self._backend.reset_fault()
+                    profile = self._backend.active_profile()
+                if profile is None:
+                    raise UserError("no active profile")
+            except UserError as e:
+                self._reject(query, "reset", e)
+                return
+            log.warning("rig %s: reset over Zenoh: %s", self.rig_id, done)
+            self._accept(query, self.keys.reset, wire.Ack.of(self.rig_id, "reset", profile))
 
     def _count(self, name: str, n: int = 1) -> None:
         with self._count_lock:

@@ -175,6 +175,13 @@ class MemoryRig:
         with self._lock:
             self.state, self.faults = "RUNNING", []
 
+    def reset_fault(self) -> str:
+        with self._lock:
+            if self.state != "FAULT":
+                raise UserError(f"not in FAULT (state {self.state}): nothing to reset")
+            self.state, self.faults = "RUNNING", []
+            return "FAULT cleared"
+
 
 def free_endpoint() -> str:
     with socket.socket() as s:
@@ -646,5 +653,10 @@ def test_live_tweaks_telemetry_and_estop(client, rig):
     page.locator(".mantine-Notification-root", has_text=f"{RIG} is in FAULT").wait_for()
     assert backend.state == "FAULT"
     screenshot(page, "estop")
+    page.get_by_role("button", name="Reset FAULT").click()
+    page.locator(".mantine-Notification-root", has_text=f"{RIG}: reset: FAULT cleared").wait_for()
+    assert backend.state == "RUNNING"
+    page.get_by_role("button", name="Reset FAULT").click()
+    page.locator(".mantine-Notification-root", has_text="not in FAULT (state RUNNING)").wait_for()
     backend.reset()
     node.status_changed()

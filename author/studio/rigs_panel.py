@@ -1,6 +1,6 @@
-"""The Rigs tab: online rigs, push with the rig's answer, live parameter tweaks, live telemetry, e-stop.
+"""The Rigs tab: online rigs, push with the rig's answer, live parameter tweaks, live telemetry, e-stop, reset.
 
-Network calls run on workers (push, tweaks) or their own thread (e-stop), never in a GUI callback. The
+Network calls run on workers (push, tweaks) or their own thread (e-stop, reset), never in a GUI callback. The
 e-stop is sent first and confirmed after: `RigClient.estop` puts the stop at once, then waits for FAULT.
 """
 
@@ -55,6 +55,11 @@ class RigsPanel:
         self.estop = gui.add_button(
             "E-STOP", color="red", icon=viser.Icon.ALERT_OCTAGON, hint="stop the chosen rig now (every rig for '*')"
         )
+        self.reset = gui.add_button(
+            "Reset FAULT",
+            icon=viser.Icon.REFRESH,
+            hint="clear the chosen rig's latched FAULT once its cause is gone (it ramps in again); else it says why not",
+        )
         self.replies = gui.add_html("")
         name = f"client-{session.client.client_id}"
         self._push_worker: LatestWorker[tuple[str, Profile]] = LatestWorker(
@@ -75,6 +80,12 @@ class RigsPanel:
             rig = self._chosen()
             if rig is not None:
                 threading.Thread(target=self._do_estop, args=(rig,), name=f"{name}-estop", daemon=True).start()
+
+        @self.reset.on_click
+        def _(_: viser.GuiEvent) -> None:
+            rig = self._chosen()
+            if rig is not None:
+                threading.Thread(target=self._do_reset, args=(rig,), name=f"{name}-reset", daemon=True).start()
 
         @self.live.on_update
         def _(event: viser.GuiEvent) -> None:
@@ -174,6 +185,23 @@ class RigsPanel:
                 self._session.notify("E-stop sent", f"{r}: no FAULT status within 1 s", color="red", seconds=None)
             else:
                 self._session.notify("E-stop", f"{r} is in FAULT: {'; '.join(status.faults)}", color="red")
+
+    def _do_reset(self, rig: str) -> None:
+        assert self._link is not None
+        try:
+            result = self._link.client.reset(rig, TIMEOUT_S)
+        except UserError as e:
+            self._session.user_error("Reset failed", e)
+            return
+        for reply in result.replies:
+            if reply.ok:
+                self._session.notify("Reset", str(reply), color="green")
+            else:
+                self._session.notify(f"Rig {reply.rig} not reset", reply.reason, color="red", seconds=12.0)
+        for r in result.silent:
+            self._session.notify("Reset", f"{r}: no answer within {TIMEOUT_S:g} s", color="yellow")
+        if not result.replies and not result.silent:
+            self._session.notify("Reset", f"no rig answered within {TIMEOUT_S:g} s", color="yellow")
 
     # ------------------------------------------------------------------ periodic (the session's tick, 10 Hz)
 
