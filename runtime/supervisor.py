@@ -396,6 +396,7 @@ class Rig:
         self.actuator_final: dict[str, object] | None = None
         self.lost_records = 0
         self.process_exits: list[str] = []  # deaths of the rig's processes, in words, in the order noticed
+        self._whole_from = 0  # index in process_exits of the first death since every process last ran
         self.loop_death = ""
         self._dead: dict[str, str] = {}  # name -> reason, of processes dead now (restart_actuator revives one)
         self._loop_ready = False  # the loop ticks (and so takes commands)
@@ -501,6 +502,8 @@ class Rig:
         self._watched.pop("virtual actuator", None)
         self._dead.pop("virtual actuator", None)
         self._start_actuator()
+        if not self._dead:
+            self._whole_from = len(self.process_exits)
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s
@@ -539,9 +542,20 @@ class Rig:
         return "; ".join(new)
 
     @property
+    def pids(self) -> dict[str, int]:
+        """Process ids of the rig's processes that were started (name -> pid)."""
+        procs = {"socketcand hub": self._hub, "rig loop": self._loop, "virtual actuator": self.actuator}
+        return {name: p.pid for name, p in procs.items() if p is not None and p.pid is not None}
+
+    @property
+    def dead_processes(self) -> dict[str, str]:
+        """The rig's processes dead now (name -> how it ended), as far as the last `poll()` saw."""
+        return dict(self._dead)
+
+    @property
     def process_fault(self) -> str:
-        """The first death of a rig process noticed ("" while all run)."""
-        return self.process_exits[0] if self.process_exits else ""
+        """The first death of a rig process noticed since all of them last ran ("" while all run)."""
+        return self.process_exits[self._whole_from] if len(self.process_exits) > self._whole_from else ""
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """TERMINATION (ramp down, disable), then stop the processes and release the shared memory. Bounded:
@@ -859,13 +873,14 @@ class Rig:
             out["state"] = "FAULT"  # stopped while in FAULT: what the rig was in, not how it was shut down
         if self.process_exits:
             out["process_exits"] = list(self.process_exits)
-            first_fault = out["fault"]
+            first_fault = out["fault"]  # the latest FAULT the loop entered
             if self.loop_death:
                 # the loop's last status still says what it was doing; the rig itself is in FAULT
                 out["state"] = "FAULT"
                 out["faults"] = int(out["faults"]) + 1
-            extra = f"; first fault: {first_fault}" if first_fault and first_fault != self.process_exits[0] else ""
-            out["fault"] = self.process_exits[0] + extra
+            cause = self.process_fault or self.process_exits[-1]
+            extra = f"; the loop's fault: {first_fault}" if first_fault and first_fault != cause else ""
+            out["fault"] = cause + extra
         if self.actuator_final:
             out["driver"] = self.actuator_final
         return out

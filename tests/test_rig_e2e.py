@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +24,7 @@ from runtime.can_link import open_bus
 from runtime.config import load_config
 from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS
 from runtime.states import FaultCode, State
-from runtime.supervisor import Rig, VirtualOptions
+from runtime.supervisor import Rig, RigError, VirtualOptions
 
 pytestmark = pytest.mark.slow
 
@@ -171,8 +174,35 @@ def fault_rig():
 
 
 def _reset_to_running(rig: Rig) -> dict:
-    rig.fault_reset()
+    assert "FAULT cleared" in rig.reset_fault(timeout_s=10.0)
     return wait_state(rig, State.RUNNING, 20.0)
+
+
+def test_reset_only_in_fault_and_a_profile_is_refused_while_in_fault(fault_rig):
+    rig = fault_rig
+    with pytest.raises(RigError, match=r"reset refused: not in FAULT \(state RUNNING\)"):
+        rig.reset_fault(timeout_s=10.0)
+    rig.estop("test e-stop")
+    st = wait_state(rig, State.FAULT, 5.0)
+    assert st["fault_code"] == FaultCode.ESTOP
+    before = rig.active_profile()
+    with pytest.raises(RigError, match=r"the rig is in FAULT \(test e-stop\): reset it first"):
+        rig.load_profile(resolve_profile("rwd-sports"))
+    with pytest.raises(RigError, match="the rig is in FAULT"):
+        rig.set_params({"limits.max_force": 90.0})
+    assert rig.active_profile() is before
+    trace = Trace(rig)
+    trace.cursor = rig.shm.telemetry.head
+    seen = len(rig.events)
+    st = _reset_to_running(rig)
+    assert st["active_hash"] == before.content_hash[:64]
+    # back through SETUP and INIT: the output ramps in from zero again
+    steps = [(e["from"], e["to"]) for e in rig.events[seen:] if e["event"] == "state"]
+    assert steps[-3:] == [("FAULT", "SETUP"), ("SETUP", "INIT"), ("INIT", "RUNNING")], steps
+    trace.pull()
+    scale = trace.data[:, C["output_scale"]]
+    states = trace.data[:, C["state"]]
+    assert scale[states == State.INIT].min() < 0.1 and scale[-1] == 1.0
 
 
 def test_live_parameter_change_is_acknowledged_and_crossfades(fault_rig):
@@ -267,7 +297,8 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     t_kill = time.perf_counter()
     rig.actuator.kill()
     st = wait_state(rig, State.FAULT, 5.0)
-    assert st["fault_code"] == FaultCode.FEEDBACK_STALE, st["fault_text"]
+    # whichever comes first: the supervisor sees the process die (its poll), or the feedback goes stale
+    assert st["fault_code"] in (FaultCode.FEEDBACK_STALE, FaultCode.PROCESS_DIED), st["fault_text"]
     fault = [e for e in rig.events if e["event"] == "state" and e["to"] == "FAULT"][-1]
     t_fault = fault["t_s"]
     trace.wait(lambda rows: rows[-1, C["t_s"]] > t_fault + FAULT_RAMP_S + 0.05, 5.0, "the fault ramp")
@@ -302,8 +333,89 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     back = data[(data[:, C["t_s"]] >= t_restart) & (data[:, C["feedback_age_s"]] < 0.02)]
     assert len(back) > 400
     assert np.all(back[:, C["drive_status"]] == 0), "the drive was enabled again without a fault reset"
+    rig.actuator.kill()  # dead again: a reset is refused while a process of the rig is dead
+    rig.wait_for(lambda st: "virtual actuator" in rig.dead_processes, 5.0, "the supervisor to see the actuator die")
+    with pytest.raises(RigError, match=r"reset refused: the virtual actuator process died \(killed by SIGKILL\)"):
+        rig.reset_fault()
+    rig.restart_actuator()
+    rig.wait_for(lambda st: st["feedback_age_s"] < 0.02, 30.0, "feedback to return")
     st = _reset_to_running(rig)
     assert st["faults"] >= 1
+
+
+def _watch_death(rig: Rig, name: str, timeout_s: float) -> float:
+    """Poll as the rig CLI does until the supervisor has seen process `name` die; the longest gap between two
+    polls beyond POLL_S (this process's own stalls, which delay what it notices)."""
+    deadline = time.monotonic() + timeout_s
+    last, late = time.monotonic(), 0.0
+    while name not in rig.dead_processes:
+        rig.poll()
+        now = time.monotonic()
+        late, last = max(late, now - last - POLL_S), now
+        assert now < deadline, f"the supervisor did not see the {name} die within {timeout_s} s"
+        time.sleep(POLL_S)
+    return late
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_a_dead_hub_faults_within_100_ms_and_the_rig_shuts_down(fault_rig, capsys):
+    # the last test on fault_rig: the hub (the rig's CAN bus) does not come back
+    rig = fault_rig
+    wait_state(rig, State.RUNNING, 20.0)
+    trace = Trace(rig)
+    trace.cursor = rig.shm.telemetry.head
+    pids, shm_name = rig.pids, rig.shm.name
+    t_kill = time.perf_counter()
+    os.kill(pids["socketcand hub"], signal.SIGKILL)
+    late = _watch_death(rig, "socketcand hub", 10.0)
+    st = wait_state(rig, State.FAULT, 5.0)
+    fault = [e for e in rig.events if e["event"] == "state" and e["to"] == "FAULT"][-1]
+    trace.pull()
+    data = trace.data
+    window = data[(data[:, C["t_s"]] >= t_kill) & (data[:, C["t_s"]] <= fault["t_s"])]
+    stalled_s = float(np.sum(window[:, C["elapsed_ticks"]] - 1)) * PERIOD_S
+    # the loop's bus fails at once, or the supervisor's next poll tells it; stalls of either delay it
+    assert fault["t_s"] - t_kill <= 0.1 + stalled_s + late, (fault["t_s"] - t_kill, stalled_s, late)
+    assert st["fault_code"] in (FaultCode.PROCESS_DIED, FaultCode.CAN_ERROR), st["fault_text"]
+    assert rig.process_exits[-1] == "the socketcand hub process died (killed by SIGKILL)"
+    t0 = time.monotonic()
+    rig.stop()
+    stop_s = time.monotonic() - t0
+    assert all(_gone(pid) for pid in pids.values()), pids
+    assert not (Path("/dev/shm") / shm_name).exists()
+    summary = rig.summary()
+    assert summary["state"] == "FAULT" and summary["fault"].startswith("the socketcand hub process died")
+    with capsys.disabled():
+        print(
+            f"\nhub death: FAULT {(fault['t_s'] - t_kill) * 1e3:.1f} ms after the kill, rig stopped in {stop_s:.2f} s"
+        )
+
+
+def test_a_dead_loop_is_the_rigs_fault_and_nothing_outlives_the_rig(capsys):
+    virtual = VirtualOptions(driver="N-1-2", driver_force_N=DRIVER_FORCE_N)
+    rig = Rig(virtual_rig_config(), resolve_profile("crisp-sport"), virtual=virtual, kinds=("behavioural",))
+    with rig:
+        wait_state(rig, State.RUNNING, 60.0)
+        pids, shm_name = rig.pids, rig.shm.name
+        os.kill(pids["rig loop"], signal.SIGKILL)
+        _watch_death(rig, "rig loop", 10.0)
+        assert rig.process_fault == "the rig loop process died (killed by SIGKILL)"
+        t0 = time.monotonic()
+    stop_s = time.monotonic() - t0
+    assert all(_gone(pid) for pid in pids.values()), pids
+    assert not (Path("/dev/shm") / shm_name).exists()
+    summary = rig.summary()
+    assert summary["state"] == "FAULT" and summary["faults"] >= 1
+    assert summary["fault"] == "the rig loop process died (killed by SIGKILL)"
+    with capsys.disabled():
+        print(f"\nloop death: rig stopped in {stop_s:.2f} s")
 
 
 def test_cli_duration_json_prints_one_summary(capsys):

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import signal
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -20,6 +22,7 @@ from runtime.driver_hand import DriverError, DriverHand, DriverParams, gate_posi
 from runtime.interfaces import AxisCommand, DriveStatus, Feedback
 from runtime.virtual_actuator import (
     AxisPlant,
+    SharedStatus,
     VirtualActuator,
     VirtualActuatorConfig,
     VirtualActuatorError,
@@ -450,3 +453,42 @@ def test_hand_takes_a_gear_at_the_end_stop_of_a_shorter_gate_but_not_a_blocking_
     blocked = DriverHand(TEST_GATE, "N-1", DriverParams(force_limit_N=100.0, dwell_s=0.05))
     path, _ = _walk(blocked, 3.0, ring)
     assert not blocked.finished and blocked.target == "1" and path[-1, 0] == pytest.approx(-0.0205, abs=1e-3)
+
+
+# --- the shared status under load ----------------------------------------------------------------------------
+
+
+def test_snapshot_waits_for_a_preempted_writer_instead_of_failing() -> None:
+    # a writer descheduled in the middle of a write (seq odd) for 50 ms, as on a loaded machine; snapshot() used
+    # to give up after 100 tight retries (microseconds): "actuator status stayed busy"
+    status = SharedStatus(multiprocessing.get_context("spawn"))
+    status.write({"steps_done": 1.0})
+    status._array[0] += 1.0  # write in progress
+
+    def complete() -> None:
+        status._array[2] = 3.0  # steps_done
+        status._array[0] += 1.0  # even again: the write is done
+
+    finish = threading.Timer(0.05, complete)
+    finish.start()
+    try:
+        assert status.snapshot().steps_done == 3
+    finally:
+        finish.cancel()
+
+
+def test_snapshot_of_a_writer_that_died_mid_write_fails_in_bounded_time() -> None:
+    status = SharedStatus(multiprocessing.get_context("spawn"))
+    status._array[0] = 1.0  # odd for good: the writer was killed in the middle of a write
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="stayed busy for 0.2 s"):
+        status.snapshot(timeout_s=0.2)
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_ready_and_stop_flags_cross_the_process_boundary(rig) -> None:
+    process, _ = rig(command_timeout_s=0.5)
+    assert process.status.ready and not process.status.stop_requested
+    process.kill()  # dead at any instruction: asking it to stop must not block (an Event could)
+    process.status.request_stop()
+    assert process.stop() is not None
