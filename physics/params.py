@@ -91,7 +91,7 @@ def check_value(spec: ParamSpec, raw: object, field_name: str | None = None) -> 
         return None, [Problem(where, f"expected {_expected(spec)}, got {_short(raw)}")]
     try:
         value = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
         return None, [Problem(where, f"expected {_expected(spec)}, got {_short(raw)}")]
     if value.shape != spec.shape:
         got = "a number" if value.shape == () else f"{value.size} values"
@@ -169,11 +169,8 @@ class ParamSet:
         return [n for n in names if n not in self._index]
 
     def suggest(self, name: str) -> str:
-        """A hint for a misspelt name: the closest known names."""
-        import difflib
-
-        close = difflib.get_close_matches(name, self.names, n=3, cutoff=0.6)
-        return f" (did you mean {', '.join(close)}?)" if close else ""
+        """A hint for a misspelt name: the closest known names ('' for a name too long to be a typo)."""
+        return suggest_names(name, self.names)
 
     def resolve(
         self, raw: Mapping[str, object], where: str = "parameters"
@@ -181,10 +178,17 @@ class ParamSet:
         """Defaults overridden by `raw`, every override checked. Unknown names are problems."""
         values = self.defaults()
         problems: list[Problem] = []
+        unknown = sum(1 for name in raw if name not in self._index)
+        if unknown > len(self.specs):
+            # Refused at once: a did-you-mean search per key would cost more than the section is worth.
+            return values, [Problem(where, f"{unknown} unknown parameters, more than the {len(self.specs)} it has")]
+        hints = MAX_SUGGESTIONS
         for name, item in raw.items():
             label = str(name)[:80] if str(name).startswith(where + ".") else f"{where}.{str(name)[:80]}"
             if name not in self._index:
-                problems.append(Problem(label, f"unknown parameter{self.suggest(str(name))}"))
+                hint = self.suggest(str(name)) if hints > 0 else ""
+                hints -= 1
+                problems.append(Problem(label, f"unknown parameter{hint}"))
                 continue
             value, found = check_value(self._index[name], item, label)
             problems.extend(found)
@@ -222,6 +226,22 @@ class ParamSet:
     @property
     def packed_size(self) -> int:
         return sum(int(np.prod(s.shape)) if s.shape else 1 for s in self.specs)
+
+
+MAX_SUGGESTIONS = 3
+"""Unknown names of one section that get a did-you-mean search; the rest are only named."""
+MAX_SUGGEST_LENGTH = 80
+"""Longest unknown name that gets a did-you-mean search (difflib's cost grows with the product of lengths)."""
+
+
+def suggest_names(name: str, known: Iterable[str]) -> str:
+    """A hint for a misspelt `name`: `" (did you mean a, b?)"` with the closest of `known`, or ''."""
+    import difflib
+
+    if len(name) > MAX_SUGGEST_LENGTH:
+        return ""
+    close = difflib.get_close_matches(name, list(known), n=3, cutoff=0.6)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
 def deg(x: float) -> float:

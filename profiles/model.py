@@ -29,10 +29,11 @@ import numpy as np
 
 from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
 from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
-from physics.params import ParamSet, Problem
+from physics.params import ParamSet, Problem, suggest_names
 from physics.registry import MODEL_PARAMS
 
 from .errors import ProfileError
+from .files import FileError, read_regular_file
 
 SCHEMA_VERSION = 1
 MAX_PROFILE_BYTES = 256 * 1024
@@ -114,11 +115,8 @@ def section_of(kind: str, name: str) -> str | None:
 
 
 def _suggest_any(kind: str, name: str) -> str:
-    import difflib
-
     names = [*MODEL_PARAMS[kind].names, *(n for pset in SECTION_SETS.values() for n in pset.names), *_OPERATING_TEXT]
-    close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
+    return suggest_names(name, names)
 
 
 def parse_shift(text: str, field_name: str = "operating.shift") -> tuple[str, str]:
@@ -140,9 +138,11 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
     """
     data = _decode(source)
     problems: list[Problem] = []
-    for key in data:
-        if key not in TOP_LEVEL:
-            problems.append(Problem(str(key)[:60], f"unknown field (allowed: {', '.join(TOP_LEVEL)})"))
+    unknown = [key for key in data if key not in TOP_LEVEL]
+    if len(unknown) > len(TOP_LEVEL):
+        raise ProfileError([Problem("profile", f"{len(unknown)} unknown fields (allowed: {', '.join(TOP_LEVEL)})")])
+    for key in unknown:
+        problems.append(Problem(str(key)[:60], f"unknown field (allowed: {', '.join(TOP_LEVEL)})"))
     version = data.get("schema_version")
     if version is None:
         problems.append(Problem("schema_version", "missing"))
@@ -174,7 +174,7 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
             Problem("id", f"{_short(texts['id'])} must be 1-64 lower-case letters, digits, '.', '_' or '-'")
         )
     kind = data.get("kind")
-    if kind not in MODEL_PARAMS:
+    if not isinstance(kind, str) or kind not in MODEL_PARAMS:  # a list or an object is not hashable
         problems.append(Problem("kind", f"{_short(kind)} is not one of {', '.join(MODEL_PARAMS)}"))
         raise ProfileError(problems)
     sections: dict[str, dict[str, np.ndarray]] = {}
@@ -290,12 +290,10 @@ def _short(value: object) -> str:
 
 
 def load_profile(path: str | Path) -> Profile:
-    """Read and validate a profile file; a missing or unreadable file is a ProfileError too."""
-    p = Path(path)
+    """Read and validate a profile file (a regular file of at most `MAX_PROFILE_BYTES`); a missing,
+    oversized or unreadable file, a device or a FIFO is a ProfileError too."""
     try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ProfileError([Problem(str(path), "no such file")]) from None
-    except OSError as e:
-        raise ProfileError([Problem(str(path), f"cannot read: {e.strerror}")]) from None
+        data = read_regular_file(path, MAX_PROFILE_BYTES)
+    except FileError as e:
+        raise ProfileError([Problem(e.where, e.reason)]) from None
     return parse_profile(data)

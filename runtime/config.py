@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from profiles.errors import UserError
+from profiles.files import FileError, read_regular_file
 
 from .safety import AxisLimits
 
@@ -25,6 +26,10 @@ EXAMPLE_CONFIG = Path(__file__).with_name("config") / "rig.example.toml"
 PROTOCOL_MAX_FORCE_N = 327.0
 PROTOCOL_MAX_STIFFNESS_N_PER_M = 327_675.0
 PROTOCOL_MAX_DAMPING_NS_PER_M = 204.7
+MAX_CONFIG_BYTES = 64 * 1024
+"""Largest rig file read (the example is about 4 KiB)."""
+MAX_SPIN_FRACTION = 0.5
+"""Most of the period the loop may busy-wait before a deadline: the rest is for the tick and the sleep."""
 
 
 class ConfigError(UserError):
@@ -149,38 +154,54 @@ def _check(where: str, key: str, value: object) -> object:
     if key in _NUM:
         kind, lo, hi = _NUM[key]
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: {key}: expected a number, got {value!r}")
+            raise ConfigError(f"{where}: {key}: expected a number, got {_short(value)}")
+        if isinstance(value, int) and not -(2**53) <= value <= 2**53:  # beyond a float's whole numbers
+            raise ConfigError(f"{where}: {key}: value {_short(value)} is outside [{lo:g}, {hi:g}]")
         if kind is int and (not float(value).is_integer()):
-            raise ConfigError(f"{where}: {key}: expected a whole number, got {value!r}")
+            raise ConfigError(f"{where}: {key}: expected a whole number, got {_short(value)}")
         if not math.isfinite(value) or not lo <= value <= hi:
-            raise ConfigError(f"{where}: {key}: value {value!r} is outside [{lo:g}, {hi:g}]")
+            raise ConfigError(f"{where}: {key}: value {_short(value)} is outside [{lo:g}, {hi:g}]")
         return kind(value)
     if key in _BOOL:
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: {key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{where}: {key}: expected true or false, got {_short(value)}")
         return value
     if key == "can.bitrate":
         if isinstance(value, bool) or not isinstance(value, int) or not 1_000 <= value <= 10_000_000:
-            raise ConfigError(f"{where}: {key}: expected a bit rate in [1000, 10000000] bit/s, got {value!r}")
+            raise ConfigError(f"{where}: {key}: expected a bit rate in [1000, 10000000] bit/s, got {_short(value)}")
         return value
     if key in _TEXT:
         if isinstance(value, int) and not isinstance(value, bool) and key in ("loop.cpu", "can.channel"):
             value = str(value)
         if not isinstance(value, str) or not value:
-            raise ConfigError(f"{where}: {key}: expected text, got {value!r}")
+            raise ConfigError(f"{where}: {key}: expected text, got {_short(value)}")
         if key == "drive_mode" and value not in ("impedance", "force"):
-            raise ConfigError(f"{where}: {key}: {value!r} is not one of impedance, force")
-        if key == "loop.cpu" and value not in ("auto", "none") and not (value.isdigit() and int(value) < 1024):
-            raise ConfigError(f"{where}: {key}: {value!r} is not auto, none or a CPU index")
+            raise ConfigError(f"{where}: {key}: {_short(value)} is not one of impedance, force")
+        # isdecimal alone accepts other scripts' digits ("٣"), isdigit superscripts ("²"): ASCII digits only
+        digits = value.isascii() and value.isdecimal()
+        if key == "loop.cpu" and value not in ("auto", "none") and not (digits and int(value) < 1024):
+            raise ConfigError(f"{where}: {key}: {_short(value)} is not auto, none or a CPU index")
         return value
-    raise ConfigError(f"{where}: {key}: unknown setting{_suggest(key)}")
+    raise ConfigError(f"{where}: {_printable(key)}: unknown setting{_suggest(key)}")
+
+
+def _short(value: object) -> str:
+    """A value for a message: its repr (control characters escaped), at most 60 characters."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _printable(text: str) -> str:
+    """A name from the file for a message: control characters escaped, at most 80 characters."""
+    text = repr(text)[1:-1]
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _suggest(key: str) -> str:
     import difflib
 
     known = [*_NUM, *_BOOL, *_TEXT, "can.bitrate", "can.options"]
-    close = difflib.get_close_matches(key, known, n=2, cutoff=0.6)
+    close = difflib.get_close_matches(key, known, n=2, cutoff=0.6) if len(key) <= 80 else []
     return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
@@ -191,7 +212,7 @@ def _flatten(data: Mapping[str, object], where: str) -> dict[str, object]:
             flat[top] = value
         elif top in _SECTIONS:
             if not isinstance(value, Mapping):
-                raise ConfigError(f"{where}: [{top}]: expected a table")
+                raise ConfigError(f"{where}: [{_printable(top)}]: expected a table")
             for key, item in value.items():
                 if top == "can" and key == "options":
                     if not isinstance(item, Mapping):
@@ -200,7 +221,9 @@ def _flatten(data: Mapping[str, object], where: str) -> dict[str, object]:
                 else:
                     flat[f"{top}.{key}"] = item
         else:
-            raise ConfigError(f"{where}: {top}: unknown section (allowed: {', '.join((*_SECTIONS, *_TOP))})")
+            raise ConfigError(
+                f"{where}: {_printable(top)}: unknown section (allowed: {', '.join((*_SECTIONS, *_TOP))})"
+            )
     return flat
 
 
@@ -212,15 +235,12 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, object] 
     if path is not None:
         p = Path(path)
         try:
-            text = p.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError(f"--config {path}: no such file") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise ConfigError(f"--config {path}: cannot read: {e}") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p.name}: not valid TOML: {e}") from None
+            text = read_regular_file(p, MAX_CONFIG_BYTES, f"--config {path}").decode("utf-8")
+        except FileError as e:
+            raise ConfigError(str(e)) from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"--config {path}: not UTF-8 text (byte {e.start})") from None
+        data = parse_toml(text, p.name)
         for key, value in _flatten(data, p.name).items():
             values[key] = value if key == "can.options" else _check(p.name, key, value)
         source = str(p)
@@ -228,6 +248,18 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, object] 
         if value is not None:
             values[key] = _check("command line", key, value)
     return _build(values, source)
+
+
+def parse_toml(text: str, where: str) -> dict[str, object]:
+    """TOML text to a table; any failure of the parser is one `ConfigError` line."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{where}: not valid TOML: {' '.join(str(e).split())}") from None
+    except RecursionError:  # tomllib recurses once per level of nested arrays or inline tables
+        raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
+    except (ValueError, TypeError, OverflowError) as e:  # values tomllib itself cannot represent
+        raise ConfigError(f"{where}: not valid TOML: {type(e).__name__}: {' '.join(str(e).split())[:200]}") from None
 
 
 def _build(values: Mapping[str, object], source: str) -> RigConfig:
@@ -249,7 +281,23 @@ def _build(values: Mapping[str, object], source: str) -> RigConfig:
             f"{source}: safety.feedback_timeout_s: {cfg.safety.feedback_timeout_s:g} s is shorter than two ticks "
             f"at {cfg.loop.rate_hz:g} Hz"
         )
+    _check_combinations(cfg, source)
     return cfg
+
+
+def _check_combinations(cfg: RigConfig, source: str) -> None:
+    """Settings each in range that cannot run together."""
+    period = cfg.loop.period_s
+    at = f"at {cfg.loop.rate_hz:g} Hz"
+    if cfg.loop.spin_s > MAX_SPIN_FRACTION * period:
+        raise ConfigError(
+            f"{source}: loop.spin_s: {cfg.loop.spin_s:g} s is more than {MAX_SPIN_FRACTION:g} of the period "
+            f"{period:g} s {at} (the loop would busy-wait through its ticks)"
+        )
+    if cfg.safety.enable_timeout_s < 2.0 * period:
+        raise ConfigError(
+            f"{source}: safety.enable_timeout_s: {cfg.safety.enable_timeout_s:g} s is shorter than two ticks {at}"
+        )
 
 
 def with_can(cfg: RigConfig, can: CanSettings) -> RigConfig:

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from profiles import UserError, resolve_profile, wire
 from runtime import rig_cli
@@ -128,3 +131,92 @@ def test_telemetry_to_wire_records():
     assert list(out["seq"]) == [0, 1, 2, 3] and np.all(out["gear"] == 2) and np.all(out["sleeve_m"] == 7.5)
     assert np.all(np.isnan(out["slip_rad_s"]))
     assert len(wire.decode_telemetry(wire.encode_telemetry(out))) == 4
+
+
+# ---------------------------------------------------------------------------------------------------- hostile files
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[loop]\ncpu = "²"\n', "rig.toml: loop.cpu: '²' is not auto, none or a CPU index"),
+        ('[loop]\ncpu = "٣"\n', "is not auto, none or a CPU index"),
+        ("[loop]\nx = [" + "[" * 5000 + "]" * 5000 + "]\n", "rig.toml: not valid TOML: arrays or tables nested"),
+        ("[loop]\nmax_catchup_ticks = 99999999999999999999\n", "max_catchup_ticks: value 99999999999999999999 is"),
+        ("[loop]\nmax_catchup_ticks = 9007199254740993\n", "loop.max_catchup_ticks: value 9007199254740993 is outside"),
+        ("[loop]\nrate_hz = 10000\nspin_s = 0.002\n", "loop.spin_s: 0.002 s is more than 0.5 of the period 0.0001 s"),
+        ("[loop]\nrate_hz = 1000\nspin_s = 0.002\n", "loop.spin_s: 0.002 s is more than 0.5 of the period"),
+        ("[loop]\nrate_hz = 50\n[safety]\nenable_timeout_s = 0.01\n", "enable_timeout_s: 0.01 s is shorter than two"),
+        ('["\\u001b[31m"]\nx = 1\n', "rig.toml: \\x1b[31m: unknown section"),
+    ],
+)
+def test_hostile_config_values_are_one_line(tmp_path, text, message):
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(path)
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_config_files_are_regular_files_read_with_a_cap(tmp_path):
+    import os
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.toml"
+    zero.symlink_to("/dev/zero")
+    sparse = tmp_path / "sparse.toml"
+    with open(sparse, "wb") as f:
+        f.truncate(2 * 1024**3)  # 2 GiB, no blocks on disk: refused by its size before a byte is read
+    for path, message in (
+        (fifo, "a FIFO, not a regular file"),
+        (zero, "a character device, not a regular file"),
+        (sparse, "2147483648 bytes is larger than the limit of 65536"),
+        (tmp_path, "a directory, not a regular file"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            load_config(path)
+        assert str(e.value) == f"--config {path}: {message}"
+    (tmp_path / "latin1.toml").write_bytes(b"drive_mode = '\xe9'\n")
+    with pytest.raises(ConfigError, match="not UTF-8 text"):
+        load_config(tmp_path / "latin1.toml")
+
+
+EXAMPLE_LINES = EXAMPLE_CONFIG.read_text().splitlines()
+TOML_VALUES = st.one_of(
+    st.integers(-(2**70), 2**70).map(str),
+    st.floats(allow_nan=True).map(repr),
+    st.text(max_size=8).map(lambda t: json.dumps(t, ensure_ascii=False)),
+    st.sampled_from(["true", "false", "[]", "{}", "[1, [2]]", "{a = 1}", "1979-05-27", "0x1f", "1e400", '"²"']),
+    st.integers(1, 3000).map(lambda n: "[" * n + "]" * n),
+)
+
+
+@st.composite
+def toml_texts(draw) -> str:
+    """The example rig file with some lines replaced, values swapped or garbage appended."""
+    lines = list(EXAMPLE_LINES)
+    for _ in range(draw(st.integers(1, 4))):
+        i = draw(st.integers(0, len(lines) - 1))
+        key = lines[i].split("=")[0].strip() if "=" in lines[i] else draw(st.sampled_from(["rate_hz", "cpu", "x"]))
+        lines[i] = draw(
+            st.one_of(
+                TOML_VALUES.map(lambda v, key=key: f"{key} = {v}"),
+                st.text(max_size=30),
+                st.sampled_from(["[loop]", "[can.options]", "[[loop]]", "[shift]", "x.y.z = 1", "[loop.deep]"]),
+            )
+        )
+    return "\n".join(lines) + "\n"
+
+
+@settings(max_examples=300, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+@given(text=toml_texts())
+def test_rig_file_loader_fuzz_every_error_is_one_config_error_line(tmp_path_factory, text):
+    path = tmp_path_factory.mktemp("toml") / "rig.toml"
+    path.write_bytes(text.encode("utf-8", errors="replace"))
+    try:
+        cfg = load_config(path)
+    except ConfigError as e:
+        assert str(e) and "\n" not in str(e) and len(str(e)) < 600
+        return
+    assert cfg.loop.spin_s <= 0.5 * cfg.loop.period_s and 50 <= cfg.loop.rate_hz <= 10_000
