@@ -4,7 +4,8 @@ The runtime (DBC node `Host`) and the virtual actuator (node `Drive`) use the sa
 its own node name: a codec encodes only the messages its node sends and accepts only the messages its node
 receives. Encoding and decoding are cantools' (messages looked up once); the codec checks every value against
 its signal's DBC range itself, once, before `encode(..., strict=False)` (cantools' own strict check costs more
-than the encoding), and refuses a DBC whose ranges do not fit their signals' bits. This module adds what a DBC
+than the encoding), saturates the reference signals that follow the lever (`SATURATED_SIGNALS`), and refuses a
+DBC whose ranges do not fit their signals' bits. This module adds what a DBC
 cannot express:
 
 - **CRC**: CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF) over the message's 16-bit
@@ -39,6 +40,12 @@ DRIVE = "Drive"
 
 COMMAND_SET = ("Command_Shift", "Command_Select", "Command_Damping")
 FEEDBACK_SET = ("Feedback_Shift", "Feedback_Select")
+
+SATURATED_SIGNALS = frozenset({"RefPosition", "RefVelocity_Shift", "RefVelocity_Select"})
+"""Command signals that follow the lever (the impedance law's reference is the measured state): a finite value
+outside the DBC range is saturated to it, never refused, because the lever can reach values the command cannot
+carry (`Feedback_*.Velocity` reaches 3.2767 m/s, `RefVelocity_*` stops at 3.2766 m/s). Force, stiffness and
+damping are bounded by the rig's limits (`runtime/config.py`), which fit the DBC: out of range there is refused."""
 
 CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "AliveCounter"
@@ -114,7 +121,7 @@ def _accepted_range(message: str, signal: Signal) -> tuple[float, float]:
 class _Spec:
     """What the codec needs of one DBC message, looked up once."""
 
-    __slots__ = ("message", "name", "data_id", "names", "ranges", "tx_counter", "rx_counter")
+    __slots__ = ("message", "name", "data_id", "names", "ranges", "saturate", "tx_counter", "rx_counter")
 
     def __init__(self, message: DbcMessage):
         self.message = message
@@ -130,6 +137,7 @@ class _Spec:
         signals = [s for s in message.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
         self.names = frozenset(s.name for s in signals)
         self.ranges = tuple((s.name, *_accepted_range(message.name, s)) for s in signals)
+        self.saturate = {s.name: (float(s.minimum), float(s.maximum)) for s in signals if s.name in SATURATED_SIGNALS}
         self.tx_counter = 0
         self.rx_counter: int | None = None
 
@@ -152,6 +160,8 @@ class ActuatorCodec:
         self.node = node
         self.db = db
         self.bad_frames = BadFrameCounts()
+        self.saturated: dict[str, int] = {}
+        """Values saturated to their signal's range on encoding, by `Message.Signal`."""
         self._tx: dict[str, _Spec] = {}
         self._rx: dict[int, _Spec] = {}
         for message in db.messages:
@@ -200,6 +210,12 @@ class ActuatorCodec:
             if not low <= value <= high:
                 if not math.isfinite(value):
                     raise ProtocolError(f"{spec.name}.{name}: {value} is not a finite number")
+                if name in spec.saturate:
+                    lo, hi = spec.saturate[name]
+                    values = {**values, name: min(hi, max(lo, value))}
+                    key = f"{spec.name}.{name}"
+                    self.saturated[key] = self.saturated.get(key, 0) + 1
+                    continue
                 signal = spec.message.get_signal_by_name(name)
                 raise ProtocolError(f"{spec.name}.{name}: {value} is outside [{signal.minimum}, {signal.maximum}]")
         # Every value is in its range (checked above), which fits its bits (`_accepted_range`): strict=False

@@ -18,6 +18,7 @@ from runtime.can_codec import (
     DRIVE,
     FEEDBACK_SET,
     HOST,
+    SATURATED_SIGNALS,
     ActuatorCodec,
     DriveMode,
     FaultCode,
@@ -100,11 +101,15 @@ def test_a_value_is_encoded_exactly_or_refused_never_wrapped(data: st.DataObject
     name = data.draw(st.sampled_from([m.name for m in DB.messages if m.signals[2:]]))
     sender, receiver = _sender_and_receiver(name)
     message = DB.get_message_by_name(name)
-    values, fits = {}, True
+    values, fits, expected = {}, True, {}
     for signal in message.signals[2:]:
         step = abs(signal.conversion.scale)
         near = st.floats(signal.minimum - 3 * step, signal.maximum + 3 * step)
         value = values[signal.name] = data.draw(st.one_of(near, st.floats()), label=signal.name)
+        expected[signal.name] = value
+        if signal.name in SATURATED_SIGNALS and math.isfinite(value):  # references follow the lever: saturated
+            expected[signal.name] = min(signal.maximum, max(signal.minimum, value))
+            continue
         fits = fits and signal.minimum - step * 1e-6 <= value <= signal.maximum + step * 1e-6
     if not fits:
         with pytest.raises(ProtocolError):
@@ -112,9 +117,31 @@ def test_a_value_is_encoded_exactly_or_refused_never_wrapped(data: st.DataObject
         return
     frame = receiver.decode(sender.encode(name, values))
     assert frame is not None, receiver.bad_frames
-    for key, value in values.items():
+    for key, value in expected.items():
         step = abs(message.get_signal_by_name(key).conversion.scale)
         assert frame.values[key] == pytest.approx(value, abs=step * (0.5 + 1e-6))
+
+
+def test_the_lever_references_are_saturated_never_refused() -> None:
+    # Feedback velocity reaches 3.2767 m/s, RefVelocity stops at 3.2766 m/s: the command at that lever speed
+    # must still be encodable (it faulted the rig as "command not encodable").
+    host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
+    fast = {name: _values_for(DB.get_message_by_name(name), 0.5) for name in COMMAND_SET}
+    fast["Command_Damping"].update(RefVelocity_Shift=3.2767, RefVelocity_Select=-3.2768 - 1e-3)
+    fast["Command_Shift"]["RefPosition"] = 0.2
+    frames = [drive.decode(msg) for msg in host.encode_set(fast)]
+    assert all(f is not None for f in frames), drive.bad_frames
+    damping = frames[2].values
+    assert damping["RefVelocity_Shift"] == pytest.approx(3.2766) and damping["RefVelocity_Select"] == -3.2768
+    assert frames[0].values["RefPosition"] == pytest.approx(0.131071)
+    assert host.saturated == {
+        "Command_Damping.RefVelocity_Shift": 1,
+        "Command_Damping.RefVelocity_Select": 1,
+        "Command_Shift.RefPosition": 1,
+    }
+    fast["Command_Damping"]["RefVelocity_Shift"] = math.inf
+    with pytest.raises(ProtocolError, match="not a finite"):
+        host.encode_set(fast)
 
 
 def test_the_signal_set_must_match_the_dbc() -> None:
