@@ -42,10 +42,12 @@ class NoRigError(UserError):
 
 @dataclass(frozen=True)
 class RigInfo:
-    """An online rig and its last status (None when none arrived in time)."""
+    """An online rig and its last status (None when none arrived in time); `warnings` when another Zenoh node
+    than the one whose liveliness token announces the rig answered in its name (or several announce it)."""
 
     rig: str
     status: wire.Status | None
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,7 @@ class PushResult:
 
     replies: tuple[Reply, ...]
     silent: tuple[str, ...]
+    warnings: tuple[str, ...] = ()
 
     @property
     def exit_code(self) -> int:
@@ -143,9 +146,36 @@ class RigClient:
         check_updates(updates)
         return self._query("params", rig, wire.encode_params(updates), timeout_s)
 
+    def active_profiles(self, rig: str, timeout_s: float = 2.0) -> dict[str, Profile | UserError]:
+        """The active profile of one rig (or of every rig, `"*"`), or the reason it has none, by rig id."""
+        keys = self.keys(rig)
+        out: dict[str, Profile | UserError] = {}
+        for reply in self._session.get(
+            f"{keys.params}?{wire.ACTIVE_PARAMETER}",
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=_check_timeout(timeout_s),
+        ):
+            if reply.ok is not None:
+                rig_of_key = keys.rig_of(reply.ok.key_expr)
+                if rig_of_key is None:
+                    continue
+                try:
+                    out[rig_of_key] = wire.parse_profile_payload(reply.ok.payload)
+                except ProfileError as e:
+                    out[rig_of_key] = UserError(f"{rig_of_key}: unreadable active profile: {e.first_line}")
+            elif not is_zenoh_timeout(reply):
+                try:
+                    rejection = wire.decode_reply(reply.err.payload, ok=False)
+                except wire.WireError:
+                    continue
+                out[rejection.rig] = UserError(rejection.reason)
+        return out
+
     def _query(self, op: str, rig: str, payload: bytes, timeout_s: float) -> PushResult:
         keys = self.keys(rig)
         replies: dict[str, Reply] = {}
+        repliers: dict[str, str | None] = {}
         extra: list[Reply] = []
         handler = self._session.get(
             keys.profile if op == "profile" else keys.params,
@@ -159,7 +189,7 @@ class RigClient:
             if reply.ok is not None:
                 rig_of_key = keys.rig_of(reply.ok.key_expr)
                 payload_of, ok = reply.ok.payload, True
-            elif reply.replier_id is None:  # Zenoh's own "Timeout" error: not a rig's answer
+            elif is_zenoh_timeout(reply):  # Zenoh's own "Timeout" error: not a rig's answer
                 continue
             else:
                 rig_of_key, payload_of, ok = None, reply.err.payload, False
@@ -169,31 +199,65 @@ class RigClient:
                 extra.append(wire.Rejection(rig_of_key or "?", op, None, f"unreadable reply: {e}"))
                 continue
             replies[decoded.rig] = decoded
-        online = self.online(rig, timeout_s=min(timeout_s, 1.0))
-        silent = tuple(r for r in online if r not in replies)
+            repliers[decoded.rig] = _replier_zid(reply)
+        announcers = self.announcers(rig, timeout_s=min(timeout_s, 1.0))
+        silent = tuple(r for r in sorted(announcers) if r not in replies)
         if rig != "*" and rig not in replies and rig not in silent:
             silent = (*silent, rig)
-        return PushResult(tuple(sorted(replies.values(), key=lambda r: r.rig)) + tuple(extra), silent)
+        warnings = [w for r in sorted(replies) if (w := wire.check_replier(r, repliers[r], announcers))]
+        return PushResult(tuple(sorted(replies.values(), key=lambda r: r.rig)) + tuple(extra), silent, tuple(warnings))
 
     # ------------------------------------------------------------------ discovery and status
 
     def online(self, rig: str = "*", timeout_s: float = 1.0) -> list[str]:
         """Ids of the rigs whose liveliness token is present, sorted."""
+        return sorted(self.announcers(rig, timeout_s))
+
+    def announcers(self, rig: str = "*", timeout_s: float = 1.0) -> dict[str, set[str]]:
+        """The online rigs and, for each, the Zenoh ids of the nodes whose liveliness tokens announce it (empty
+        for a token without an id)."""
         keys = self.keys(rig)
-        found = set()
+        found: dict[str, set[str]] = {}
         for reply in self._session.liveliness().get(keys.alive, timeout=_check_timeout(timeout_s)):
             if reply.ok is not None:
                 rig_id = keys.rig_of(reply.ok.key_expr)
                 if rig_id is not None:
-                    found.add(rig_id)
-        return sorted(found)
+                    zid = keys.announcer_of(reply.ok.key_expr)
+                    found.setdefault(rig_id, set()).update({zid} if zid else set())
+        return found
 
     def rigs(self, timeout_s: float = 1.0) -> list[RigInfo]:
-        """Online rigs with their last status (late-joiner history of the status publisher)."""
+        """Online rigs with their last status: asked of each rig (the reply names the node that sent it), else
+        the late-joiner history of the status publisher."""
         deadline = time.monotonic() + _check_timeout(timeout_s)
-        ids = self.online("*", timeout_s)
-        statuses = self.wait_status(ids, lambda s: True, max(0.0, deadline - time.monotonic()))
-        return [RigInfo(r, statuses.get(r)) for r in ids]
+        announcers = self.announcers("*", timeout_s)
+        keys = self.keys("*")
+        statuses: dict[str, wire.Status] = {}
+        warnings: dict[str, list[str]] = {}
+        for reply in self._session.get(
+            keys.status,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=max(0.05, deadline - time.monotonic()),
+        ):
+            if reply.ok is None:
+                continue
+            try:
+                status = wire.Status.from_bytes(reply.ok.payload)
+            except wire.WireError:
+                continue
+            if status.rig not in announcers or keys.rig_of(reply.ok.key_expr) != status.rig:
+                continue
+            warning = wire.check_replier(status.rig, _replier_zid(reply), announcers)
+            if warning:
+                warnings.setdefault(status.rig, []).append(warning)
+            statuses.setdefault(status.rig, status)
+        missing = [r for r in announcers if r not in statuses]
+        statuses.update(self.wait_status(missing, lambda s: True, max(0.0, deadline - time.monotonic())))
+        for r in announcers:
+            if r not in warnings and (w := wire.check_replier(r, None, announcers)):
+                warnings[r] = [w]
+        return [RigInfo(r, statuses.get(r), tuple(dict.fromkeys(warnings.get(r, ())))) for r in sorted(announcers)]
 
     def wait_status(
         self, rigs: Iterable[str], until: Callable[[wire.Status], bool], timeout_s: float
@@ -303,6 +367,29 @@ class RigClient:
         )
 
 
+def is_zenoh_timeout(reply: zenoh.Reply) -> bool:
+    """Whether an error reply is Zenoh's own end of a query at its timeout, not a rig's answer.
+
+    Zenoh's is the text `Timeout` (encoding `zenoh/string`); eclipse-zenoh 1.10 may give it a replier id, so
+    the id alone does not tell. A rig's rejection is JSON (`application/json`).
+    """
+    if reply.err is None:
+        return False
+    if reply.replier_id is None:
+        return True
+    err = reply.err
+    return (
+        err.encoding != zenoh.Encoding.APPLICATION_JSON
+        and len(err.payload) < 64
+        and (err.payload.to_bytes().strip().lower().startswith(b"timeout"))
+    )
+
+
+def _replier_zid(reply: zenoh.Reply) -> str | None:
+    rid = reply.replier_id
+    return None if rid is None else str(rid.zid)
+
+
 def write_telemetry(records: np.ndarray, path: Path, rig: str) -> None:
     """Write (n,) `wire.TELEMETRY_DTYPE` records: `.mf4` with one channel per field (unit and doc from
     `wire.TELEMETRY_FIELDS`, master `time_s`), or `.csv` with a header of the field names."""
@@ -402,7 +489,7 @@ def client_from_args(args: argparse.Namespace) -> RigClient:
 
 def report_lines(result: PushResult, timeout_s: float, hint: str) -> list[str]:
     """One line per rig: its ack or reason, then the online rigs that said nothing."""
-    lines = [str(r) for r in result.replies]
+    lines = [str(r) for r in result.replies] + list(result.warnings)
     lines += [f"{r}: no answer within {timeout_s:g} s" for r in result.silent]
     if not result.replies and not result.silent:
         lines.append(f"no rig answered within {timeout_s:g} s{hint}")

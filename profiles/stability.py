@@ -10,13 +10,51 @@
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+
 import numpy as np
 
 from physics.params import Problem
 
+from .errors import ProfileError
 from .model import Profile
 
 SAMPLE_EVERY = 25  # steps between linearisation points along the shift
+CHECK_DURATION_S = 1.0
+"""Length of the shift along which the physical model's step is checked."""
+_CACHE_SIZE = 64
+_verdicts: OrderedDict[str, tuple[Problem, ...]] = OrderedDict()
+_verdicts_lock = threading.Lock()
+
+
+def step_count(h: float, duration_s: float = CHECK_DURATION_S) -> int:
+    """Model steps simulated to check a step of `h` s: the next power of two at or above `duration_s / h`.
+
+    The simulation compiles once per step count; rounding up to powers of two bounds the compiles to eight
+    over the whole range of `limits.model_step` (1e-5 .. 1e-3 s), so a stream of profiles with ever new
+    steps costs at most eight compiles, not one each. Only the first `duration_s / h` steps are judged.
+    """
+    n = max(1, int(round(duration_s / h)))
+    return 1 << (n - 1).bit_length()
+
+
+def validate(profile: Profile) -> None:
+    """Everything `shiftfeel validate` checks beyond the file itself: raises `ProfileError` with the problems of
+    `check_stability`. The verdicts of the last 64 content hashes are kept, so a profile sent again costs nothing."""
+    key = profile.content_hash
+    with _verdicts_lock:
+        problems = _verdicts.get(key)
+        if problems is not None:
+            _verdicts.move_to_end(key)
+    if problems is None:
+        problems = tuple(check_stability(profile))
+        with _verdicts_lock:
+            _verdicts[key] = problems
+            while len(_verdicts) > _CACHE_SIZE:
+                _verdicts.popitem(last=False)
+    if problems:
+        raise ProfileError(problems)
 
 
 def stiff_features(profile: Profile) -> dict[str, float]:
@@ -55,9 +93,12 @@ def _check_physical_step(profile: Profile) -> list[Problem]:
 
     h = float(profile.limits["limits.model_step"])
     sim = sim_input(profile)
-    trace = simulate(sim, default_maneuver(sim, "robot"), 1.0, record=True)
-    if not np.all(np.isfinite(trace.states)):
-        bad = int(np.argmax(~np.all(np.isfinite(trace.states), axis=1)))
+    n = max(1, int(round(CHECK_DURATION_S / h)))
+    trace = simulate(sim, default_maneuver(sim, "robot"), step_count(h) * h, record=True)
+    states = trace.states[:n]
+    columns = {name: values[:n] for name, values in trace.columns.items()}
+    if not np.all(np.isfinite(states)):
+        bad = int(np.argmax(~np.all(np.isfinite(states), axis=1)))
         return [
             Problem(
                 "limits.model_step",
@@ -65,16 +106,19 @@ def _check_physical_step(profile: Profile) -> list[Problem]:
                 f"after {bad * h * 1e3:.1f} ms; shorten the step or soften the stiffest contact",
             )
         ]
-    idx = np.arange(0, trace.states.shape[0], SAMPLE_EVERY)
+    idx = np.arange(0, states.shape[0], SAMPLE_EVERY)
+    # Padded with the first point to a length that depends only on the step count: one compile per bucket.
+    padded = np.zeros(-(-step_count(h) // SAMPLE_EVERY), dtype=np.int64)
+    padded[: idx.size] = idx
     levers = np.column_stack(
         [
-            trace.columns["knob_position_m"][idx],
-            np.zeros(idx.size),
-            trace.columns["knob_velocity_m_s"][idx],
-            np.zeros(idx.size),
+            columns["knob_position_m"][padded],
+            np.zeros(padded.size),
+            columns["knob_velocity_m_s"][padded],
+            np.zeros(padded.size),
         ]
     )
-    eig = np.linalg.eigvals(jacobians(sim.params, sim.operating, trace.states[idx], levers))
+    eig = np.linalg.eigvals(jacobians(sim.params, sim.operating, states[padded], levers)[: idx.size])
     f_max = float(np.max(np.abs(eig.imag))) / (2.0 * np.pi)
     # Real (damping-like) eigenvalues come mostly from regularised friction, whose slope holds only within its
     # smoothing speed: beyond it the force saturates, so a too-long step chatters there rather than diverging.

@@ -7,14 +7,20 @@ Key space, under a prefix (default `shiftfeel`), per rig id:
 
 | key | what |
 |---|---|
-| `<prefix>/rig/<id>/alive` | liveliness token: the rig is online |
+| `<prefix>/rig/<id>/alive/<zid>` | liveliness token: the rig is online, as the Zenoh node `<zid>` |
 | `<prefix>/rig/<id>/profile` | queryable: payload = profile JSON; reply = `Ack` JSON, or `reply_err` with `Rejection` JSON |
-| `<prefix>/rig/<id>/params` | queryable: payload = JSON object `{dotted name: value}` applied to the ACTIVE profile |
+| `<prefix>/rig/<id>/params` | queryable: payload = JSON object `{dotted name: value}` applied to the ACTIVE profile; |
+| | without a payload and with the parameter `active` (`params?active`), the reply is the active profile's JSON |
 | `<prefix>/rig/<id>/status` | advanced publisher with a cache of 1: `Status` JSON; late joiners get the last one |
 | `<prefix>/rig/<id>/telemetry` | publisher: batches of fixed-size records (`encode_telemetry`) with sequence numbers |
 | `<prefix>/rig/<id>/estop` | subscriber: any sample stops the rig; payload `{"reason": text}` (optional) |
 
-Payload sizes are checked before anything is parsed (`MAX_*_BYTES`).
+Payload sizes are checked before anything is parsed (`MAX_*_BYTES`), and a rig's session drops any message
+over `MAX_RIG_MESSAGE_BYTES` before it is reassembled (`zenoh_config(max_message_bytes=...)`).
+
+A reply names the Zenoh node that sent it (`replier_id`); the rig's liveliness token carries the id of the
+node that runs it, so a client can tell a reply in the rig's name from another node (`check_replier`). Without
+authentication (user/password or TLS with access control) any node on the network can do that.
 """
 
 from __future__ import annotations
@@ -61,8 +67,15 @@ RIG_STATES = ("SETUP", "INIT", "RUNNING", "FAULT", "TERMINATION")
 """States of the rig's state machine; telemetry carries the index."""
 
 OPS = ("profile", "params")
+ACTIVE_PARAMETER = "active"
+"""Selector parameter of a payload-less `params` query that asks for the active profile."""
+MAX_RIG_MESSAGE_BYTES = 1024 * 1024
+"""Largest Zenoh message a rig's session reassembles (above every `MAX_*_BYTES`, so an oversized payload up to
+it still gets a reply naming its size); larger ones are dropped by Zenoh before they are kept."""
 
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
+_ZID_RE = re.compile(r"^[0-9a-f]{1,32}$")
+_CONTROL_RE = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -106,7 +119,22 @@ class Keys:
 
     @property
     def alive(self) -> str:
-        return self._key("alive")
+        """Liveliness tokens of the rig(s), whatever node announces them (`alive/<zid>`)."""
+        return self._key("alive/*")
+
+    def alive_of(self, zid: str) -> str:
+        """The liveliness token of this rig run by the Zenoh node `zid`."""
+        if not _ZID_RE.match(zid):
+            raise ValueError(f"{zid!r} is not a Zenoh id")
+        return self._key(f"alive/{zid}")
+
+    def announcer_of(self, key_expr: object) -> str | None:
+        """The Zenoh id in a liveliness token's key `<prefix>/rig/<id>/alive/<zid>`, or None (no or bad id)."""
+        parts = str(key_expr).split("/")
+        head = len(self.prefix.split("/"))
+        if len(parts) != head + 4 or parts[head + 2] != "alive" or not _ZID_RE.match(parts[head + 3]):
+            return None
+        return parts[head + 3]
 
     @property
     def profile(self) -> str:
@@ -139,6 +167,30 @@ class Keys:
 
 
 # ---------------------------------------------------------------------------------------------------- replies
+
+
+def printable(text: object, limit: int = MAX_TEXT) -> str:
+    """Text from the network for a terminal or a log: control characters (ESC, BEL, CR, bidi overrides, ...)
+    escaped as `\\xNN` / `\\uNNNN`, at most `limit` characters."""
+    s = _CONTROL_RE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+    return _cut(s, limit)
+
+
+def check_replier(rig: str, replier: str | None, announcers: Mapping[str, set[str]]) -> str | None:
+    """A warning when a reply in `rig`'s name came from a Zenoh node other than the one(s) whose liveliness
+    token announces it (`announcers`: rig id -> Zenoh ids), or when several nodes announce it; None otherwise."""
+    known = announcers.get(rig, set())
+    if len(known) > 1:
+        return (
+            f"warning: {rig} is announced by {len(known)} Zenoh nodes ({', '.join(sorted(known))}): one of them "
+            "pretends to be it (use user/password or TLS with access control, see README)"
+        )
+    if replier is not None and known and replier not in known:
+        return (
+            f"warning: the answer in {rig}'s name came from Zenoh node {replier}, not from {next(iter(known))} "
+            "that announces it: another node pretends to be it (use user/password or TLS with access control)"
+        )
+    return None
 
 
 def _cut(text: object, limit: int = MAX_TEXT) -> str:
@@ -180,7 +232,9 @@ class Ack:
 
     def __str__(self) -> str:
         what = "profile" if self.op == "profile" else "parameters of"
-        return f'{self.rig}: accepted {what} {self.id} ({self.kind}, "{self.name}") hash {self.hash[:12]}'
+        return printable(
+            f'{self.rig}: accepted {what} {self.id} ({self.kind}, "{self.name}") hash {self.hash[:12]}', 1000
+        )
 
 
 @dataclass(frozen=True)
@@ -221,7 +275,7 @@ class Rejection:
         return json.dumps(d).encode()
 
     def __str__(self) -> str:
-        return f"{self.rig}: rejected: {self.reason}"
+        return printable(f"{self.rig}: rejected: {self.reason}", 1000)
 
 
 def decode_reply(payload: bytes, *, ok: bool, rig: str | None = None) -> Ack | Rejection:
@@ -612,6 +666,7 @@ def zenoh_config(
     *,
     default_connect: Sequence[str] = (),
     default_listen: Sequence[str] = (),
+    max_message_bytes: int | None = None,
 ) -> zenoh.Config:
     """A Zenoh configuration for shiftfeel: peer mode, multicast scouting off, explicit endpoints.
 
@@ -623,6 +678,8 @@ def zenoh_config(
       The file may set `mode` (e.g. `client` to go through a router); multicast scouting is always off.
     - `default_connect`, `default_listen`: used when neither the command line nor the file gives endpoints.
       Without them a node listens nowhere (Zenoh's default would be every interface).
+    - `max_message_bytes`: largest message the session reassembles; larger ones are dropped on arrival
+      (a rig: `MAX_RIG_MESSAGE_BYTES`). None keeps Zenoh's (or the file's) limit, 1 GiB by default.
 
     Raises `UserError` (one line) for a missing or malformed file or endpoint.
     """
@@ -646,6 +703,10 @@ def zenoh_config(
             config.insert_json5("mode", json.dumps("peer"))
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("timestamping/enabled", "true")  # the status cache (advanced publisher) needs it
+        if max_message_bytes is not None:
+            # Zenoh keeps the reassembly buffer of a session's largest message (and the allocator the freed
+            # memory): without the bound, each session that sends 10 MB grows the rig for good.
+            config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
         for option, given, default, key in (
             ("--connect", connect, default_connect, "connect/endpoints"),
             ("--listen", listen, default_listen, "listen/endpoints"),
@@ -660,6 +721,16 @@ def zenoh_config(
     except zenoh.ZError as e:
         raise UserError(f"Zenoh configuration: {_zenoh_message(e)}") from None
     return config
+
+
+def authentication_of(config: zenoh.Config) -> str | None:
+    """How peers are authenticated by this configuration (`"user/password"`, `"TLS client certificates"`), or
+    None when anyone who reaches the endpoints may open a session."""
+    if _get(config, "transport/auth/usrpwd/dictionary_file"):
+        return "user/password"
+    if _get(config, "transport/link/tls/enable_mtls") is True:
+        return "TLS client certificates"
+    return None
 
 
 def configured_endpoints(config: zenoh.Config) -> list[str]:
@@ -713,4 +784,5 @@ def config_from_args(args: argparse.Namespace, role: str) -> zenoh.Config:
         args.zenoh_config,
         default_connect=default if role == "author" else (),
         default_listen=default if role == "rig" else (),
+        max_message_bytes=MAX_RIG_MESSAGE_BYTES if role == "rig" else None,
     )

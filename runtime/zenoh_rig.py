@@ -22,8 +22,12 @@ import zenoh
 from zenoh import ext
 
 from profiles import Profile, UserError, wire
+from profiles.stability import validate
 
 log = logging.getLogger(__name__)
+
+LOG_REPEAT_S = 5.0
+"""Identical log lines within this time are counted, not written; the next one written says how many."""
 
 
 class RigBackend(Protocol):
@@ -77,6 +81,35 @@ class NodeCounters:
     telemetry_batches: int = 0
     status_published: int = 0
     backend_errors: int = 0
+    internal_errors: int = 0
+    oversized: int = 0
+
+
+class RepeatFilter:
+    """Rate-limits identical log lines: the first of a text is written, repeats within `period_s` are counted,
+    and the first line written after the period says how many were left out. Thread-safe; bounded memory."""
+
+    MAX_TEXTS = 256
+
+    def __init__(self, period_s: float = LOG_REPEAT_S, clock=time.monotonic):
+        self.period_s = period_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._seen: dict[str, list[float]] = {}  # text: [time written, left out since]
+
+    def __call__(self, logger: logging.Logger, level: int, text: str) -> None:
+        now = self._clock()
+        with self._lock:
+            entry = self._seen.get(text)
+            if entry is not None and now - entry[0] < self.period_s:
+                entry[1] += 1
+                return
+            left_out = int(entry[1]) if entry is not None else 0
+            if len(self._seen) >= self.MAX_TEXTS:
+                self._seen.clear()
+            self._seen[text] = [now, 0]
+        suffix = f" (and {left_out} more like it in {self.period_s:g} s)" if left_out else ""
+        logger.log(level, "%s%s", text, suffix)
 
 
 class RigNode:
@@ -93,6 +126,8 @@ class RigNode:
       at 1 kHz: shorter adds messages, longer adds latency to live plots.
     - `status_period_s`: status is published on every change of state, profile or faults, and at least
       this often (loop statistics). 0.2 s (5 Hz) is plenty for a UI.
+    - `warm_validator`: compile the stability check before the rig goes online (seconds once, then cached by
+      JAX); without it the first physical profile pushed waits for the compile.
     """
 
     def __init__(
@@ -104,6 +139,7 @@ class RigNode:
         prefix: str = wire.DEFAULT_PREFIX,
         telemetry_period_s: float = 0.02,
         status_period_s: float = 0.2,
+        warm_validator: bool = True,
     ):
         if not 0.001 <= telemetry_period_s <= 1.0:
             raise UserError(f"telemetry period {telemetry_period_s} s is outside [0.001, 1] s")
@@ -123,6 +159,9 @@ class RigNode:
         self._status_seq = 0
         self._last_status_key: tuple | None = None
         self._backend_errors: dict[str, int] = {}
+        self._repeats = RepeatFilter()
+        self._last_status: bytes | None = None
+        self._warm = warm_validator
         self._declared: list[object] = []
         self._token: zenoh.LivelinessToken | None = None
         self._thread: threading.Thread | None = None
@@ -136,13 +175,17 @@ class RigNode:
         self.close()
 
     def start(self) -> RigNode:
-        """Declare everything; the liveliness token goes last, so a rig that is seen online answers."""
+        """Compile the validator, declare everything; the liveliness token goes last, so a rig that is seen
+        online answers (and a first push is not answered after the client's timeout)."""
         if self._thread is not None:
             raise RuntimeError("RigNode already started")
+        if self._warm:
+            self._warm_validator()
         s = self._session
         self._declared.append(s.declare_subscriber(self.keys.estop, self._on_estop))
         self._declared.append(s.declare_queryable(self.keys.profile, self._on_profile))
         self._declared.append(s.declare_queryable(self.keys.params, self._on_params))
+        self._declared.append(s.declare_queryable(self.keys.status, self._on_status_query))
         self._status_pub = ext.declare_advanced_publisher(
             s,
             self.keys.status,
@@ -157,10 +200,24 @@ class RigNode:
         )
         self._declared += [self._status_pub, self._telemetry_pub]
         self._publish_status(force=True)
-        self._token = s.liveliness().declare_token(self.keys.alive)
+        self._token = s.liveliness().declare_token(self.keys.alive_of(str(s.zid())))
         self._thread = threading.Thread(target=self._run, name=f"zenoh-rig-{self.rig_id}", daemon=True)
         self._thread.start()
         return self
+
+    def _warm_validator(self) -> None:
+        """Validate the active profile (or the stock default): the stability check compiles its simulation once
+        per step bucket, which takes seconds; done here, a push is answered in the time of a check."""
+        from profiles import DEFAULT_PROFILE, resolve_profile
+
+        active = self._backend.active_profile()
+        profile = active if active is not None and active.kind == "physical" else resolve_profile(DEFAULT_PROFILE)
+        t0 = time.monotonic()
+        try:
+            validate(profile)
+        except UserError as e:
+            log.warning("rig %s: the active profile fails validation: %s", self.rig_id, wire.printable(e, 300))
+        log.info("rig %s: validator ready in %.1f s", self.rig_id, time.monotonic() - t0)
 
     def close(self) -> None:
         """Withdraw the liveliness token, stop publishing, undeclare everything (e-stop subscriber last)."""
@@ -187,23 +244,65 @@ class RigNode:
         with query:
             try:
                 profile = wire.parse_profile_payload(query.payload)
+                validate(profile)  # stability, exactly as `shiftfeel validate`, before the loop crossfades
                 with self._apply_lock:
                     self._backend.load_profile(profile)
             except UserError as e:  # ProfileError is one too: every refusal names its field or reason
                 self._reject(query, "profile", e)
+                return
+            except Exception as e:  # noqa: BLE001 (a query must always get an answer; the rig keeps rendering)
+                self._internal_error(query, "profile", e)
                 return
             self._accept(query, self.keys.profile, wire.Ack.of(self.rig_id, "profile", profile))
 
     def _on_params(self, query: zenoh.Query) -> None:
         with query:
             try:
+                if wire.ACTIVE_PARAMETER in query.parameters and query.payload is None:
+                    self._reply_active(query)
+                    return
                 updates = wire.parse_params_payload(query.payload)
                 with self._apply_lock:
+                    active = self._backend.active_profile()
+                    if active is not None:
+                        validate(active.with_values(updates, where="params"))
                     profile = self._backend.set_params(updates)
             except UserError as e:
                 self._reject(query, "params", e)
                 return
+            except Exception as e:  # noqa: BLE001 (a query must always get an answer; the rig keeps rendering)
+                self._internal_error(query, "params", e)
+                return
             self._accept(query, self.keys.params, wire.Ack.of(self.rig_id, "params", profile))
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        """The last published status, as a reply (which names this node: `shiftfeel rigs` checks it)."""
+        with query:
+            body = self._last_status
+            if body is not None:
+                try:
+                    query.reply(self.keys.status, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+                except zenoh.ZError as e:
+                    self._log(logging.WARNING, f"rig {self.rig_id}: could not send the status: {e}")
+
+    def _reply_active(self, query: zenoh.Query) -> None:
+        """The active profile as JSON (what `shiftfeel set` validates its change against before sending it)."""
+        active = self._backend.active_profile()
+        if active is None:
+            raise UserError("no active profile to change")
+        try:
+            query.reply(self.keys.params, wire.encode_profile(active), encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError as e:
+            self._log(logging.WARNING, f"rig {self.rig_id}: could not send the active profile: {e}")
+
+    def _internal_error(self, query: zenoh.Query, op: str, error: Exception) -> None:
+        """An exception no check foresaw: counted, logged (rate-limited), and answered with its type."""
+        self._count("internal_errors")
+        self._log(logging.ERROR, f"rig {self.rig_id}: {op} query raised {type(error).__name__}: {error}")
+        self._reject(query, op, UserError(f"the rig could not handle the {op} payload ({type(error).__name__})"))
+
+    def _log(self, level: int, text: str) -> None:
+        self._repeats(log, level, wire.printable(text, 400))
 
     def _count(self, name: str, n: int = 1) -> None:
         with self._count_lock:
@@ -220,17 +319,18 @@ class RigNode:
     def _reject(self, query: zenoh.Query, op: str, error: UserError) -> None:
         self._count("rejected")
         rejection = wire.Rejection.of(self.rig_id, op, error)
-        log.info("rig %s: rejected %s: %s", self.rig_id, op, rejection.reason)
+        self._log(logging.INFO, f"rig {self.rig_id}: rejected {op}: {rejection.reason}")
         try:
             query.reply_err(rejection.to_bytes(), encoding=zenoh.Encoding.APPLICATION_JSON)
         except zenoh.ZError as e:
-            log.warning("rig %s: could not send the rejection: %s", self.rig_id, e)
+            self._log(logging.WARNING, f"rig {self.rig_id}: could not send the rejection: {e}")
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
+        # Any sample stops the rig, whatever it carries; its reason is read only when within the size limit.
         reason = wire.parse_estop(sample.payload)
         self._backend.estop(reason)
         self._count("estops")
-        log.warning("rig %s: %s", self.rig_id, reason)
+        self._log(logging.WARNING, f"rig {self.rig_id}: {reason}")
         self._wake.set()
 
     # ------------------------------------------------------------------ publisher thread
@@ -286,5 +386,6 @@ class RigNode:
         self._last_status_key = key
         self._status_seq += 1
         self._count("status_published")
-        self._status_pub.put(status.to_bytes())
+        self._last_status = status.to_bytes()
+        self._status_pub.put(self._last_status)
         return True

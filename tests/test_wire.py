@@ -35,7 +35,7 @@ def _profile() -> profiles.Profile:
 def test_keys_of_one_rig_and_of_all():
     k = wire.Keys("rig-a")
     assert (k.alive, k.profile, k.params) == (
-        "shiftfeel/rig/rig-a/alive",
+        "shiftfeel/rig/rig-a/alive/*",
         "shiftfeel/rig/rig-a/profile",
         "shiftfeel/rig/rig-a/params",
     )

@@ -136,7 +136,7 @@ def backend() -> MemoryBackend:
 
 @pytest.fixture(scope="session")
 def node(endpoint, backend):
-    session = wire.open_session(wire.zenoh_config(listen=[endpoint]))
+    session = wire.open_session(wire.zenoh_config(listen=[endpoint], max_message_bytes=wire.MAX_RIG_MESSAGE_BYTES))
     # A long status period: a late joiner that gets the status at once gets it from the publisher's cache.
     with RigNode(session, RIG, backend, status_period_s=30.0) as n:
         yield n
@@ -348,7 +348,7 @@ class Idle:
     def estop(self, reason): pass
 
 session = wire.open_session(wire.zenoh_config(listen=[sys.argv[1]]))
-with RigNode(session, "rig-proc", Idle()):
+with RigNode(session, "rig-proc", Idle(), warm_validator=False):
     print("ready", flush=True)
     sys.stdin.read()
 """

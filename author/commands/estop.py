@@ -34,5 +34,5 @@ def run(args: argparse.Namespace) -> int:
         if status is None:
             print(f"{rig}: e-stop sent, no FAULT reported within {args.timeout:g} s")
         else:
-            print(f"{rig}: FAULT ({'; '.join(status.faults) or 'no reason given'})")
+            print(wire.printable(f"{rig}: FAULT ({'; '.join(status.faults) or 'no reason given'})", 1000))
     return 0 if all(s is not None for s in confirmed.values()) else 4

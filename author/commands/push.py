@@ -1,5 +1,8 @@
 """`shiftfeel push PROFILE --rig ID|'*'`: validate a profile here, send it to rigs, print each rig's answer.
 
+The profile is checked here as `shiftfeel validate` checks it (stability included) and again by each rig.
+A reply from another Zenoh node than the one that announces the rig is reported (see README, security).
+
 Exit status: 0 every rig accepted, 2 invalid here, 3 a rig rejected it, 4 no rig (or not every online
 rig) answered in time.
 """
@@ -24,7 +27,10 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from profiles.stability import validate
+
     profile = resolve_profile(args.profile)
+    validate(profile)  # as `shiftfeel validate`, stability included: exit 2 before anything is sent
     wire.check_rig_id(args.rig, wildcard=True)
     with client_from_args(args) as client:
         result = client.push(profile, args.rig, args.timeout)

@@ -1,4 +1,8 @@
-"""`shiftfeel rigs`: the online rigs with their state, active profile and faults."""
+"""`shiftfeel rigs`: the online rigs with their state, active profile and faults.
+
+Text from the rigs is printed with control characters escaped. A status from another Zenoh node than the one
+whose liveliness token announces the rig, or a rig announced by several nodes, is reported as a warning.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import argparse
 import json
 
 from author.rig_client import RigInfo, add_client_arguments, client_from_args
+from profiles import wire
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
@@ -29,10 +34,15 @@ def run(args: argparse.Namespace) -> int:
     if not rigs:
         print(f"no rig online{hint}")
         return 0
-    rows = [("RIG", "STATE", "PROFILE", "KIND", "HASH", "FAULTS")] + [_row(r) for r in rigs]
+    rows = [("RIG", "STATE", "PROFILE", "KIND", "HASH", "FAULTS")] + [
+        tuple(wire.printable(cell, 300) for cell in _row(r)) for r in rigs
+    ]
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
     for row in rows:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=False)) + "  " + row[-1])
+    for info in rigs:
+        for warning in info.warnings:
+            print(wire.printable(warning, 400))
     return 0
 
 
@@ -53,4 +63,5 @@ def _row(info: RigInfo) -> tuple[str, ...]:
 
 
 def _as_json(info: RigInfo) -> dict:
-    return {"rig": info.rig, "status": None if info.status is None else json.loads(info.status.to_bytes())}
+    status = None if info.status is None else json.loads(info.status.to_bytes())
+    return {"rig": info.rig, "status": status, "warnings": list(info.warnings)}

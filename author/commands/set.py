@@ -1,7 +1,9 @@
 """`shiftfeel set --rig ID NAME=VALUE...`: change values of a rig's active profile live.
 
 VALUE is in the parameter's SI unit (as in profile files); lists and choice names work too
-(`gate.layout=5+R`). Exit status as for `push`: 0 accepted, 2 invalid here, 3 rejected, 4 no answer.
+(`gate.layout=5+R`). The change is checked here against each rig's active profile as `shiftfeel validate`
+checks a profile (stability included), and again by the rig.
+Exit status as for `push`: 0 accepted, 2 invalid here, 3 rejected, 4 no answer.
 """
 
 from __future__ import annotations
@@ -9,7 +11,20 @@ from __future__ import annotations
 import argparse
 
 from author.rig_client import add_client_arguments, check_updates, client_from_args, parse_assignments, report_lines
-from profiles import wire
+from profiles import ProfileError, UserError, wire
+from profiles.stability import validate
+
+
+def check_against_active(client, rig: str, updates: dict[str, object], timeout_s: float) -> None:
+    """Validate the change on each addressed rig's active profile; raises `ProfileError` (exit 2) naming the rig
+    and the field. A rig that has no active profile or does not answer is left to refuse it itself."""
+    for rig_id, active in sorted(client.active_profiles(rig, timeout_s).items()):
+        if isinstance(active, UserError):
+            continue
+        try:
+            validate(active.with_values(updates, where="params"))
+        except ProfileError as e:
+            raise ProfileError([type(p)(f"{rig_id}: {p.field}", p.message) for p in e.problems]) from None
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
@@ -29,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     wire.encode_params(updates)
     wire.check_rig_id(args.rig, wildcard=True)
     with client_from_args(args) as client:
+        check_against_active(client, args.rig, updates, args.timeout)
         result = client.set_params(args.rig, updates, args.timeout)
         hint = client.unreachable_hint()
     for line in report_lines(result, args.timeout, hint):
