@@ -12,6 +12,7 @@ import importlib
 import sys
 import traceback
 from collections.abc import Sequence
+from typing import NoReturn
 
 from profiles.errors import UserError
 
@@ -34,8 +35,15 @@ COMMANDS: dict[str, str] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error form: one line `error: ...` naming the command, exit 2 (usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="shiftfeel", description="Design, fit and render manual gear shift feels.")
+    parser = _Parser(prog="shiftfeel", description="Design, fit and render manual gear shift feels.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module in COMMANDS.items():
@@ -54,12 +62,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         for line in str(e).splitlines() or [type(e).__name__]:
             print(f"error: {line}", file=sys.stderr)
-        return e.exit_code
+        return usage_exit_code(e)
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+
+
+def usage_exit_code(e: UserError) -> int:
+    """The exit status of a user error: 2 (usage) for an error that names an option first (`--seconds 20: ...`,
+    the project's form for a bad option value or combination), else the error's own `exit_code`."""
+    return 2 if e.exit_code == 1 and str(e).startswith("-") else e.exit_code
 
 
 if __name__ == "__main__":

@@ -45,7 +45,6 @@ def plot_shift(columns: dict[str, np.ndarray], path: str | Path, title: str, tar
     ax_force.plot(t_ms, columns["knob_force_N"], label="knob force", color="C3")
     if target is not None:
         ax_force.plot(target["time_s"] * 1e3, target["knob_force_N"], "--", color="k", label="target")
-        ax_force.legend(loc="best", fontsize=8)
     ax_force.set_ylabel("knob force [N]")
     ax_sleeve.plot(t_ms, columns["sleeve_position_m"] * 1e3, color="C2")
     ax_sleeve.set_ylabel("sleeve position [mm]")
@@ -53,6 +52,7 @@ def plot_shift(columns: dict[str, np.ndarray], path: str | Path, title: str, tar
     phase = columns.get("phase")
     if phase is not None:
         _shade_phases(ax_force, t_ms, phase)
+    ax_force.legend(loc="best", fontsize=8)
     ax_travel.plot(columns["knob_position_m"] * 1e3, columns["knob_force_N"], color="C3")
     if target is not None:
         ax_travel.plot(target["knob_position_m"] * 1e3, target["knob_force_N"], "--", color="k")
@@ -66,11 +66,18 @@ def plot_shift(columns: dict[str, np.ndarray], path: str | Path, title: str, tar
     plt.close(fig)
 
 
+SHADED = {4: ("C0", "blocking (synchronizing)"), 7: ("C1", "engagement (dog teeth)")}
+
+
 def _shade_phases(ax, t_ms, phase) -> None:
+    """Shade the blocking and engagement phases, each labelled once for the legend."""
     edges = np.flatnonzero(np.diff(phase) != 0) + 1
     starts = np.concatenate([[0], edges])
     ends = np.concatenate([edges, [len(phase) - 1]])
+    labelled = set()
     for s, e in zip(starts, ends, strict=True):
         p = int(phase[s])
-        if p in (4, 7):
-            ax.axvspan(t_ms[s], t_ms[e], color="C0" if p == 4 else "C1", alpha=0.12, lw=0)
+        if p in SHADED:
+            color, label = SHADED[p]
+            ax.axvspan(t_ms[s], t_ms[e], color=color, alpha=0.12, lw=0, label=None if p in labelled else label)
+            labelled.add(p)

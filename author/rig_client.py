@@ -25,12 +25,13 @@ from zenoh import ext
 
 from physics.params import Problem, check_value
 from physics.registry import MODEL_PARAMS
-from profiles import GEAR_NAMES, Profile, ProfileError, UserError, parse_shift, section_of, wire
+from profiles import GEAR_NAMES, Profile, ProfileError, UsageError, UserError, parse_shift, section_of, wire
 from profiles.model import SECTION_SETS
 
 Reply = wire.Ack | wire.Rejection
 RECORD_SUFFIXES = (".mf4", ".csv")
 MAX_RECORD_S = 3600.0
+RECORD_GRACE_S = 5.0  # wall-clock time beyond `--seconds` a recording waits for the rig's records
 """Longest recording (about 400 MB of records in memory at 1 kHz)."""
 
 
@@ -282,12 +283,19 @@ class RigClient:
 
         sub = self._session.declare_subscriber(self.keys(rig).telemetry, on_sample)
         try:
-            threading.Event().wait(seconds)  # the recording window itself, not a synchronisation
+            # until the records received span `seconds` of the rig's time (the first batch arrives some time
+            # after the subscription), bounded by the wall clock should the rig stall or stop
+            end = time.monotonic() + seconds + RECORD_GRACE_S
+            while time.monotonic() < end:
+                if chunks and chunks[-1]["time_s"][-1] - chunks[0]["time_s"][0] >= seconds:
+                    break
+                threading.Event().wait(0.02)  # batches arrive every few ms; poll what the callback appended
         finally:
             sub.undeclare()
         if not chunks:
             raise NoRigError(f"rig {rig} sent no telemetry in {seconds:g} s")
         received = np.concatenate(chunks)
+        received = received[received["time_s"] <= received["time_s"].min() + seconds + 1e-6]  # the window, s
         lost, duplicates = wire.count_lost(received["seq"])
         records = received[np.unique(received["seq"], return_index=True)[1]]
         write_telemetry(records, path, rig)
@@ -358,7 +366,7 @@ def parse_assignments(items: Iterable[str]) -> dict[str, object]:
     for item in items:
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
-            raise UserError(f"{item!r} is not NAME=VALUE (e.g. limits.max_force=150)")
+            raise UsageError(f"{item!r} is not NAME=VALUE (e.g. limits.max_force=150)")
         try:
             out[name.strip()] = json.loads(text, parse_constant=_reject_constant)
         except ValueError:

@@ -1,12 +1,14 @@
-"""`--set NAME=VALUE` parsing shared by the commands that edit a profile on the way."""
+"""Command-line arguments shared by the commands: `--set NAME=VALUE` edits, profile references, output paths."""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from pathlib import Path
 
+from physics.params import Problem
 from profiles import Profile
-from profiles.errors import UserError
+from profiles.errors import ProfileError, UsageError, UserError
 
 
 def parse_assignments(items: Sequence[str] | None, option: str = "--set") -> dict[str, object]:
@@ -18,7 +20,7 @@ def parse_assignments(items: Sequence[str] | None, option: str = "--set") -> dic
     for item in items or ():
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
-            raise UserError(f"{option} {item!r}: expected NAME=VALUE")
+            raise UsageError(f"{option} {item!r}: expected NAME=VALUE")
         text = text.strip()
         try:
             value = json.loads(text)
@@ -33,8 +35,36 @@ def apply_assignments(profile: Profile, items: Sequence[str] | None, option: str
     return profile.with_values(updates, option) if updates else profile
 
 
-def load_with_sets(ref: str, items: Sequence[str] | None) -> Profile:
-    """A profile by path or library name, with `--set` edits applied (validated like a file)."""
+def load_profile_arg(ref: str) -> Profile:
+    """A profile by path or library name; the problems of a file name the file (`bad.json: parameters.x: ...`)."""
     from profiles import resolve_profile
 
-    return apply_assignments(resolve_profile(ref), items)
+    try:
+        return resolve_profile(ref)
+    except ProfileError as e:
+        raise ProfileError(p if p.field.startswith(ref) else Problem(f"{ref}: {p.field}", p.message)
+                           for p in e.problems) from None  # fmt: skip
+
+
+def load_with_sets(ref: str, items: Sequence[str] | None) -> Profile:
+    """A profile by path or library name, with `--set` edits applied (validated like a file)."""
+    return apply_assignments(load_profile_arg(ref), items)
+
+
+def check_output_path(path: str, option: str, suffixes: Sequence[str] = ()) -> Path:
+    """`path` as a file the command can write: its folder exists and, with `suffixes`, it ends in one of them.
+
+    Checked before any work, so a typo in `--out` does not cost a simulation. Raises `UsageError`."""
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {path}: the file must end in {' or '.join(suffixes)}")
+    if p.is_dir():
+        raise UsageError(f"{option} {path}: is a folder; give a file name")
+    if not p.parent.is_dir():
+        raise UsageError(f"{option} {path}: no such directory {p.parent}")
+    return p
+
+
+def write_error(path: Path, option: str, e: OSError) -> UserError:
+    """An `OSError` while writing `path` as the user's error naming the option and the cause."""
+    return UserError(f"{option} {path}: cannot write ({e.strerror or e})")

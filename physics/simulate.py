@@ -71,7 +71,9 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
 
     from .gate_params import GATE_LAYOUTS, LAYOUT_NAMES
 
-    a, b = parse_shift(shift or profile.shift, "--shift")
+    field = "operating.shift" if shift is None else "--shift"
+    text = profile.shift if shift is None else shift
+    a, b = parse_shift(text, field)
     params = dict(profile.parameters)
     if overrides:
         params.update(overrides)
@@ -79,6 +81,7 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
     model = model_kind(profile.kind)
     layout = GATE_LAYOUTS[LAYOUT_NAMES[int(profile.gate["gate.layout"])]]
     home = int(profile.gate["gate.home_plane"])
+    _check_gears_in_gate(text, field, (a, b), layout)
     pitch = float(profile.gate["gate.plane_pitch"])
 
     def place(gear):
@@ -109,6 +112,18 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
         setup,
         float(profile.limits["limits.model_step"]),
     )
+
+
+def _check_gears_in_gate(text: str, field: str, gears: tuple[str, str], layout) -> None:
+    """A `ProfileError` naming `field` when a gear of the shift is not in the gate's layout."""
+    from physics.params import Problem
+    from profiles import ProfileError
+
+    present = {g for plane in layout for g in plane if g}
+    for gear in gears:
+        if gear != "N" and gear not in present:
+            have = " ".join(["N", *(g for g in GEAR_CODES if g in present)])
+            raise ProfileError([Problem(field, f"{text!r}: the gate has no gear {gear} (it has {have})")])
 
 
 def _setup_arrays(setup: ShiftSetup):

@@ -1,6 +1,7 @@
 """The contract between author and rig: the profile data model, files, validation and the stock library."""
 
 from .errors import ProfileError as ProfileError
+from .errors import UsageError as UsageError
 from .errors import UserError as UserError
 from .library import DEFAULT_PROFILE as DEFAULT_PROFILE
 from .library import library_names as library_names

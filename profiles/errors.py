@@ -16,6 +16,13 @@ class UserError(Exception):
     exit_code = 1
 
 
+class UsageError(UserError):
+    """A command line that cannot be run as given (a bad option value or combination): exit status 2, as
+    argparse's own usage errors. (The CLI also gives 2 to any `UserError` whose message names an option first.)"""
+
+    exit_code = 2
+
+
 class ProfileError(UserError, ValueError):
     """A profile (file, payload or edit) that cannot be accepted.
 

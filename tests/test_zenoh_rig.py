@@ -622,12 +622,12 @@ def test_cli_record(run_cli, rig, tmp_path):
     code, out, _ = run_cli("record", "--rig", RIG, "--seconds", "0.2", "--out", str(tmp_path / "r.csv"))
     assert code == 0 and out.startswith("recorded ") and out.rstrip().endswith("lost 0")
     code, _, err = run_cli("record", "--rig", RIG, "--seconds", "0.2", "--out", str(tmp_path / "r.txt"))
-    assert code == 1 and "must end in .mf4 or .csv" in err
+    assert code == 2 and "must end in .mf4 or .csv" in err
 
 
 def test_cli_bad_endpoint_is_one_line(monkeypatch, capsys):
     monkeypatch.setattr(cli, "COMMANDS", {"rigs": "author.commands.rigs"})
-    assert cli.main(["rigs", "--connect", "tcp/127.0.0.1:99999"]) == 1
+    assert cli.main(["rigs", "--connect", "tcp/127.0.0.1:99999"]) == 2
     assert capsys.readouterr().err == (
         "error: --connect 'tcp/127.0.0.1:99999': not an endpoint like "
         "tcp/192.168.1.20:7447 (port '99999' is not 1-65535)\n"

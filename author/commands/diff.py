@@ -24,15 +24,27 @@ def parameter_differences(a, b) -> list[dict[str, object]]:
     for name in [*ja, *(n for n in jb if n not in ja)]:
         x, y = ja.get(name, "-"), jb.get(name, "-")
         if x != y:
-            unit = next((p.param_set[name].unit for p in (a, b) if name in p.param_set), "")
+            unit = next((pset[name].unit for pset in _param_sets(a, b) if name in pset), "")
+            unit = "" if isinstance(x, str) or isinstance(y, str) else unit  # a choice has no unit
             rows.append({"name": name, "a": x, "b": y, "unit": unit})
     return rows
 
 
-def run(args: argparse.Namespace) -> int:
-    from profiles import resolve_profile
+def _param_sets(a, b):
+    """The parameter sets of both profiles' sections: their models', the gate's, operating's and limits'."""
+    from physics.gate_params import GATE_PARAMS
+    from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
 
-    a, b = resolve_profile(args.a), resolve_profile(args.b)
+    return (a.param_set, b.param_set, GATE_PARAMS, OPERATING_PARAMS, LIMITS_PARAMS)
+
+
+def run(args: argparse.Namespace) -> int:
+    from author.setargs import load_profile_arg
+    from profiles import UsageError
+
+    if args.no_metrics and args.shift is not None:
+        raise UsageError("--shift picks the shift simulated for the metrics: leave it out with --no-metrics")
+    a, b = load_profile_arg(args.a), load_profile_arg(args.b)
     result: dict[str, object] = {
         "a": a.id,
         "b": b.id,
@@ -42,10 +54,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_metrics:
         from physics.simulate import default_maneuver, sim_input, simulate
 
-        metrics = []
+        metrics, shifts = [], []
         for p in (a, b):
             sim = sim_input(p, args.shift)
+            shifts.append(sim.setup.name)
             metrics.append(simulate(sim, default_maneuver(sim, "robot"), 1.0, record=False).metrics)
+        result["shifts"] = shifts
+        result["maneuver"] = "robot"
         result["metrics"] = [
             {"name": k, "a": metrics[0][k], "b": metrics[1][k], "delta": metrics[1][k] - metrics[0][k]}
             for k in metrics[0]
@@ -54,16 +69,20 @@ def run(args: argparse.Namespace) -> int:
         json.dump(result, sys.stdout)
         print()
         return 0
-    from author.commands.simulate import DISPLAY
+    from author.commands.simulate import DISPLAY, format_value
 
     print(f"{'parameter':<34} {a.id:>22} {b.id:>22}")
     for r in result["parameters"]:
         print(f"{r['name']:<34} {_fmt(r['a']):>22} {_fmt(r['b']):>22} {r['unit']}")
     if "metrics" in result:
-        print(f"\n{'metric':<34} {a.id:>22} {b.id:>22} {'b - a':>12}")
+        sa, sb = result["shifts"]
+        shift = f"shift {sa}" if sa == sb else f"shifts {sa} ({a.id}) and {sb} ({b.id})"
+        print(f"\nmetrics of one simulated {shift}, robot manoeuvre, 1 s:")
+        print(f"{'metric':<34} {a.id:>22} {b.id:>22} {'b - a':>12}")
         for m in result["metrics"]:
             label, unit, scale = DISPLAY.get(m["name"], (m["name"], "", 1.0))
-            print(f"{label:<34} {m['a'] * scale:>22.3f} {m['b'] * scale:>22.3f} {m['delta'] * scale:>12.3f} {unit}")
+            va, vb, vd = (format_value(m["name"], m[k] * scale) for k in ("a", "b", "delta"))
+            print(f"{label:<34} {va:>22} {vb:>22} {vd:>12} {unit}".rstrip())
     return 0
 
 

@@ -39,7 +39,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a value of the start profile first")
     p.add_argument("--shift", help="shift A-B simulated for every target (default: the start profile's)")
     p.add_argument("--maneuver", help=FIT_MANEUVER_HELP)
-    p.add_argument("--push-force", type=float, default=80.0, metavar="N", help="knob force of --maneuver force, N")
+    p.add_argument("--push-force", type=float, metavar="N", help="knob force of --maneuver force, N (default 80)")
     p.add_argument("--phases", type=int, metavar="N", help="average the loss over N initial tooth phases (vmapped)")
     p.add_argument("--weights", metavar="W,W...", help="weight of each target in the joint loss (default 1 each)")
     p.add_argument(
@@ -96,8 +96,9 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError(f"--huber {args.huber}: the threshold must be a positive force in N")
     if not args.max_step > 0:
         raise UserError(f"--max-step {args.max_step}: must be a positive number")
-    if not args.push_force > 0:
-        raise UserError(f"--push-force {args.push_force}: must be a positive number of newtons")
+    from author.commands.simulate import push_force_arg
+
+    args.push_force = push_force_arg(args.maneuver, args.push_force)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from profiles.errors import UserError
+from profiles.errors import UsageError
 
 
 def add_parser(sub, name: str) -> None:
@@ -19,21 +18,22 @@ def add_parser(sub, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from profiles import resolve_profile
+    from author.setargs import check_output_path, load_profile_arg, write_error
 
-    source = resolve_profile(args.source)
-    if source.kind != args.kind:
-        raise UserError(f"--from {args.source}: is a {source.kind} profile, not {args.kind}")
-    out = Path(args.out)
-    if out.suffix != ".json":
-        raise UserError(f"-o {args.out}: a profile file ends in .json")
+    out = check_output_path(args.out, "-o", (".json",))
     if out.exists() and not args.force:
-        raise UserError(f"-o {args.out}: exists (use --force to overwrite)")
+        raise UsageError(f"-o {args.out}: exists (use --force to overwrite)")
+    source = load_profile_arg(args.source)
+    if source.kind != args.kind:
+        raise UsageError(f"--from {args.source}: is a {source.kind} profile, not {args.kind}")
     new_id = args.id or out.stem.lower()
     profile = source.renamed(new_id, args.name or f"{source.name} (copy)", source.description)
     from profiles import parse_profile
 
     parse_profile(profile.to_dict())  # the id and name are checked like any file
-    out.write_text(profile.to_json())
+    try:
+        out.write_text(profile.to_json())
+    except OSError as e:
+        raise write_error(out, "-o", e) from None
     print(f"wrote {out} ({profile.kind}, from {source.id}, hash {profile.content_hash[:12]})")
     return 0

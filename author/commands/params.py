@@ -15,7 +15,8 @@ def add_parser(sub, name: str) -> None:
 
 
 def parameter_rows(profile) -> list[dict[str, object]]:
-    """One row per parameter of every section: name, value, unit, min, max, doc."""
+    """One row per parameter of every section: name, value, unit, min and max (None for a choice), choices
+    (None for a number), doc, fittable."""
     from physics.gate_params import GATE_PARAMS
     from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
 
@@ -33,8 +34,9 @@ def parameter_rows(profile) -> list[dict[str, object]]:
                     "name": spec.name,
                     "value": shown[spec.name],
                     "unit": spec.unit,
-                    "min": spec.lower,
-                    "max": spec.upper,
+                    "min": None if spec.choices else spec.lower,
+                    "max": None if spec.choices else spec.upper,
+                    "choices": list(spec.choices) if spec.choices else None,
                     "doc": spec.doc,
                     "fittable": spec.fittable,
                 }
@@ -59,5 +61,6 @@ def run(args: argparse.Namespace) -> int:
             if isinstance(value, list)
             else (value if isinstance(value, str) else f"{value:g}")
         )
-        print(f"{r['name']:<{width}}  {text:>14} {r['unit']:<9} [{r['min']:g}, {r['max']:g}]  {r['doc']}")
+        allowed = f"one of {', '.join(r['choices'])}" if r["choices"] else f"[{r['min']:g}, {r['max']:g}]"
+        print(f"{r['name']:<{width}}  {text:>14} {r['unit']:<9} {allowed}  {r['doc']}")
     return 0

@@ -19,7 +19,7 @@ import sys
 
 from profiles.errors import UserError
 
-from .simulate import MANEUVER_HELP, build_maneuver
+from .simulate import MANEUVER_HELP, build_maneuver, push_force_arg
 
 SHOW_TOP = 8
 
@@ -50,7 +50,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of --monte-carlo (default 0)")
     p.add_argument("--shift", help="shift A-B (default: the profile's)")
     p.add_argument("--maneuver", default="robot", help=MANEUVER_HELP)
-    p.add_argument("--push-force", type=float, default=80.0, metavar="N", help="knob force of --maneuver force, N")
+    p.add_argument("--push-force", type=float, metavar="N", help="knob force of --maneuver force, N (default 80)")
     p.add_argument("--duration", type=float, default=0.7, metavar="S", help="simulated time per shift (default 0.7)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a value first (repeatable)")
     p.add_argument("--out", metavar="FILE.csv", help="write every row (sensitivity) or run (Monte Carlo, sweep)")
@@ -76,6 +76,7 @@ def _clean(v):
 
 
 def run(args: argparse.Namespace) -> int:
+    args.push_force = push_force_arg(args.maneuver, args.push_force)
     if not 0 < args.duration <= 10:
         raise UserError(f"--duration {args.duration}: must be in (0, 10] s")
     if args.tolerance and args.monte_carlo is None:

@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ProfileError(problems)
         except ProfileError as e:
             for problem in e.problems:
-                print(f"{ref}: {problem}")
+                print(problem if problem.field.startswith(ref) else f"{ref}: {problem}")
             status = 2
             continue
         print(f"{ref}: valid ({profile.kind}, hash {profile.content_hash[:12]})")
