@@ -14,17 +14,23 @@ ticks the loop ran (`model_ticks`), and the replay runs exactly as many, the sam
 
 **Metrics compared** (per synchronization, then averaged over the synchronizations of a profile's turn).
 A position-driven replay reproduces the motion, so metrics of the motion itself (shift time, travel) would
-agree trivially; what the model predicts is the force the hand needs along that motion, so the comparison
-uses the force metrics of the blocking phase (phase 4 of both kinds, definitions of `physics.metrics`):
+agree trivially and are left out; what the model predicts is the force the hand needs along that motion, so
+the comparison uses the force metrics of the blocking phase (phase 4 of both kinds, definitions of
+`physics.metrics`):
 
 - `sync_impulse_Ns`: integral of the knob force towards the target gear over the blocking phase;
 - `sync_time_s`: duration of the blocking phase;
-- `mean_sync_force_N`: their ratio, the force the hand holds against the blocker.
+- `mean_sync_force_N`: their ratio, the force the hand holds against the blocker;
+- `peak_sync_force_N`: the largest force while blocking.
 
-`peak_sync_force_N` (largest force while blocking) is reported but not compared: the model's peak is the
-impact of the chamfers at the start of blocking, a spike of a few ms whose impulse the model preserves but
-which the lever's mass and the drive's force bandwidth filter, so the load cell does not see its height
-(with the scripted hand the measured peak is about the hand's force limit).
+**The drive's force bandwidth.** The load cell measures the hand, and the drive's force loop sees it through
+the load cell, read once per feedback period (1 ms) and held, and acts through the motor's first-order
+bandwidth (`runtime.virtual_actuator.AxisPlant.bandwidth_Hz`). The model's knob force, sampled at the ticks,
+has at the chamfer impact a spike of one or two ticks (the mechanism's force at a tick against an inertia
+term estimated from 1 ms velocity samples) that the lever never transmits to the hand. The offline force is
+therefore passed through the same loop before any metric is taken (`drive_force_filter`: first order, the
+hold's mean delay of half a period plus the motor's time constant; unit gain, so a window's impulse changes
+only by the force it delays across the window's ends).
 
 The rig's force is its load cell (the hand's force on the knob, `load_x_N`); the model's is its knob force:
 the mechanism's force at each recorded state plus the knob's mass (which the drive renders) times the recorded
@@ -46,8 +52,10 @@ import numpy as np
 
 from profiles import Profile
 
-COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N")
-REPORTED_METRICS = (*COMPARED_METRICS, "peak_sync_force_N")
+COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N", "peak_sync_force_N")
+REPORTED_METRICS = COMPARED_METRICS
+LEFT_OUT = "shift time and knob travel: the replay reproduces the recorded motion, so they agree by construction"
+LOAD_CELL_PERIOD_S = 1e-3  # the virtual drive reads the load cell once per 1 ms chunk and holds it
 BLOCKING_PHASE = 4
 SETTLE_S = 0.25  # the rig's default crossfade (0.2 s) and a margin
 MIN_SYNC_S = 0.02
@@ -68,14 +76,41 @@ class Replay:
     phase: np.ndarray
 
 
-def replay(renderer, profile: Profile, records: np.ndarray) -> Replay:
+def replay(renderer, profile: Profile, records: np.ndarray, bandwidth_Hz: float | None = None) -> Replay:
     """Run `renderer` (a `physics.render.Renderer` of the profile's kind) on the recorded lever (`replay_ticks`)
-    and add the knob's inertia: the knob mass the drive renders times the recorded acceleration."""
+    and add the knob's inertia: the knob mass the drive renders times the recorded acceleration; then pass the
+    knob force through the drive's force loop (`drive_force_filter`; `bandwidth_Hz` None: the virtual drive's)."""
     packed = renderer.pack(profile)
     lever = np.column_stack([records["x_m"], records["y_m"], records["vx_m_s"], records["vy_m_s"]])
     force, phase = replay_ticks(renderer, packed, lever, records["model_ticks"])
     acceleration = np.gradient(records["vx_m_s"], records["time_s"]) if len(records) > 1 else np.zeros(1)
-    return Replay(force + renderer.knob_mass(packed) * acceleration, phase)
+    knob = force + renderer.knob_mass(packed) * acceleration
+    bandwidth = virtual_drive_bandwidth_Hz() if bandwidth_Hz is None else bandwidth_Hz
+    return Replay(drive_force_filter(knob, records["time_s"], bandwidth), phase)
+
+
+def virtual_drive_bandwidth_Hz() -> float:
+    """The force bandwidth of the virtual drive the demo runs (`AxisPlant.bandwidth_Hz`, Hz)."""
+    from runtime.virtual_actuator import AxisPlant  # the demo's drive model; a data class, no process started
+
+    return float(AxisPlant().bandwidth_Hz)
+
+
+def drive_force_filter(force: np.ndarray, t: np.ndarray, bandwidth_Hz: float,
+                       hold_s: float = LOAD_CELL_PERIOD_S) -> np.ndarray:  # fmt: skip
+    """(n,) force (N) at times `t` (s) as the drive's force loop passes it: first order with the time constant
+    of the motor's bandwidth plus the mean delay of the load cell's sample-and-hold (`hold_s` / 2); exact for
+    any step (the discrete first order of each interval), unit gain, so an impulse is kept."""
+    tau = 1.0 / (2.0 * np.pi * bandwidth_Hz) + 0.5 * hold_s
+    out = np.empty(len(force))
+    if not len(force):
+        return out
+    y = float(force[0])
+    dt = np.diff(t, prepend=t[0])
+    for k in range(len(force)):
+        y += (1.0 - np.exp(-dt[k] / tau)) * (float(force[k]) - y)
+        out[k] = y
+    return out
 
 
 def replay_ticks(renderer, packed: np.ndarray, lever: np.ndarray, model_ticks: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -157,6 +192,15 @@ def mean_metrics(episodes: list[dict[str, float]]) -> dict[str, float | None]:
     return out
 
 
+def rel_errors(rig: dict[str, float | None], offline: dict[str, float | None]) -> dict[str, float | None]:
+    """|rig - offline| / |offline| of every reported metric (None where a side has none or offline is 0)."""
+    out: dict[str, float | None] = {}
+    for k in REPORTED_METRICS:
+        a, b = rig.get(k), offline.get(k)
+        out[k] = None if a is None or b is None or b == 0.0 else round(abs(a - b) / abs(b), 5)
+    return out
+
+
 def max_rel_error(rig: dict[str, float | None], offline: dict[str, float | None]) -> float | None:
     """Largest |rig - offline| / |offline| over `COMPARED_METRICS` (None when a side had no synchronization)."""
     errors = []
@@ -183,9 +227,27 @@ def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object
     rig_m = mean_metrics([a for a, _ in pairs])
     off_m = mean_metrics([b for _, b in pairs])
     err = max_rel_error(rig_m, off_m)
-    return {"rig_metrics": _rounded(rig_m), "offline_metrics": _rounded(off_m),
+    return {"rig_metrics": _rounded(rig_m), "offline_metrics": _rounded(off_m), "rel_error": rel_errors(rig_m, off_m),
             "unpaired": {"rig": len(on_rig) - len(pairs), "offline": len(offline) - len(pairs)},
             "max_rel_error": None if err is None else round(err, 5)}  # fmt: skip
+
+
+def explanation(bandwidth_Hz: float | None = None) -> dict[str, object]:
+    """What the two sides of the comparison are and which metrics its error covers: `text` (lines) and fields."""
+    bandwidth = virtual_drive_bandwidth_Hz() if bandwidth_Hz is None else bandwidth_Hz
+    tau_ms = 1e3 * (1.0 / (2.0 * np.pi * bandwidth) + 0.5 * LOAD_CELL_PERIOD_S)
+    text = [
+        "rig:        the load cell (the scripted hand's force on the knob) during the hand's shifts, per",
+        "            synchronization (the blocking phase, from the rig's own phase signal)",
+        "offline:    the same model run on the knob motion the rig recorded, tick by tick, its knob force",
+        f"            passed through the drive's force loop (motor {bandwidth:g} Hz, load cell held 1 ms: first",
+        f"            order, {tau_ms:.2f} ms) as the load cell sees it",
+        "difference: |rig - offline| / offline per metric; the largest of the four is the profile's figure",
+        f"left out:   {LEFT_OUT}",
+    ]
+    return {"rig": "load cell during the scripted hand's shifts", "offline": "model on the recorded knob motion, "
+            "through the drive's force loop", "compared": list(COMPARED_METRICS), "left_out": LEFT_OUT,
+            "drive_bandwidth_Hz": bandwidth, "drive_filter_tau_s": round(tau_ms * 1e-3, 6), "text": text}  # fmt: skip
 
 
 def _rounded(m: dict[str, float | None]) -> dict[str, float | None]:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from author.demo_compare import blocking_metrics, max_rel_error, mean_metrics, pair
+from author.demo_compare import blocking_metrics, drive_force_filter, explanation, max_rel_error, mean_metrics, pair
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,9 +32,13 @@ def test_demo_feels_four_profiles_and_matches_the_model():
     assert len(set(names)) >= 4, names
     assert all(p["acknowledged"] for p in summary["profiles"]), summary["profiles"]
     print({p["name"]: (p["max_rel_error"], p["unpaired"]) for p in summary["profiles"]})
+    assert "peak_sync_force_N" in summary["comparison"]["compared"]
     for p in summary["profiles"]:
         assert p["rig_metrics"]["syncs"] >= 1, p
-        assert p["max_rel_error"] is not None and p["max_rel_error"] < 0.10, p
+        assert p["max_rel_error"] is not None and p["max_rel_error"] < 0.10, p  # the peak within 10 % too
+    # the stages came as they happened, on stderr under --json
+    assert "the rig is RUNNING" in proc.stderr and "acknowledged in" in proc.stderr
+    assert summary["startup"]["first_ack_s"] >= summary["startup"]["rig_running_s"] > 0
 
 
 def test_blocking_metrics_of_a_known_trace():
@@ -53,10 +57,30 @@ def test_blocking_metrics_of_a_known_trace():
 
 
 def test_relative_error_and_missing_synchronizations():
-    a = {"sync_impulse_Ns": 5.0, "sync_time_s": 0.1, "mean_sync_force_N": 50.0}
-    b = {"sync_impulse_Ns": 5.5, "sync_time_s": 0.1, "mean_sync_force_N": 50.0}
+    a = {"sync_impulse_Ns": 5.0, "sync_time_s": 0.1, "mean_sync_force_N": 50.0, "peak_sync_force_N": 60.0}
+    b = {"sync_impulse_Ns": 5.5, "sync_time_s": 0.1, "mean_sync_force_N": 50.0, "peak_sync_force_N": 60.0}
     assert max_rel_error(a, b) == pytest.approx(0.5 / 5.5)
+    assert max_rel_error(a, {**b, "sync_impulse_Ns": 5.0, "peak_sync_force_N": 80.0}) == pytest.approx(0.25)
     assert max_rel_error(mean_metrics([]), b) is None
+
+
+def test_drive_force_filter_is_the_first_order_loop_and_keeps_the_impulse():
+    t = np.arange(200) * 1e-3
+    tau = 1 / (2 * np.pi * 1000.0) + 0.5e-3
+    step = drive_force_filter(np.where(t >= 0.05, 10.0, 0.0), t, 1000.0)
+    k = 50 + 3  # the fourth update after the step
+    assert step[k] == pytest.approx(10.0 * (1 - np.exp(-4e-3 / tau)))
+    spike = np.zeros(200)
+    spike[100] = 100.0  # one tick of 100 N: the chamfer impact's sampled spike
+    out = drive_force_filter(spike, t, 1000.0)
+    assert out.max() < 80.0 and np.sum(out) == pytest.approx(np.sum(spike), rel=1e-6)
+
+
+def test_the_comparison_says_what_each_side_is_and_what_it_leaves_out():
+    e = explanation(1000.0)
+    assert "peak_sync_force_N" in e["compared"] and "load cell" in e["rig"] and "shift time" in e["left_out"]
+    assert e["drive_filter_tau_s"] == pytest.approx(1 / (2 * np.pi * 1000.0) + 0.5e-3, abs=1e-6)
+    assert any("left out" in line for line in e["text"])
 
 
 def test_short_blocking_touches_are_not_synchronizations_and_pairs_need_overlap():
@@ -78,7 +102,7 @@ def test_short_blocking_touches_are_not_synchronizations_and_pairs_need_overlap(
 def test_too_few_seconds_for_the_profiles_is_a_user_error_before_anything_starts():
     proc = subprocess.run([sys.executable, "-m", "author.cli", "demo", "--seconds", "20"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert proc.returncode == 1
+    assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "error: --seconds 20: 4 profiles need at least 27 s (3 s each and 15 s for the replay and the rig's stop)"
     ]

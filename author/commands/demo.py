@@ -1,20 +1,27 @@
 """`shiftfeel demo`: a virtual rig, library profiles felt in turn over Zenoh, rig metrics against the model.
 
-It starts the edge runtime as its own process (`shiftfeel rig --virtual`, with the scripted driver hand shifting
-N-1-N-2-... and a Zenoh side listening on a free port on 127.0.0.1), then, as an author over Zenoh only, pushes
-the profiles one after the other (an A/B presentation; each push waits until the knob is in neutral), records
-the rig's telemetry during each turn, and prints per profile the synchronization metrics measured on the rig
-(load cell) next to the offline prediction (the same model run on the recorded knob motion,
-`author.demo_compare`). Each push is timed for the moment the knob arrives in neutral, so the rig's crossfade is
-over before the next shift begins. Each turn takes its share of the time left and, where the rig has not
-completed a synchronization in it by then (a heavy knob, a slow hand on a loaded machine), goes on until it has,
-as long as every later turn keeps `MIN_TURN_S`. Kinds should alternate (physical, behavioural, ...): a profile
-of another kind starts the model from its initial state, which makes the replay like for like.
+It starts the edge runtime as its own process (`shiftfeel rig --virtual`: the 1 kHz loop, a virtual actuator
+on a CAN hub, a scripted driver hand shifting N-1-N-2-..., and a Zenoh side listening on a free port on
+127.0.0.1), then, as an author over Zenoh only, pushes the profiles one after the other (an A/B
+presentation; each push waits until the knob has just arrived in neutral, so the rig's crossfade is over
+before the next shift), records the rig's telemetry during each turn, and prints per profile the
+synchronization metrics of both sides:
 
-`--seconds N` is the time of the presentation, from the moment the rig runs and the offline renderers are
-compiled (the start-up before it took 10-50 s on two cores and is bounded by its own timeout); `--json`
-prints `{"profiles": [{"name", "rig_metrics", "offline_metrics", "max_rel_error"}], "faults", "ticks"}`.
-Exit status: 0, 3 when the rig faulted or a profile was not acknowledged, 1 or 2 for bad input.
+- rig: the load cell (the scripted hand's force on the knob) during the hand's shifts;
+- offline: the same JAX model run on the knob motion the rig recorded, its knob force passed through the
+  drive's force bandwidth (the virtual drive's first-order force loop) as the load cell sees it.
+
+While it starts it prints each stage as it happens. The rig runs exactly as long as the demo needs it:
+the demo ends it (SIGTERM; the rig stops cleanly and reports its summary). Each turn takes its share of the
+time; where the rig has not completed a synchronization by then (a heavy knob, a slow hand on a loaded
+machine) it goes on until it has, as long as every later turn keeps its minimum turn time. Kinds
+alternate (physical, behavioural, ...): a profile of another kind starts the model from its initial state,
+which makes the replay like for like.
+
+--seconds N is the time of the presentation, from the moment the rig runs (the start-up before it is
+bounded by its own timeout); --json prints the summary as JSON (the stages then go to stderr).
+Exit status: 0; 3 when the rig faulted or a profile was not acknowledged (one line names it); 1 or 2 for
+bad input.
 """
 
 from __future__ import annotations
@@ -36,8 +43,11 @@ from pathlib import Path
 DEFAULT_PROFILES = ("fwd-midsize", "crisp-sport", "rwd-sports", "soft-comfort")
 WARM_UP_PROFILE = "presentation-demo"  # the rig starts on it; the first demo profile is of the other kind
 DEFAULT_SECONDS = 60.0
-RIG_START_TIMEOUT_S = 120.0
+RIG_START_TIMEOUT_S = 180.0  # a cold start on a loaded 2-core machine took up to 90 s
+RIG_LIFETIME_S = 900.0  # the scripted hand's sequence lasts this long past the presentation: the rig ends by
+# itself (the hand has finished) should this process die without stopping it
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
+QUIET_S = 4.0  # longest time the start-up goes without a line of output
 OFFLINE_RESERVE_S = 15.0  # the replay of every turn and the rig's shutdown
 NEUTRAL_M = 0.002
 NEUTRAL_HOLD_RECORDS = 20  # the knob in neutral for 20 ms: it has arrived
@@ -50,7 +60,7 @@ TELEMETRY_PERIOD_S = 1e-3
 
 
 class DemoError(Exception):
-    """Raised inside the demo; turned into a `UserError` with the rig's last words."""
+    """Raised inside the demo; turned into a one-line `UserError` naming the fault."""
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
@@ -61,12 +71,13 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, metavar="N",
-                   help=f"time of the presentation after the rig's start-up, s (default {DEFAULT_SECONDS:g})")  # fmt: skip
+                   help=f"time of the presentation once the rig runs, s (default {DEFAULT_SECONDS:g})")  # fmt: skip
     p.add_argument("--profiles", default=",".join(DEFAULT_PROFILES), metavar="A,B,...",
                    help=f"library names or files, in order (default {','.join(DEFAULT_PROFILES)})")  # fmt: skip
     p.add_argument("--rig-id", default="demo", metavar="ID", help="id of the demo rig (default demo)")
     p.add_argument("--port", type=int, metavar="P", help="Zenoh port on 127.0.0.1 (default: a free one)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON (the stages go to stderr)")
+    p.add_argument("--telemetry", metavar="FILE", help="also write the telemetry the demo received (.mf4 or .csv)")
 
 
 def _free_port() -> int:
@@ -84,23 +95,25 @@ def _driver_sequence(seconds: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from profiles import UserError, resolve_profile, wire
+    from author.setargs import check_output_path, load_profile_arg
+    from profiles import UsageError, UserError, wire
 
     if not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise UserError(f"--seconds {args.seconds}: must be a positive number of seconds")
+        raise UsageError(f"--seconds {args.seconds:g}: must be a positive number of seconds")
     wire.check_rig_id(args.rig_id)
     names = [n.strip() for n in args.profiles.split(",") if n.strip()]
     if not names:
-        raise UserError("--profiles: give at least one profile, like fwd-midsize,crisp-sport")
-    profiles = [resolve_profile(n) for n in names]
+        raise UsageError("--profiles: give at least one profile, like fwd-midsize,crisp-sport")
+    profiles = [load_profile_arg(n) for n in names]
     need = OFFLINE_RESERVE_S + MIN_TURN_S * len(profiles)
     if args.seconds < need:
-        raise UserError(f"--seconds {args.seconds:g}: {len(profiles)} profiles need at least {need:g} s "
-                        f"({MIN_TURN_S:g} s each and {OFFLINE_RESERVE_S:g} s for the replay and the rig's stop)")  # fmt: skip
+        raise UsageError(f"--seconds {args.seconds:g}: {len(profiles)} profiles need at least {need:g} s "
+                         f"({MIN_TURN_S:g} s each and {OFFLINE_RESERVE_S:g} s for the replay and the rig's stop)")  # fmt: skip
     if args.port is not None and not 1 <= args.port <= 65535:
-        raise UserError(f"--port {args.port}: must be 1-65535")
+        raise UsageError(f"--port {args.port}: must be 1-65535")
+    telemetry = check_output_path(args.telemetry, "--telemetry", (".mf4", ".csv")) if args.telemetry else None
     port = args.port or _free_port()
-    demo = _Demo(args, profiles, port)
+    demo = _Demo(args, profiles, port, sys.stderr if args.json else sys.stdout)
 
     def on_term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt  # the same clean-up as Ctrl-C
@@ -109,41 +122,62 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = demo.run()
     except DemoError as e:
-        raise UserError(f"demo: {e}{demo.rig_tail()}") from None
+        raise UserError(f"demo: {e}{demo.rig_cause()}") from None
     finally:
         demo.close()
         signal.signal(signal.SIGTERM, old)
+    if telemetry is not None:
+        from author.rig_client import write_telemetry
+
+        write_telemetry(demo.records, telemetry, args.rig_id)
+        demo.stage(f"wrote the telemetry to {telemetry} ({len(demo.records)} records)")
     if args.json:
         print(json.dumps(summary))
     else:
         print(_text(summary))
-    ok = summary["faults"] == 0 and all(p["acknowledged"] for p in summary["profiles"])
-    return 0 if ok else 3
+    if summary["faults"]:
+        print(f"error: demo: the rig faulted: {summary['fault'] or 'see its transitions'}", file=sys.stderr)
+        return 3
+    return 0
 
 
 class _Demo:
-    def __init__(self, args: argparse.Namespace, profiles: list, port: int):
+    def __init__(self, args: argparse.Namespace, profiles: list, port: int, out):
         self.args = args
         self.profiles = profiles
         self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.out = out  # where the stages go: stdout, or stderr under --json
+        self.t0 = time.monotonic()
         self.deadline = math.inf  # the end of the presentation, set once the rig runs (`run`)
+        self.startup: dict[str, float] = {}  # seconds from the demo's start: rig_running, first_ack
         self.proc: subprocess.Popen | None = None
         self.session = None
         self.client = None
         self.sub = None
         self.chunks: list = []
+        self.records = None
+        self.lost = 0
         self.lock = threading.Lock()
         self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 (the rig's output; closed with the process)
         self._stdout = tempfile.TemporaryFile()  # noqa: SIM115
+        self._stderr_read = 0
         self.rig_summary: dict | None = None
+        self.renderers: dict = {}
+        self._compiling: threading.Thread | None = None
+        self._compile_error: BaseException | None = None
+
+    def stage(self, text: str) -> None:
+        """One line of progress, with the seconds since the demo started."""
+        print(f"[{time.monotonic() - self.t0:6.1f} s] {text}", file=self.out, flush=True)
 
     # ------------------------------------------------------------------ processes
 
     def _start_rig(self) -> None:
-        bound = RIG_START_TIMEOUT_S + self.args.seconds  # the rig's own stop, should this process not stop it
-        cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", _driver_sequence(bound),
+        # no --duration: the demo ends the rig (SIGTERM in `close`); the hand's sequence bounds an orphaned rig
+        steps = _driver_sequence(RIG_START_TIMEOUT_S + self.args.seconds + RIG_LIFETIME_S)
+        cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", steps,
                "--profile", WARM_UP_PROFILE, "--rig-id", self.args.rig_id, "--listen", self.endpoint,
-               "--driver-force", f"{DRIVER_FORCE_N:g}", "--duration", f"{bound:g}", "--json"]  # fmt: skip
+               "--driver-force", f"{DRIVER_FORCE_N:g}", "--json"]  # fmt: skip
         root = Path(__file__).resolve().parents[2]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
         self.proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=self._stdout, stderr=self._stderr,
@@ -177,11 +211,20 @@ class _Demo:
                     return d
         return None
 
-    def rig_tail(self) -> str:
+    def _rig_lines(self) -> list[str]:
+        """The rig's log lines written since the last call."""
+        self._stderr.seek(self._stderr_read)
+        data = self._stderr.read()
+        cut = data.rfind(b"\n") + 1
+        self._stderr_read += cut
+        return [ln for ln in data[:cut].decode(errors="replace").splitlines() if ln.strip()]
+
+    def rig_cause(self) -> str:
+        """The rig's own last error or fault line, appended to the demo's one-line error ('' when none)."""
         self._stderr.seek(0)
         lines = [ln for ln in self._stderr.read().decode(errors="replace").splitlines() if ln.strip()]
-        tail = [ln for ln in lines if ln.startswith(("error", "ERROR", "WARNING")) or "rig state" in ln][-4:]
-        return "".join(f"\n  rig: {ln}" for ln in tail)
+        causes = [ln for ln in lines if ln.startswith(("error", "ERROR")) or "FAULT" in ln]
+        return f" (the rig: {causes[-1].strip()})" if causes else ""
 
     def _left(self) -> float:
         return self.deadline - time.monotonic()
@@ -196,54 +239,81 @@ class _Demo:
         from author.rig_client import RigClient
         from profiles import wire
 
+        self.stage(f"starting the rig: the 1 kHz loop, a virtual actuator with a scripted hand, Zenoh on "
+                   f"{self.endpoint}")  # fmt: skip
         self._start_rig()
         cfg = wire.zenoh_config(connect=[self.endpoint])
         self.session = wire.open_session(cfg)
         self.client = RigClient(self.session, wire.DEFAULT_PREFIX, endpoints=[self.endpoint])
         self.sub = self.session.declare_subscriber(wire.Keys(self.args.rig_id).telemetry, self._on_telemetry)
         self._wait_running()
-        renderers = self._compile_renderers()  # after the rig's: no race for the CPU, and its compilations cached
+        self.startup["rig_running_s"] = round(time.monotonic() - self.t0, 3)
         self.deadline = time.monotonic() + self.args.seconds
+        self._compiling = threading.Thread(target=self._compile_renderers, name="demo-compile", daemon=True)
+        self._compiling.start()  # the replay's renderers, while the rig presents (the rig's compile is cached)
         turn_s = (self._left() - OFFLINE_RESERVE_S) / len(self.profiles)  # at least MIN_TURN_S: checked in run()
         end = time.monotonic() + len(self.profiles) * turn_s
         turns = []
         for i, profile in enumerate(self.profiles):
-            self._wait_neutral()
+            self._wait_neutral(first=i == 0)
             first_chunk = len(self.chunks)
             sent = time.perf_counter()
             result = self.client.push(profile, self.args.rig_id, timeout_s=2.0)
             ack = next((r for r in result.replies if r.rig == self.args.rig_id), None)
-            acknowledged = ack is not None and ack.ok
-            if not acknowledged:
+            if ack is None or not ack.ok:
                 raise DemoError(f"{profile.id}: {ack if ack is not None else 'no answer from the rig'}")
-            turns.append((profile, sent, time.perf_counter() - sent))
+            ack_s = time.perf_counter() - sent
+            if i == 0:
+                self.startup["first_ack_s"] = round(time.monotonic() - self.t0, 3)
+            turns.append((profile, sent, ack_s))
+            self.stage(f"pushed {profile.id} ({profile.kind}): acknowledged in {ack_s * 1e3:.0f} ms; the hand shifts")
             later = len(self.profiles) - 1 - i
             self._wait_until(time.monotonic() + (end - time.monotonic()) / (later + 1))
             self._wait_synchronization(profile.kind, first_chunk, end - later * MIN_TURN_S)
+        self.stage("stopping the rig")
         self.close()
-        records = self._records()
-        return self._summary(turns, records, renderers)
+        self.records = self._records()
+        self._compiling.join()
+        if self._compile_error is not None:
+            raise DemoError(f"compiling the offline renderers: {self._compile_error}")
+        self.stage(f"replaying the recorded knob motion ({len(self.records)} ticks) through the model")
+        return self._summary(turns, self.records, self.renderers)
 
-    def _compile_renderers(self) -> dict:
-        from physics.render import Renderer
+    def _compile_renderers(self) -> None:
+        try:
+            from physics.render import Renderer
 
-        out = {}
-        for p in self.profiles:
-            if p.kind not in out:
-                r = out[p.kind] = Renderer(p.kind, TELEMETRY_PERIOD_S)
-                r.warm_up(p)
-        return out
+            t = time.monotonic()
+            for p in self.profiles:
+                if p.kind not in self.renderers:
+                    r = Renderer(p.kind, TELEMETRY_PERIOD_S)
+                    r.warm_up(p)
+                    self.renderers[p.kind] = r
+            self.stage(f"offline renderers ready ({', '.join(self.renderers)}, {time.monotonic() - t:.1f} s)")
+        except Exception as e:  # noqa: BLE001 (reported by `run` as the demo's one-line error)
+            self._compile_error = e
 
     def _wait_running(self) -> None:
+        """Until the rig reports RUNNING, relaying its start-up stages (its log) and saying what it waits for."""
         limit = RIG_START_TIMEOUT_S
         end = time.monotonic() + limit
         last = None
+        said = time.monotonic()
         while time.monotonic() < end:
             self._check_rig()
+            for line in self._rig_lines():
+                text = _rig_stage(line)
+                if text:
+                    self.stage(text)
+                    said = time.monotonic()
             got = self.client.wait_status([self.args.rig_id], lambda s: True, 0.5).get(self.args.rig_id)
             if got is not None and got.state == "RUNNING":
+                self.stage(f"the rig is RUNNING ({time.monotonic() - self.t0:.1f} s after the demo started)")
                 return
             last = got or last
+            if time.monotonic() - said > QUIET_S:
+                self.stage("still starting: " + _waiting_for(last))
+                said = time.monotonic()
         seen = f"its last status: {last.state}" if last is not None else "no status from it"
         raise DemoError(f"the rig was not RUNNING within {limit:.0f} s of its start ({seen})")
 
@@ -267,9 +337,10 @@ class _Demo:
                 return
             self._wait_until(min(latest, time.monotonic() + SYNC_CHECK_S))
 
-    def _wait_neutral(self) -> None:
+    def _wait_neutral(self, first: bool = False) -> None:
         """Until the knob has just arrived in neutral (so the profile change and its crossfade come before the
-        next shift), at most `NEUTRAL_WAIT_S` (the push then goes ahead: the turn's first shift may be lost)."""
+        next shift), at most `NEUTRAL_WAIT_S` (the push then goes ahead: the turn's first shift may be lost).
+        The `first` push goes as soon as the knob is in neutral: the hand starts there."""
         import numpy as np
 
         fresh = int(NEUTRAL_FRESH_S / TELEMETRY_PERIOD_S)
@@ -279,7 +350,7 @@ class _Demo:
                 recent = np.concatenate(self.chunks[-(fresh // 20 + 2) :]) if self.chunks else None
             if recent is not None and len(recent) > NEUTRAL_HOLD_RECORDS:
                 neutral = (np.abs(recent["x_m"]) < NEUTRAL_M) & (recent["gear"] == 0)
-                if neutral[-NEUTRAL_HOLD_RECORDS:].all() and not neutral[-fresh:].all():
+                if neutral[-NEUTRAL_HOLD_RECORDS:].all() and (first or not neutral[-fresh:].all()):
                     return
             threading.Event().wait(0.005)  # the hand moves at its own pace; poll the latest telemetry
 
@@ -329,28 +400,90 @@ class _Demo:
                 entry["activation_ms"] = round((float(after["time_s"][start]) - sent) * 1e3, 2)
             out.append(entry)
         rig = self.rig_summary or {}
-        return {"profiles": out, "faults": int(rig.get("faults", -1)), "ticks": int(rig.get("ticks", -1)),
-                "overruns": rig.get("overruns"), "telemetry_lost": self.lost, "fault": rig.get("fault", "")}  # fmt: skip
+        from author.demo_compare import explanation
+
+        ticks, overruns = int(rig.get("ticks", -1)), rig.get("overruns")
+        missed = overruns / (ticks + overruns) if overruns is not None and ticks > 0 else None
+        return {"profiles": out, "faults": int(rig.get("faults", -1)), "ticks": ticks, "overruns": overruns,
+                "missed_deadline_fraction": None if missed is None else round(missed, 6),
+                "telemetry_lost": self.lost, "fault": rig.get("fault", ""), "startup": self.startup,
+                "comparison": explanation()}  # fmt: skip
+
+
+def _rig_stage(line: str) -> str | None:
+    """A start-up stage the rig's log line stands for, in a user's words (None: not a stage)."""
+    text = line.split(": ", 1)[1] if ": " in line else line
+    if "socketcand hub on" in line:
+        return "the rig's CAN hub is up (socketcand protocol on 127.0.0.1)"
+    if line.startswith("INFO runtime.supervisor: rig settings"):
+        return ("the rig's loop process starts and compiles its renderers (the first run on a machine compiles "
+                "them, later runs load them from the compilation cache)")  # fmt: skip
+    if "CAN bus open" in line:
+        return "the rig's renderers are ready and its loop opened the CAN bus"
+    if "virtual actuator process" in line:
+        return "the virtual actuator is running (the simulated drive and the scripted hand)"
+    if "rig state" in line:
+        return "the rig: " + text.removeprefix("rig state ")
+    if line.startswith(("WARNING", "ERROR", "error")):
+        return "the rig says: " + text
+    return None
+
+
+def _waiting_for(last) -> str:
+    if last is None:
+        return "no status from the rig yet (it imports and compiles; a first run on a busy machine takes longest)"
+    return f"the rig is in {last.state}, waiting to run"
 
 
 def _text(s: dict) -> str:
     from author.demo_compare import REPORTED_METRICS
 
-    lines = []
+    lines = ["", *s["comparison"]["text"], ""]
     for p in s["profiles"]:
         err = p["max_rel_error"]
         unpaired = p.get("unpaired", {})
-        lines.append(f"{p['name']} ({p['kind']}): ack {p['ack_ms']:.1f} ms, "
-                     f"max relative error {'-' if err is None else f'{100 * err:.1f} %'} over "
-                     f"{p['rig_metrics'].get('syncs', 0)} synchronizations"
-                     + (f" (unpaired: {unpaired['rig']} on the rig, {unpaired['offline']} offline)"
+        lines.append(f"{p['name']} ({p['kind']}): push acknowledged in {p['ack_ms']:.0f} ms; "
+                     f"{p['rig_metrics'].get('syncs', 0)} synchronizations compared, largest difference "
+                     f"{'-' if err is None else f'{100 * err:.1f} %'}"
+                     + (f" (seen on one side only: {unpaired['rig']} on the rig, {unpaired['offline']} offline)"
                         if unpaired.get("rig") or unpaired.get("offline") else ""))  # fmt: skip
+        if err is None:
+            lines.append(
+                "  no synchronization completed in this turn (a slow hand on a busy machine): nothing to compare"
+            )
+            continue
+        lines.append(f"  {'metric':<20} {'rig':>10} {'offline':>10} {'difference':>11}")
         for k in REPORTED_METRICS:
             rig, off = p["rig_metrics"].get(k), p["offline_metrics"].get(k)
-            lines.append(f"  {k:<20} rig {_num(rig):>10}   offline {_num(off):>10}")
-    lines.append(f"rig: {s['ticks']} ticks, {s['overruns']} missed deadlines, {s['faults']} faults"
-                 + (f" ({s['fault']})" if s["fault"] else "") + f", telemetry lost {s['telemetry_lost']}")  # fmt: skip
+            rel = p.get("rel_error", {}).get(k)
+            lines.append(f"  {k:<20} {_num(rig):>10} {_num(off):>10} {_pct(rel):>11}")
+    lines.append("")
+    lines += _rig_lines(s)
     return "\n".join(lines)
+
+
+def _rig_lines(s: dict) -> list[str]:
+    """The rig's figures and what its missed deadlines mean for the comparison."""
+    start = s.get("startup", {})
+    lines = [f"rig: {s['ticks']} ticks, {s['faults']} faults" + (f" ({s['fault']})" if s["fault"] else "")
+             + f", telemetry lost {s['telemetry_lost']}; RUNNING {start.get('rig_running_s', float('nan')):.1f} s "
+             f"after the demo started, first push acknowledged at {start.get('first_ack_s', float('nan')):.1f} s"]  # fmt: skip
+    missed = s.get("missed_deadline_fraction")
+    if missed is None:
+        return lines
+    text = f"missed deadlines: {s['overruns']} of the 1 ms periods ({100 * missed:.2f} %)"
+    if missed == 0:
+        return [*lines, text + "."]
+    lines.append(text + ": periods in which this machine did not run the rig's loop in time (other work on")
+    lines.append("  its CPUs). The loop then advances the model by the elapsed periods in one tick and the offline")
+    lines.append("  replay does the same, so the comparison stays like for like; the hand felt a coarser force in")
+    lines.append("  those periods" + (". Above 1 % the feel is rough: a real rig wants a dedicated core (shiftfeel "
+                                     "rig --self-test says whether a machine holds the rate)." if missed > 0.01 else "."))  # fmt: skip
+    return lines
+
+
+def _pct(v: object) -> str:
+    return f"{100 * v:.1f} %" if isinstance(v, float) and math.isfinite(v) else "-"
 
 
 def _num(v: object) -> str:
