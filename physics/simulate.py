@@ -230,32 +230,33 @@ def _position_arrays(maneuver: PositionManeuver, dt: float, n_max: int):
     return jnp.asarray(x), jnp.asarray(v), jnp.asarray(a)
 
 
-@partial(jax.jit, static_argnames=("kind", "n_steps"))
-def _run_phases(kind, params, gate, operating, setup_arr, maneuver, phases, n_steps, dt):
-    def one(phase):
-        op = dict(operating)
-        op["operating.tooth_phase"] = phase
-        m, _, _ = _run(kind, params, gate, op, setup_arr, maneuver, n_steps, dt, False, False)
-        return m
+def phase_lanes(sim: SimInput, phases: np.ndarray):
+    """Lanes of the batch engine for one run over many initial tooth phases: `lanes_of(start, stop)`."""
+    from .batch import Lanes
 
-    return jax.vmap(one)(phases)
+    phases = np.asarray(phases, np.float64)
+    setup = np.asarray(_setup_arrays(sim.setup))
+    params = {k: np.asarray(v) for k, v in sim.params.items()}
+    operating = {k: np.asarray(v) for k, v in sim.operating.items()}
+
+    def lanes_of(start: int, stop: int) -> Lanes:
+        n = stop - start
+        rep = lambda v: np.broadcast_to(v, (n, *np.shape(v)))  # noqa: E731
+        op = {k: rep(v) for k, v in operating.items()}
+        op["operating.tooth_phase"] = phases[start:stop]
+        return Lanes({k: rep(v) for k, v in params.items()}, op, rep(setup))
+
+    return lanes_of
 
 
 def simulate_phases(sim: SimInput, maneuver, phases: np.ndarray, duration_s: float = 1.0) -> dict[str, np.ndarray]:
-    """Metrics of one shift over many initial tooth phases (vmapped). Returns metric -> (n_phases,)."""
+    """Metrics of one shift over many initial tooth phases, through the batch engine (`physics.batch`: vmapped
+    chunks on every core or device). Returns metric -> (n_phases,)."""
+    from .batch import run_lanes
+
     n_steps = int(round(duration_s / sim.dt))
-    m = _run_phases(
-        sim.kind,
-        sim.params,
-        sim.gate,
-        sim.operating,
-        _setup_arrays(sim.setup),
-        maneuver,
-        jnp.asarray(phases, jnp.float64),
-        n_steps,
-        sim.dt,
-    )
-    return {k: np.asarray(v) for k, v in m.items()}
+    phases = np.asarray(phases, np.float64).reshape(-1)
+    return run_lanes(sim.kind, sim.gate, maneuver, n_steps, sim.dt, phases.size, phase_lanes(sim, phases))
 
 
 def phase_grid(n: int) -> np.ndarray:

@@ -7,6 +7,8 @@
   parameter uniform within +-REL of its value: the distribution of every metric and the probability of a clash.
 - `--sweep NAME=START:STOP:N` (repeatable, a full grid): batched runs over parameter or operating values,
   one CSV row per point.
+- `--ray ADDRESS` (with `--monte-carlo` or `--sweep`): the same chunks as Ray tasks on a cluster (`HOST:PORT` of
+  its head, or `local`), the same result.
 """
 
 from __future__ import annotations
@@ -56,6 +58,11 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--out", metavar="FILE.csv", help="write every row (sensitivity) or run (Monte Carlo, sweep)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="with --monte-carlo or --sweep: run the chunks on the Ray cluster at HOST:PORT (local: this machine's CPUs)",
+    )
 
 
 def _write_csv(path: str, header: list[str], rows: list[list[object]]) -> None:
@@ -82,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--tolerance needs --monte-carlo N")
     if args.params and not args.sensitivity:
         raise UserError("--params needs --sensitivity")
+    if args.ray is not None and args.sensitivity:
+        raise UserError("--ray runs --monte-carlo and --sweep (a sensitivity is a few chunks: run it locally)")
     from author.setargs import load_with_sets
 
     profile = load_with_sets(args.profile, args.set)
@@ -99,9 +108,10 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(maneuver, PositionManeuver):
             raise UserError("--monte-carlo needs a robot or force manoeuvre (a recorded position trace has one phase)")
         n_steps = int(round(args.duration / sim.dt))
-        samples, metrics = studies.monte_carlo(
-            profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed, progress=progress
+        samples, study = studies.monte_carlo_study(
+            profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed
         )
+        metrics = _run_batch_study(study, args.ray, progress)
         result = {
             "profile": profile.id,
             "shift": sim.setup.name,
@@ -141,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("--sweep needs a robot or force manoeuvre")
         return man
 
-    points, metrics = studies.sweep(profile, args.shift, axes, maneuver_for, n_steps, progress=progress)
+    points, study = studies.sweep_study(profile, args.shift, axes, maneuver_for, n_steps)
+    metrics = _run_batch_study(study, args.ray, progress)
     total = next(iter(points.values())).size
     header = list(points) + list(metrics)
     rows = [[float(points[n][i]) for n in points] + [float(metrics[k][i]) for k in metrics] for i in range(total)]
@@ -157,6 +168,17 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {total} runs to {args.out}")
     return 0
+
+
+def _run_batch_study(study, ray_address: str | None, progress: bool):
+    """The metrics of a batched study: on this machine (the batch engine) or, with `--ray`, on a Ray cluster."""
+    if ray_address is None:
+        from author.fit import studies
+
+        return studies.run_study(study, progress=progress)
+    from author.fit import cluster
+
+    return cluster.run_study_on_ray(study, ray_address, progress=progress)
 
 
 def _sensitivity(args, profile, sim, progress: bool) -> int:

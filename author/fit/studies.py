@@ -11,12 +11,13 @@
 - `sweep`: batched runs over a grid of parameter or operating values (`NAME=START:STOP:N`, several make a full
   grid), the "pre-processor" of seed 001; metrics of `physics.metrics` per point.
 
-Batches are vmapped in chunks of fixed size (one compilation, padded last chunk) with a progress bar.
+Monte Carlo and sweeps run through the batch engine (`physics.batch`: vmapped chunks of a fixed size, one
+compilation, the chunks on every core or device, gathered in order) with a progress bar; `--ray` runs the same
+chunks on a Ray cluster (`author.fit.cluster`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -27,11 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physics.maneuvers import RobotManeuver
-from physics.metrics import METRIC_KEYS
-from physics.models import model_kind
+from physics import batch as batch_engine
 from physics.operating_params import OPERATING_PARAMS
-from physics.simulate import SimInput, _run, _setup_arrays, sim_input
+from physics.simulate import SimInput, _setup_arrays, sim_input
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 from profiles import Profile
 from profiles.errors import UserError
@@ -39,8 +38,6 @@ from profiles.errors import UserError
 from .simulation import JACOBIAN_COMPILER_OPTIONS, columns_metrics, shift_columns
 
 SENSITIVITY_CHUNK = 8
-BATCH = 32
-MAX_RUNS = 100_000
 
 
 class StudyError(UserError):
@@ -170,43 +167,74 @@ def sensitivity(
 # --- batched runs (Monte Carlo, sweep) ---------------------------------------------------------------------
 
 
-@partial(jax.jit, static_argnames=("kind", "n_steps"))
-def _batch_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
-    """`physics.metrics` of a batch: params and operating dicts and setups with a leading batch axis."""
+@dataclass(frozen=True)
+class BatchStudy:
+    """A batched study ready to run, locally or on a cluster: `total` runs of one kind, gate and manoeuvre,
+    whose inputs `lanes_of(start, stop)` makes chunk by chunk (`physics.batch.Lanes`)."""
 
-    def one(p, op, setup):
-        man = maneuver
-        if isinstance(man, RobotManeuver):  # the robot starts where the knob rests (as in `simulation`)
-            man = dataclasses.replace(man, start_m=model_kind(kind).knob_start(p, gate, setup))
-        m, _, _ = _run(kind, p, gate, op, setup, man, n_steps, dt, False, False, 1)
-        return m
+    kind: str
+    gate: dict
+    dt: float
+    maneuver: object
+    n_steps: int
+    total: int
+    lanes_of: Callable[[int, int], batch_engine.Lanes]
+    desc: str = "runs"
 
-    return jax.vmap(one)(params, operating, setups)
+
+def run_study(study: BatchStudy, *, progress: bool = True, chunk: int | None = None) -> dict[str, np.ndarray]:
+    """`physics.metrics` of every run of a study on this machine (the batch engine): metric -> (N,)."""
+    bar = _progress(study.total, study.desc, progress)
+    seen = [0]
+
+    def on_chunk(done: int, total: int) -> None:
+        bar.update(done - seen[0])
+        seen[0] = done
+
+    try:
+        return batch_engine.run_lanes(
+            study.kind,
+            study.gate,
+            study.maneuver,
+            study.n_steps,
+            study.dt,
+            study.total,
+            study.lanes_of,
+            chunk=chunk,
+            on_chunk=on_chunk,
+        )
+    finally:
+        bar.close()
+
+
+def sims_lanes(sims: Sequence[SimInput]) -> Callable[[int, int], batch_engine.Lanes]:
+    """`lanes_of` over a list of runs (each its own `SimInput`)."""
+
+    def lanes_of(start: int, stop: int) -> batch_engine.Lanes:
+        chunk = sims[start:stop]
+        stack = lambda *v: np.stack([np.asarray(x, np.float64) for x in v])  # noqa: E731
+        params = jax.tree.map(stack, *[s.params for s in chunk])
+        operating = jax.tree.map(stack, *[s.operating for s in chunk])
+        setups = np.stack([np.asarray(_setup_arrays(s.setup)) for s in chunk])
+        return batch_engine.Lanes(params, operating, setups)
+
+    return lanes_of
 
 
 def run_batch(
-    sims: Sequence[SimInput], maneuver, n_steps: int, *, progress: bool = True, desc: str = "runs", batch: int = BATCH
+    sims: Sequence[SimInput],
+    maneuver,
+    n_steps: int,
+    *,
+    progress: bool = True,
+    desc: str = "runs",
+    batch: int | None = None,
 ) -> dict[str, np.ndarray]:
-    """`physics.metrics` of many shifts of one kind and gate (vmapped in chunks of `batch`): metric -> (N,)."""
-    total = len(sims)
-    out = {k: np.zeros(total) for k in METRIC_KEYS}
-    kind, gate, dt = sims[0].kind, sims[0].gate, sims[0].dt
-    bar = _progress(total, desc, progress)
-    try:
-        for start in range(0, total, batch):
-            chunk = list(sims[start : start + batch])
-            used = len(chunk)
-            chunk += [chunk[-1]] * (batch - used)  # pad: one compiled batch size
-            params = jax.tree.map(lambda *v: jnp.stack(v), *[s.params for s in chunk])
-            operating = jax.tree.map(lambda *v: jnp.stack(v), *[s.operating for s in chunk])
-            setups = jnp.stack([_setup_arrays(s.setup) for s in chunk])
-            m = _batch_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt)
-            for k in METRIC_KEYS:
-                out[k][start : start + used] = np.asarray(m[k])[:used]
-            bar.update(used)
-    finally:
-        bar.close()
-    return out
+    """`physics.metrics` of many shifts of one kind and gate (the batch engine, in chunks of `batch` lanes,
+    default `physics.batch.chunk_for`): metric -> (N,)."""
+    s0 = sims[0]
+    study = BatchStudy(s0.kind, s0.gate, s0.dt, maneuver, n_steps, len(sims), sims_lanes(sims), desc)
+    return run_study(study, progress=progress, chunk=batch)
 
 
 def parse_tolerances(items: Sequence[str] | None, profile: Profile) -> dict[str, float]:
@@ -234,6 +262,45 @@ def parse_tolerances(items: Sequence[str] | None, profile: Profile) -> dict[str,
     return out
 
 
+def monte_carlo_study(
+    profile: Profile,
+    shift: str | None,
+    maneuver,
+    n_steps: int,
+    runs: int,
+    tolerances: dict[str, float] | None = None,
+    *,
+    seed: int = 0,
+) -> tuple[dict[str, np.ndarray], BatchStudy]:
+    """`(samples, study)`: the sampled tooth phase and parameters (name -> (N,) or (N, k)), and the batched
+    study that runs them (any size: the engine makes the inputs chunk by chunk)."""
+    if runs < 1:
+        raise StudyError(f"--monte-carlo {runs}: must be at least 1")
+    rng = np.random.default_rng(seed)
+    tolerances = tolerances or {}
+    base = sim_input(profile, shift)
+    samples: dict[str, np.ndarray] = {"operating.tooth_phase": rng.uniform(0.0, 1.0, runs)}
+    for name, rel in tolerances.items():
+        spec = profile.param_set[name]
+        nominal = np.asarray(profile.parameters[name], np.float64)
+        factor = 1.0 + rel * rng.uniform(-1.0, 1.0, (runs,) + nominal.shape)
+        samples[name] = np.clip(nominal * factor, spec.lower, spec.upper)
+    params = {k: np.asarray(v, np.float64) for k, v in base.params.items()}
+    operating = {k: np.asarray(v, np.float64) for k, v in base.operating.items()}
+    setup = np.asarray(_setup_arrays(base.setup))
+
+    def lanes_of(start: int, stop: int) -> batch_engine.Lanes:
+        lanes = batch_engine.broadcast_lanes(params, operating, setup, stop - start)
+        p, op = dict(lanes.params), dict(lanes.operating)
+        for name in tolerances:
+            p[name] = samples[name][start:stop]
+        op["operating.tooth_phase"] = samples["operating.tooth_phase"][start:stop]
+        return batch_engine.Lanes(p, op, lanes.setups)
+
+    study = BatchStudy(base.kind, base.gate, base.dt, maneuver, n_steps, runs, lanes_of, "monte carlo")
+    return samples, study
+
+
 def monte_carlo(
     profile: Profile,
     shift: str | None,
@@ -246,26 +313,8 @@ def monte_carlo(
     progress: bool = True,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """`(samples, metrics)`: the sampled tooth phase and parameters (name -> (N,) or (N, k)), and the metrics."""
-    if not 1 <= runs <= MAX_RUNS:
-        raise StudyError(f"--monte-carlo {runs}: must be between 1 and {MAX_RUNS}")
-    rng = np.random.default_rng(seed)
-    tolerances = tolerances or {}
-    base = sim_input(profile, shift)
-    samples: dict[str, np.ndarray] = {"operating.tooth_phase": rng.uniform(0.0, 1.0, runs)}
-    for name, rel in tolerances.items():
-        spec = profile.param_set[name]
-        nominal = np.asarray(profile.parameters[name], np.float64)
-        factor = 1.0 + rel * rng.uniform(-1.0, 1.0, (runs,) + nominal.shape)
-        samples[name] = np.clip(nominal * factor, spec.lower, spec.upper)
-    sims = []
-    for i in range(runs):
-        params = dict(base.params)
-        for name in tolerances:
-            params[name] = jnp.asarray(samples[name][i])
-        operating = dict(base.operating)
-        operating["operating.tooth_phase"] = jnp.asarray(samples["operating.tooth_phase"][i])
-        sims.append(SimInput(base.kind, params, base.gate, operating, base.setup, base.dt))
-    return samples, run_batch(sims, maneuver, n_steps, progress=progress, desc="monte carlo")
+    samples, study = monte_carlo_study(profile, shift, maneuver, n_steps, runs, tolerances, seed=seed)
+    return samples, run_study(study, progress=progress)
 
 
 def distribution(values: np.ndarray) -> dict[str, float]:
@@ -314,12 +363,58 @@ def parse_sweep(items: Sequence[str], profile: Profile) -> list[SweepAxis]:
             start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
         except ValueError:
             raise StudyError(f"--sweep {item!r}: START and STOP must be numbers and N a whole number") from None
-        if not 1 <= count <= MAX_RUNS or not (math.isfinite(start) and math.isfinite(stop)):
-            raise StudyError(f"--sweep {item!r}: N must be between 1 and {MAX_RUNS}, START and STOP finite")
-        axes.append(SweepAxis(name, np.linspace(start, stop, count)))
-    if math.prod(a.values.size for a in axes) > MAX_RUNS:
-        raise StudyError(f"--sweep: the grid has more than {MAX_RUNS} points")
+        if not (math.isfinite(start) and math.isfinite(stop)):
+            raise StudyError(f"--sweep {name}: START and STOP must be finite (got {parts[0]}:{parts[1]})")
+        if count < 1 or (count > 1 and start == stop):
+            raise StudyError(f"--sweep {name}: empty range {parts[0]}:{parts[1]}:{parts[2]} (N >= 1, START != STOP)")
+        values = np.linspace(start, stop, count)
+        for v in (values[0], values[-1]):  # each end checked like a --set before any run
+            profile.with_values({name: float(v)}, "--sweep")
+        axes.append(SweepAxis(name, values))
+    seen = [a.name for a in axes]
+    for name in seen:
+        if seen.count(name) > 1:
+            raise StudyError(f"--sweep {name}: given twice")
     return axes
+
+
+def sweep_study(
+    profile: Profile,
+    shift: str | None,
+    axes: list[SweepAxis],
+    maneuver_for: Callable[[SimInput], object],
+    n_steps: int,
+) -> tuple[dict[str, np.ndarray], BatchStudy]:
+    """`(points, study)`: every grid point's values (name -> (N,)) and the batched study that runs them. Each
+    point is validated like a `--set` when its chunk is made; the manoeuvre is built for the first point (a sweep
+    varies the shift, not the driver)."""
+    grids = np.meshgrid(*[a.values for a in axes], indexing="ij")
+    points = {a.name: g.reshape(-1) for a, g in zip(axes, grids, strict=True)}
+    total = next(iter(points.values())).size
+
+    def sim_at(i: int) -> SimInput:
+        return sim_input(profile.with_values({k: float(v[i]) for k, v in points.items()}, "--sweep"), shift)
+
+    first = sim_at(0)
+    maneuver = maneuver_for(first)
+    sims_of = sims_lanes(_LazySims(sim_at, total))
+    study = BatchStudy(first.kind, first.gate, first.dt, maneuver, n_steps, total, sims_of, "sweep")
+    return points, study
+
+
+class _LazySims(Sequence):
+    """The runs of a sweep, made when a chunk asks for them (a grid of millions is never held at once)."""
+
+    def __init__(self, sim_at: Callable[[int], SimInput], total: int):
+        self._sim_at, self._total = sim_at, total
+
+    def __len__(self) -> int:
+        return self._total
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self._sim_at(i) for i in range(*index.indices(self._total))]
+        return self._sim_at(index)
 
 
 def sweep(
@@ -331,13 +426,6 @@ def sweep(
     *,
     progress: bool = True,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """`(points, metrics)`: every grid point's values (name -> (N,)) and its metrics. Each point is validated
-    like a `--set`; the manoeuvre is built for the first point (a sweep varies the shift, not the driver)."""
-    grids = np.meshgrid(*[a.values for a in axes], indexing="ij")
-    points = {a.name: g.reshape(-1) for a, g in zip(axes, grids, strict=True)}
-    total = next(iter(points.values())).size
-    sims = []
-    for i in range(total):
-        sims.append(sim_input(profile.with_values({k: float(v[i]) for k, v in points.items()}, "--sweep"), shift))
-    maneuver = maneuver_for(sims[0])
-    return points, run_batch(sims, maneuver, n_steps, progress=progress, desc="sweep")
+    """`(points, metrics)`: every grid point's values (name -> (N,)) and its metrics (see `sweep_study`)."""
+    points, study = sweep_study(profile, shift, axes, maneuver_for, n_steps)
+    return points, run_study(study, progress=progress)

@@ -3,7 +3,13 @@
 Prints one JSON object:
 - `single_shift_s`: wall time of one 1 s shift (metrics accumulated online), best of `--repeats`;
   `realtime_factor` = 1 s / that;
-- `batch_shifts_per_s`: a vmapped batch of `--batch` tooth phases, shifts per second of wall time;
+- `batch_shifts_per_s`: `--batch` tooth phases through the batch engine (`physics.batch`: vmapped chunks on every
+  core or device), shifts per second of wall time, best of `--rounds`; `batch_baseline_shifts_per_s`: the same
+  batch as one vmap on one thread (the code path before the engine), measured in the same rounds, alternating;
+  `batch_speedup` = engine / baseline; `lane_step_ns` (wall) and `lane_step_cpu_ns` (CPU time of the process) per
+  simulated step of one shift; `batch_equal_baseline`: whether both gave the same metrics to the last bit;
+- `scaling`: per batch size (1, 16, 256, 4096 by default) shifts/s and wall ns per lane-step of the engine;
+- `device`: JAX's platform, device kind and count, workers and chunk size; `shifts_per_s_by_device_kind`;
 - `scipy_shift_s`: the same shift by `scipy.integrate.solve_ivp` (BDF, rtol 1e-6, the same jitted right-hand
   side and its jitted Jacobian, the knob driven by the same robot manoeuvre); `scipy_ratio` = scipy / ours.
   A run over `--scipy-budget` seconds is stopped and its time extrapolated from the simulated time reached
@@ -15,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -34,11 +42,15 @@ def main() -> None:
     ap.add_argument("--shift", default="1-2")
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds of engine and baseline")
+    ap.add_argument("--scaling", default="1,16,256,4096", help="batch sizes of the scaling table")
+    ap.add_argument("--no-scipy", action="store_true", help="skip the scipy comparison")
     ap.add_argument("--scipy-budget", type=float, default=120.0, help="seconds before the scipy run is stopped")
     args = ap.parse_args()
 
     from scipy.integrate import solve_ivp
 
+    from physics import batch as engine
     from physics import physical as ph
     from physics.simulate import _run, _setup_arrays, default_maneuver, phase_grid, sim_input, simulate_phases
     from profiles import resolve_profile
@@ -61,11 +73,54 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     single = min(times)
 
+    @partial(jax.jit, static_argnames=("n_steps",))
+    def baseline(params, gate, operating, setup_arr, maneuver, phases, n_steps, dt):
+        """The batch before the engine: one vmap over the whole batch, run on the calling thread."""
+
+        def lane(phase):
+            op = dict(operating)
+            op["operating.tooth_phase"] = phase
+            return _run("physical", params, gate, op, setup_arr, maneuver, n_steps, dt, False, False)[0]
+
+        return jax.vmap(lane)(phases)
+
+    def run_baseline(phases):
+        m = baseline(sim.params, sim.gate, sim.operating, setup, man, jnp.asarray(phases), n_steps, sim.dt)
+        return {k: np.asarray(v) for k, v in jax.block_until_ready(m).items()}
+
+    def timed(fn, *a):
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = fn(*a)
+        return out, time.perf_counter() - t0, time.process_time() - c0
+
     phases = phase_grid(args.batch)
-    simulate_phases(sim, man, phases, 1.0)  # compile
-    t0 = time.perf_counter()
-    simulate_phases(sim, man, phases, 1.0)
-    batch_s = time.perf_counter() - t0
+    m_engine = simulate_phases(sim, man, phases, 1.0)  # compile
+    m_base = run_baseline(phases)
+    best_engine, best_base, best_cpu = math.inf, math.inf, math.inf
+    for _ in range(args.rounds):
+        m_engine, wall, cpu = timed(simulate_phases, sim, man, phases, 1.0)
+        if wall < best_engine:
+            best_engine, best_cpu = wall, cpu
+        m_base, wall, _ = timed(run_baseline, phases)
+        best_base = min(best_base, wall)
+    lane_steps = args.batch * n_steps
+    equal = all(np.array_equal(m_engine[k], m_base[k], equal_nan=True) for k in m_engine)
+
+    scaling = []
+    for size in [int(v) for v in args.scaling.split(",") if v]:
+        grid = phase_grid(size)
+        simulate_phases(sim, man, grid, 1.0)
+        walls = [timed(simulate_phases, sim, man, grid, 1.0)[1] for _ in range(2 if size <= 256 else 1)]
+        wall = min(walls)
+        scaling.append({"batch": size, "shifts_per_s": size / wall, "lane_step_ns": wall / (size * n_steps) * 1e9})
+    dev = jax.local_devices()[0]
+    device = {
+        "platform": dev.platform,
+        "kind": dev.device_kind,
+        "count": len(jax.local_devices()),
+        "workers": engine.workers_for(),
+        "chunk": engine.chunk_for(args.batch),
+    }
 
     # scipy: the same right-hand side (model plus knob driven by the robot through its spring).
     p, op = sim.params, sim.operating
@@ -102,14 +157,15 @@ def main() -> None:
 
     deadline[0] = time.perf_counter() + args.scipy_budget
     t0 = time.perf_counter()
-    nfev = None
-    try:
-        sol = solve_ivp(f, (0.0, 1.0), y0, method="BDF", jac=jac, rtol=1e-6, atol=1e-9)
-        fraction = 1.0
-        nfev = int(sol.nfev)
-    except _Budget:
-        fraction = reached[0] / 1.0
-    scipy_s = (time.perf_counter() - t0) / max(fraction, 1e-9)
+    nfev, fraction, scipy_s = None, 0.0, math.nan
+    if not args.no_scipy:
+        try:
+            sol = solve_ivp(f, (0.0, 1.0), y0, method="BDF", jac=jac, rtol=1e-6, atol=1e-9)
+            fraction = 1.0
+            nfev = int(sol.nfev)
+        except _Budget:
+            fraction = reached[0] / 1.0
+        scipy_s = (time.perf_counter() - t0) / max(fraction, 1e-9)
 
     print(
         json.dumps(
@@ -120,8 +176,17 @@ def main() -> None:
                 "single_shift_s": single,
                 "realtime_factor": 1.0 / single,
                 "batch_size": args.batch,
-                "batch_s": batch_s,
-                "batch_shifts_per_s": args.batch / batch_s,
+                "batch_s": best_engine,
+                "batch_shifts_per_s": args.batch / best_engine,
+                "batch_baseline_shifts_per_s": args.batch / best_base,
+                "batch_speedup": best_base / best_engine,
+                "batch_equal_baseline": equal,
+                "lane_step_ns": best_engine / lane_steps * 1e9,
+                "lane_step_cpu_ns": best_cpu / lane_steps * 1e9,
+                "baseline_lane_step_ns": best_base / lane_steps * 1e9,
+                "scaling": scaling,
+                "device": device,
+                "shifts_per_s_by_device_kind": {device["kind"]: args.batch / best_engine},
                 "scipy_shift_s": scipy_s,
                 "scipy_completed_fraction": fraction,
                 "scipy_nfev": nfev,

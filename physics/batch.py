@@ -1,0 +1,217 @@
+"""The batch engine: many shifts of one model kind and gate, vmapped in chunks of a fixed size, the chunks run
+side by side on the machine's cores (CPU threads) or devices (GPUs), gathered in order.
+
+Every batched study goes through here: tooth-phase means (`physics.simulate.simulate_phases`, the studio),
+Monte Carlo and sweeps (`author.fit.studies`), and the chunks a Ray cluster runs (`author.fit.cluster`).
+
+- A lane is one shift: its own parameters, operating values and set-up numbers; the manoeuvre is shared (a
+  robot manoeuvre starts, per lane, where that lane's knob rests).
+- Chunks have `chunk_size()` lanes (a multiple of `LANE_MULTIPLE`; the last chunk is padded by repeating its
+  last lane), so one compiled program serves a study of any size and the host holds only the chunks in
+  flight: a study larger than memory is split, never refused. The per-run metrics (13 floats a run) are kept.
+- A lane's numbers do not depend on its chunk, its place in it or the thread that ran it: every lane runs the
+  vectorised code path (chunks are whole multiples of the vector width), so the same study gives the same
+  numbers however it is split (locally or on Ray).
+- CPU: one worker thread per core, each running one chunk at a time (XLA runs a compiled loop on the calling
+  thread; the chunk is small enough that its working set stays in the core's caches). GPU (or several local
+  devices): one worker per device, chunks of `GPU_CHUNK` lanes, placed on its device.
+
+Measured on the 2-core development machine (`tests/benchmarks/simulate.py`, CPU time per lane-step of the
+1 s fwd-midsize 1-2 shift): the vmapped loop costs least per lane at 64 to 128 lanes a chunk and
+40-50 % more at 1000 lanes, where its working set leaves the caches.
+
+Numbers: a lane's metrics equal the unbatched `physics.simulate.simulate` within 1e-9 (relative) on a
+trajectory that is not chaotic; on one that is (fwd-midsize's lightly damped blocker ring chatters), the
+vectorised and the scalar code round differently in the last bit and the difference grows along the shift
+(measured: up to 1 % on `second_load_N`), as between any two builds of the same model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Mapping
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import jaxconfig  # noqa: F401  (float64)
+from . import metrics as metrics_mod
+from .maneuvers import RobotManeuver
+from .models import model_kind
+
+LANE_MULTIPLE = 8  # AVX-512 holds 8 float64: a chunk of whole vectors runs every lane on the vector path
+CPU_CHUNK = 64  # lanes per chunk on a CPU core (least cost per lane-step measured at 64-128)
+GPU_CHUNK = 16384  # lanes per chunk on a GPU (fills an H100-class device; memory per lane is ~10 kB)
+
+
+def chunk_size(platform: str | None = None) -> int:
+    """Lanes per chunk on a platform (`cpu`, `gpu`, ...; default: JAX's default backend)."""
+    platform = platform or jax.default_backend()
+    return CPU_CHUNK if platform == "cpu" else GPU_CHUNK
+
+
+def chunk_for(total: int, platform: str | None = None) -> int:
+    """The chunk size a study of `total` runs uses: `chunk_size()`, or fewer lanes (whole vectors) for a small one."""
+    full = chunk_size(platform)
+    need = -(-max(int(total), 1) // LANE_MULTIPLE) * LANE_MULTIPLE
+    return min(full, need)
+
+
+def workers_for(platform: str | None = None) -> int:
+    """Chunks run at the same time: one per local device, or on a single CPU device one per core."""
+    devices = jax.local_devices()
+    if len(devices) > 1:
+        return len(devices)
+    if devices[0].platform == "cpu":
+        return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return 1
+
+
+@dataclass(frozen=True)
+class Lanes:
+    """The inputs of a chunk of lanes (host arrays, leading axis the lane): parameters and operating values
+    (name -> (n, ...)) and set-up numbers (n, 9)."""
+
+    params: Mapping[str, np.ndarray]
+    operating: Mapping[str, np.ndarray]
+    setups: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.setups.shape[0])
+
+    def padded(self, size: int) -> Lanes:
+        """The lanes with the last one repeated up to `size` lanes."""
+        n = len(self)
+        if n == size:
+            return self
+        idx = np.minimum(np.arange(size), n - 1)
+        return Lanes(
+            {k: np.asarray(v)[idx] for k, v in self.params.items()},
+            {k: np.asarray(v)[idx] for k, v in self.operating.items()},
+            np.asarray(self.setups)[idx],
+        )
+
+
+def broadcast_lanes(params: Mapping, operating: Mapping, setup: np.ndarray, n: int) -> Lanes:
+    """`n` lanes of one run's inputs (scalars and tables repeated along a new leading axis)."""
+    rep = lambda v: np.broadcast_to(np.asarray(v, np.float64), (n, *np.shape(v)))  # noqa: E731
+    return Lanes(
+        {k: rep(v) for k, v in params.items()},
+        {k: rep(v) for k, v in operating.items()},
+        rep(setup),
+    )
+
+
+@partial(jax.jit, static_argnames=("kind", "n_steps"))
+def lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
+    """`physics.metrics` of a chunk: params and operating dicts and setups with a leading lane axis; each
+    metric (n,)."""
+    from .simulate import _run
+
+    model = model_kind(kind)
+
+    def one(p, op, setup):
+        man = maneuver
+        if isinstance(man, RobotManeuver):  # the robot starts where this lane's knob rests
+            man = dataclasses.replace(man, start_m=model.knob_start(p, gate, setup))
+        m, _, _ = _run(kind, p, gate, op, setup, man, n_steps, dt, False, False, 1)
+        return m
+
+    return jax.vmap(one)(params, operating, setups)
+
+
+def run_chunk(kind: str, gate, maneuver, n_steps: int, dt: float, lanes: Lanes, size: int, device=None):
+    """Metrics of one chunk of lanes, padded to `size` lanes and run on `device`: metric -> (len(lanes),)."""
+    n = len(lanes)
+    full = lanes.padded(size)
+    put = (lambda x: jax.device_put(x, device)) if device is not None else jnp.asarray
+    params = {k: put(np.ascontiguousarray(v, np.float64)) for k, v in full.params.items()}
+    operating = {k: put(np.ascontiguousarray(v, np.float64)) for k, v in full.operating.items()}
+    setups = put(np.ascontiguousarray(full.setups, np.float64))
+    if device is not None:
+        gate = jax.device_put(gate, device)
+        maneuver = jax.device_put(maneuver, device)
+    m = lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt)
+    return {k: np.asarray(v)[:n] for k, v in m.items()}
+
+
+def chunk_bounds(total: int, size: int) -> list[tuple[int, int]]:
+    """(start, stop) of each chunk of a study of `total` runs."""
+    return [(s, min(s + size, total)) for s in range(0, total, size)]
+
+
+def run_lanes(
+    kind: str,
+    gate,
+    maneuver,
+    n_steps: int,
+    dt: float,
+    total: int,
+    lanes_of: Callable[[int, int], Lanes],
+    *,
+    chunk: int | None = None,
+    workers: int | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Metrics of `total` runs (metric -> (total,), in run order). `lanes_of(start, stop)` gives the inputs of
+    runs start..stop-1 (called once per chunk, just before it runs, so only the chunks in flight are held).
+    `on_chunk(done, total)` is called on the caller's thread after each chunk (an exception there stops the
+    study: the chunks not started are dropped)."""
+    out = {k: np.full(total, np.nan) for k in metrics_mod.METRIC_KEYS}
+    if total <= 0:
+        return out
+    size = chunk or chunk_for(total)
+    if size % LANE_MULTIPLE:
+        raise ValueError(f"chunk size {size}: must be a multiple of {LANE_MULTIPLE}")
+    bounds = chunk_bounds(total, size)
+    workers = max(1, min(workers or workers_for(), len(bounds)))
+    devices = jax.local_devices()
+    device_of = (lambda i: devices[i % len(devices)]) if len(devices) > 1 else (lambda i: None)
+    done = 0
+
+    def job(i: int, start: int, stop: int):
+        return run_chunk(kind, gate, maneuver, n_steps, dt, lanes_of(start, stop), size, device_of(i))
+
+    if workers == 1:
+        for start, stop in bounds:
+            m = job(0, start, stop)
+            for k in out:
+                out[k][start:stop] = m[k]
+            done += stop - start
+            if on_chunk is not None:
+                on_chunk(done, total)
+        return out
+
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch")
+    pending: dict[Future, tuple[int, int]] = {}
+    queue = iter(enumerate(bounds))
+    try:
+        # A sliding window of 2 chunks per worker: inputs are made only shortly before they run.
+        for i, (start, stop) in queue:
+            pending[pool.submit(job, i % workers, start, stop)] = (start, stop)
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                start, stop = pending.pop(fut)
+                m = fut.result()
+                for k in out:
+                    out[k][start:stop] = m[k]
+                done += stop - start
+                if on_chunk is not None:
+                    on_chunk(done, total)
+                nxt = next(queue, None)
+                if nxt is not None:
+                    i, (s, e) = nxt
+                    pending[pool.submit(job, i % workers, s, e)] = (s, e)
+    finally:
+        for fut in pending:
+            fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+    return out
