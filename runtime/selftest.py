@@ -12,14 +12,18 @@ Measured in one run, one after the other:
    a physical profile, then crossfaded to a behavioural one: lateness, tick compute time, missed deadlines,
    and each renderer's tick cost, measured inside the loop.
 
-Verdict: the machine holds the rate when the runtime loop misses at most 0.1 % of its deadlines and its tick
-compute p99 stays under 80 % of the period. When it does not, the report says whether the bare loop already
-misses deadlines (the machine stalls: a virtual machine, CPU contention) or the runtime's tick is too slow.
+Verdict: the machine holds the rate when every figure of the same run is within its limit: the runtime loop
+misses at most 0.1 % of its deadlines, and so does the bare loop (a machine whose bare loop misses more
+stalls the rig whenever it is busy, even if the runtime loop's short run happened to miss few), the runtime
+tick's compute p99 stays under 80 % of the period, the loop clamped no catch-up ticks and nothing faulted.
+The report names the figure it decided on: when the rate does not hold, the one furthest over its limit
+(with what it means); when it holds, the one closest to its limit (`decided_on`: name, value, limit).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import multiprocessing
 import os
 import time
@@ -117,25 +121,14 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
     bare_missed = bare["missed_deadlines"] / max(1, bare["ticks"] + bare["missed_deadlines"])
     rt_missed = runtime["overruns"] / max(1, runtime["ticks"] + runtime["overruns"])
     compute_p99 = runtime["tick_compute_us"]["p99"]
-    holds = (
-        rt_missed <= MAX_MISSED_FRACTION and compute_p99 <= MAX_COMPUTE_FRACTION * period_us and not runtime["faults"]
-    )
-    if holds:
-        why = "missed deadlines and tick compute time are within bounds"
-    elif bare_missed > MAX_MISSED_FRACTION:
-        why = (f"the bare loop alone misses {bare_missed:.2%} of its deadlines: this machine stalls (a virtual "
-               "machine or CPU contention); a dedicated core or an RT kernel is needed")  # fmt: skip
-    elif compute_p99 > MAX_COMPUTE_FRACTION * period_us:
-        why = f"the runtime tick takes {compute_p99:.0f} us at p99, over 80 % of the {period_us:.0f} us period"
-    elif runtime["faults"]:
-        why = f"the runtime loop faulted: {runtime['fault'] or runtime['transitions'][-1]['reason']}"
-    else:
-        why = f"the runtime loop misses {rt_missed:.2%} of its deadlines (the bare loop {bare_missed:.2%})"
+    fault = (runtime["fault"] or runtime["transitions"][-1]["reason"]) if runtime["faults"] else ""
+    holds, why, decided = verdict(rt_missed, bare_missed, compute_p99, period_us, runtime["clamped_ticks"], fault)
     report = {
         "rate_hz": cfg.loop.rate_hz,
         "cpus": len(os.sched_getaffinity(0)),
         "holds_rate": holds,
         "reason": why,
+        "decided_on": decided,
         "bare": {
             "lateness_us": bare["lateness_us"],
             "missed_deadlines": bare["missed_deadlines"],
@@ -161,6 +154,48 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
     }
     report["text"] = _text(report)
     return report
+
+
+def verdict(rt_missed: float, bare_missed: float, compute_p99_us: float, period_us: float, clamped_ticks: int,
+            fault: str = "") -> tuple[bool, str, dict[str, Any]]:  # fmt: skip
+    """(holds, reason, the figure decided on) from one run's figures (fractions, us); `fault`: the runtime
+    loop's fault reason, '' when it did not fault."""
+    figures = verdict_figures(rt_missed, bare_missed, compute_p99_us, period_us, clamped_ticks)
+    decided = max(figures, key=lambda f: f["value"] / f["limit"] if f["limit"] else (math.inf if f["value"] else 0))
+    holds = all(f["value"] <= f["limit"] for f in figures) and not fault
+    if fault:
+        why = f"the runtime loop faulted: {fault}"
+        decided = {"name": "runtime loop faults", "value": 1, "limit": 0}
+    elif holds:
+        why = (f"every figure is within its limit; the closest: {_figure_text(decided)} (the runtime loop "
+               f"missed {rt_missed:.2%} of its deadlines, the bare loop {bare_missed:.2%})")  # fmt: skip
+    else:
+        why = f"{_figure_text(decided)}: {decided['meaning']}"
+    return holds, why, {k: decided[k] for k in ("name", "value", "limit")}
+
+
+def verdict_figures(rt_missed: float, bare_missed: float, compute_p99_us: float, period_us: float,
+                    clamped_ticks: int) -> list[dict[str, Any]]:  # fmt: skip
+    """The figures the verdict weighs, each with its limit and what exceeding it means."""
+    return [
+        {"name": "runtime loop missed deadlines", "value": rt_missed, "limit": MAX_MISSED_FRACTION, "unit": "%",
+         "meaning": f"the runtime loop misses {rt_missed:.2%} of its deadlines (the bare loop {bare_missed:.2%}): "
+                    + ("its own tick is too slow for this machine" if rt_missed > 2 * bare_missed else
+                       "the machine stalls it as it stalls the bare loop")},
+        {"name": "bare loop missed deadlines", "value": bare_missed, "limit": MAX_MISSED_FRACTION, "unit": "%",
+         "meaning": "the scheduler alone misses deadlines: this machine stalls (a virtual machine or CPU "
+                    "contention), so any rig run here will; a dedicated core or an RT kernel is needed"},
+        {"name": "runtime tick compute p99", "value": compute_p99_us, "limit": MAX_COMPUTE_FRACTION * period_us,
+         "unit": "us", "meaning": f"the runtime tick takes over 80 % of the {period_us:.0f} us period at p99"},
+        {"name": "clamped catch-up ticks", "value": clamped_ticks, "limit": 0, "unit": "",
+         "meaning": "the loop fell so far behind that it dropped model time (stalls longer than its catch-up)"},
+    ]  # fmt: skip
+
+
+def _figure_text(f: dict[str, Any]) -> str:
+    if f.get("unit") == "%":
+        return f"{f['name']} {f['value']:.2%} (limit {f['limit']:.2%})"
+    return f"{f['name']} {f['value']:g} {f.get('unit', '')} (limit {f['limit']:g})".replace("  ", " ")
 
 
 def _text(r: dict[str, Any]) -> str:

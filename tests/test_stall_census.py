@@ -68,3 +68,20 @@ def test_a_real_census_records_gaps_within_its_windows_only():
 def test_census_width_must_fit_its_window():
     with pytest.raises(ValueError, match="width"):
         measure_stalls(load_config(None, {}), 1.0, width_s=1.0, window_s=1.0)
+
+
+def test_self_test_verdict_weighs_the_runtime_and_the_bare_loop_and_names_its_figure():
+    from runtime.selftest import verdict
+
+    holds, why, decided = verdict(0.0002, 0.0, 100.0, 1000.0, 0)
+    assert holds and decided["name"] == "runtime loop missed deadlines" and "closest" in why
+    # a short runtime run that missed little on a machine whose bare loop stalls: does not hold, says why
+    holds, why, decided = verdict(0.0005, 0.03, 300.0, 1000.0, 0)
+    assert not holds and decided == {"name": "bare loop missed deadlines", "value": 0.03, "limit": 0.001}
+    assert why.startswith("bare loop missed deadlines 3.00% (limit 0.10%)")
+    holds, why, decided = verdict(0.054, 0.0, 300.0, 1000.0, 0)  # the runtime loop's own 5.4 %
+    assert not holds and decided["name"] == "runtime loop missed deadlines" and "too slow" in why
+    holds, _, decided = verdict(0.0, 0.0, 300.0, 1000.0, 3)
+    assert not holds and decided["name"] == "clamped catch-up ticks"
+    holds, why, _ = verdict(0.0, 0.0, 300.0, 1000.0, 0, fault="feedback stale for 52 ms")
+    assert not holds and why == "the runtime loop faulted: feedback stale for 52 ms"

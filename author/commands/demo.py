@@ -48,6 +48,7 @@ RIG_LIFETIME_S = 900.0  # the scripted hand's sequence lasts this long past the 
 # itself (the hand has finished) should this process die without stopping it
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
 QUIET_S = 4.0  # longest time the start-up goes without a line of output
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 100, "period_increase_factor": 1.5}
 OFFLINE_RESERVE_S = 15.0  # the replay of every turn and the rig's shutdown
 NEUTRAL_M = 0.002
 NEUTRAL_HOLD_RECORDS = 20  # the knob in neutral for 20 ms: it has arrived
@@ -154,6 +155,9 @@ class _Demo:
         self.session = None
         self.client = None
         self.sub = None
+        self.status_sub = None
+        self.status = None  # the rig's latest status (`wire.Status`)
+        self._status_changed = threading.Event()
         self.chunks: list = []
         self.records = None
         self.lost = 0
@@ -185,10 +189,11 @@ class _Demo:
 
     def close(self) -> None:
         """Stop the subscriber, the session and the rig process (SIGTERM, bounded wait, then SIGKILL)."""
-        if self.sub is not None:
-            with contextlib.suppress(Exception):
-                self.sub.undeclare()
-            self.sub = None
+        for sub in (self.sub, self.status_sub):
+            if sub is not None:
+                with contextlib.suppress(Exception):
+                    sub.undeclare()
+        self.sub = self.status_sub = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -243,9 +248,18 @@ class _Demo:
                    f"{self.endpoint}")  # fmt: skip
         self._start_rig()
         cfg = wire.zenoh_config(connect=[self.endpoint])
+        # the rig listens only once its loop runs: retry the connection often (Zenoh's default backs off to
+        # 4 s between tries, which held the first status up to 4 s after the rig ran)
+        cfg.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         self.session = wire.open_session(cfg)
         self.client = RigClient(self.session, wire.DEFAULT_PREFIX, endpoints=[self.endpoint])
-        self.sub = self.session.declare_subscriber(wire.Keys(self.args.rig_id).telemetry, self._on_telemetry)
+        keys = wire.Keys(self.args.rig_id)
+        self.sub = self.session.declare_subscriber(keys.telemetry, self._on_telemetry)
+        from zenoh import ext
+
+        self.status_sub = ext.declare_advanced_subscriber(self.session, keys.status, self._on_status,
+                                                          history=ext.HistoryConfig(detect_late_publishers=True,
+                                                                                    max_samples=1))  # fmt: skip
         self._wait_running()
         self.startup["rig_running_s"] = round(time.monotonic() - self.t0, 3)
         self.deadline = time.monotonic() + self.args.seconds
@@ -306,7 +320,7 @@ class _Demo:
                 if text:
                     self.stage(text)
                     said = time.monotonic()
-            got = self.client.wait_status([self.args.rig_id], lambda s: True, 0.5).get(self.args.rig_id)
+            got = self.status
             if got is not None and got.state == "RUNNING":
                 self.stage(f"the rig is RUNNING ({time.monotonic() - self.t0:.1f} s after the demo started)")
                 return
@@ -314,6 +328,8 @@ class _Demo:
             if time.monotonic() - said > QUIET_S:
                 self.stage("still starting: " + _waiting_for(last))
                 said = time.monotonic()
+            self._status_changed.wait(0.05)  # a status, or a look at the rig's log
+            self._status_changed.clear()
         seen = f"its last status: {last.state}" if last is not None else "no status from it"
         raise DemoError(f"the rig was not RUNNING within {limit:.0f} s of its start ({seen})")
 
@@ -353,6 +369,17 @@ class _Demo:
                 if neutral[-NEUTRAL_HOLD_RECORDS:].all() and (first or not neutral[-fresh:].all()):
                     return
             threading.Event().wait(0.005)  # the hand moves at its own pace; poll the latest telemetry
+
+    def _on_status(self, sample) -> None:
+        from profiles import wire
+
+        try:
+            status = wire.Status.from_bytes(sample.payload)
+        except wire.WireError:
+            return
+        if status.rig == self.args.rig_id:
+            self.status = status
+            self._status_changed.set()
 
     def _on_telemetry(self, sample) -> None:
         from profiles import wire
