@@ -625,6 +625,13 @@ def test_cli_record(run_cli, rig, tmp_path):
     assert code == 2 and "must end in .mf4 or .csv" in err
 
 
+def test_record_holds_the_seconds_asked_of_rig_time(run_cli, rig, tmp_path):
+    code, _, _ = run_cli("record", "--rig", RIG, "--seconds", "0.5", "--out", str(tmp_path / "w.csv"))
+    assert code == 0
+    t = np.loadtxt(tmp_path / "w.csv", delimiter=",", skiprows=1)[:, 1]  # time_s
+    assert t[-1] - t[0] == pytest.approx(0.5, abs=2e-3)
+
+
 def test_cli_bad_endpoint_is_one_line(monkeypatch, capsys):
     monkeypatch.setattr(cli, "COMMANDS", {"rigs": "author.commands.rigs"})
     assert cli.main(["rigs", "--connect", "tcp/127.0.0.1:99999"]) == 2

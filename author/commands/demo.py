@@ -312,21 +312,24 @@ class _Demo:
         limit = RIG_START_TIMEOUT_S
         end = time.monotonic() + limit
         last = None
-        said = time.monotonic()
+        said = since = time.monotonic()
+        waiting = "the rig process imports its modules"
         while time.monotonic() < end:
             self._check_rig()
             for line in self._rig_lines():
                 text = _rig_stage(line)
                 if text:
                     self.stage(text)
-                    said = time.monotonic()
+                    said = since = time.monotonic()
+                    waiting = _WAITING.get(text, waiting)
             got = self.status
             if got is not None and got.state == "RUNNING":
                 self.stage(f"the rig is RUNNING ({time.monotonic() - self.t0:.1f} s after the demo started)")
                 return
             last = got or last
             if time.monotonic() - said > QUIET_S:
-                self.stage("still starting: " + _waiting_for(last))
+                self.stage(f"still starting: {_waiting_for(last) if last is not None else waiting} "
+                           f"({time.monotonic() - since:.0f} s so far)")  # fmt: skip
                 said = time.monotonic()
             self._status_changed.wait(0.05)  # a status, or a look at the rig's log
             self._status_changed.clear()
@@ -437,14 +440,17 @@ class _Demo:
                 "comparison": explanation()}  # fmt: skip
 
 
+_LOOP_STARTS = ("the rig's loop process starts and compiles its renderers (the first run on a machine compiles "
+                "them, later runs load them from the compilation cache)")  # fmt: skip
+
+
 def _rig_stage(line: str) -> str | None:
     """A start-up stage the rig's log line stands for, in a user's words (None: not a stage)."""
     text = line.split(": ", 1)[1] if ": " in line else line
     if "socketcand hub on" in line:
         return "the rig's CAN hub is up (socketcand protocol on 127.0.0.1)"
     if line.startswith("INFO runtime.supervisor: rig settings"):
-        return ("the rig's loop process starts and compiles its renderers (the first run on a machine compiles "
-                "them, later runs load them from the compilation cache)")  # fmt: skip
+        return _LOOP_STARTS
     if "CAN bus open" in line:
         return "the rig's renderers are ready and its loop opened the CAN bus"
     if "virtual actuator process" in line:
@@ -456,9 +462,15 @@ def _rig_stage(line: str) -> str | None:
     return None
 
 
+_WAITING = {  # what the rig does after each of its start-up stages
+    "the rig's CAN hub is up (socketcand protocol on 127.0.0.1)": "the rig prepares its loop process",
+    _LOOP_STARTS: "the rig's loop compiles its renderers (or loads them from the cache)",
+    "the rig's renderers are ready and its loop opened the CAN bus": "the virtual actuator process starts",
+    "the virtual actuator is running (the simulated drive and the scripted hand)": "the rig enables the drive",
+}
+
+
 def _waiting_for(last) -> str:
-    if last is None:
-        return "no status from the rig yet (it imports and compiles; a first run on a busy machine takes longest)"
     return f"the rig is in {last.state}, waiting to run"
 
 
@@ -501,11 +513,13 @@ def _rig_lines(s: dict) -> list[str]:
     text = f"missed deadlines: {s['overruns']} of the 1 ms periods ({100 * missed:.2f} %)"
     if missed == 0:
         return [*lines, text + "."]
-    lines.append(text + ": periods in which this machine did not run the rig's loop in time (other work on")
-    lines.append("  its CPUs). The loop then advances the model by the elapsed periods in one tick and the offline")
-    lines.append("  replay does the same, so the comparison stays like for like; the hand felt a coarser force in")
-    lines.append("  those periods" + (". Above 1 % the feel is rough: a real rig wants a dedicated core (shiftfeel "
-                                     "rig --self-test says whether a machine holds the rate)." if missed > 0.01 else "."))  # fmt: skip
+    lines.append(text + ":")
+    lines.append("  periods in which this machine did not run the rig's loop in time (other work on its CPUs). The")
+    lines.append("  loop then advances the model by the elapsed periods in one tick and the offline replay does the")
+    lines.append("  same, so the comparison stays like for like; the hand felt a coarser force in those periods.")
+    if missed > 0.01:
+        lines.append("  Above 1 % the feel is rough: a real rig wants a dedicated core (`shiftfeel rig --self-test`")
+        lines.append("  says whether a machine holds the rate).")
     return lines
 
 
