@@ -86,6 +86,11 @@ def _cases(d) -> list[tuple[list[str], int, str]]:
         (["study", "fwd-midsize", "--sweep", "sync.cone_mu=a:b:c"], 2, "--sweep"),
         (["study", "fwd-midsize", "--sensitivity", "--duration", "-1"], 2, "--duration -1"),
         (["study", "fwd-midsize"], 2, "one of the arguments"),
+        (["study", "fwd-midsize", "--sensitivity", "--seed", "3"], 2, "--seed applies to --monte-carlo"),
+        (["study", "fwd-midsize", "--sweep", "sync.cone_mu=0.1:0.2:3", "--push-force", "90"], 2,
+         "--push-force applies to --maneuver force"),
+        (["fit", "crisp-sport", "--start", "fwd-midsize", "--push-force", "90", "--out", str(d / "f.json")], 2,
+         "--push-force applies to --maneuver force"),
         # the Zenoh side: bad values are refused before a session opens
         (["push", missing, "--rig", "r1"], 2, "no such file"),
         (["push", "fwd-midsize", "--rig", "r1", "--timeout", "0"], 2, "--timeout 0"),

@@ -33,8 +33,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument(
         "--free",
         metavar="NAME,NAME...",
-        help="parameters to fit (default: a set that one shift's knob force identifies; see "
-        "author/fit/transforms.py DEFAULT_FREE)",
+        help="parameters to fit, comma-separated (default: the ones one shift's knob force identifies, e.g. "
+        "linkage.stiffness, sync.cone_mu, sync.chamfer_angle; the report lists those it fitted)",
     )
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a value of the start profile first")
     p.add_argument("--shift", help="shift A-B simulated for every target (default: the start profile's)")

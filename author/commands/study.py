@@ -47,7 +47,7 @@ def add_parser(sub, name: str) -> None:
         metavar="NAME,NAME...",
         help="with --sensitivity: only these parameters (default: every fittable one)",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed of --monte-carlo (default 0)")
+    p.add_argument("--seed", type=int, help="random seed of --monte-carlo (default 0)")
     p.add_argument("--shift", help="shift A-B (default: the profile's)")
     p.add_argument("--maneuver", default="robot", help=MANEUVER_HELP)
     p.add_argument("--push-force", type=float, metavar="N", help="knob force of --maneuver force, N (default 80)")
@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--duration {args.duration}: must be in (0, 10] s")
     if args.tolerance and args.monte_carlo is None:
         raise UserError("--tolerance needs --monte-carlo N")
+    if args.seed is not None and args.monte_carlo is None:
+        raise UserError("--seed applies to --monte-carlo N only")
     if args.params and not args.sensitivity:
         raise UserError("--params needs --sensitivity")
     from author.setargs import load_with_sets
@@ -101,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("--monte-carlo needs a robot or force manoeuvre (a recorded position trace has one phase)")
         n_steps = int(round(args.duration / sim.dt))
         samples, metrics = studies.monte_carlo(
-            profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed, progress=progress
+            profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed or 0, progress=progress
         )
         result = {
             "profile": profile.id,
