@@ -48,6 +48,8 @@ RIG_LIFETIME_S = 900.0  # the scripted hand's sequence lasts this long past the 
 # itself (the hand has finished) should this process die without stopping it
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
 QUIET_S = 4.0  # longest time the start-up goes without a line of output
+OVERTIME_FRACTION = 0.5  # the presentation may run this share of --seconds longer for turns without a
+# synchronization (a slow hand on a loaded machine): the demo then completes with a comparison per profile
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 100, "period_increase_factor": 1.5}
 OFFLINE_RESERVE_S = 15.0  # the replay of every turn and the rig's shutdown
 NEUTRAL_M = 0.002
@@ -151,6 +153,8 @@ class _Demo:
         self.t0 = time.monotonic()
         self.deadline = math.inf  # the end of the presentation, set once the rig runs (`run`)
         self.startup: dict[str, float] = {}  # seconds from the demo's start: rig_running, first_ack
+        self.overtime_left = OVERTIME_FRACTION * args.seconds  # for turns without a synchronization yet
+        self.overtime_s = 0.0
         self.proc: subprocess.Popen | None = None
         self.session = None
         self.client = None
@@ -231,6 +235,13 @@ class _Demo:
         causes = [ln for ln in lines if ln.startswith(("error", "ERROR")) or "FAULT" in ln]
         return f" (the rig: {causes[-1].strip()})" if causes else ""
 
+    def _faulted(self) -> str:
+        """The rig's fault reason while its status says FAULT (latched until a reset), else ''."""
+        st = self.status
+        if st is None or st.state != "FAULT":
+            return ""
+        return st.faults[-1] if st.faults else "no reason given"
+
     def _left(self) -> float:
         return self.deadline - time.monotonic()
 
@@ -269,6 +280,9 @@ class _Demo:
         end = time.monotonic() + len(self.profiles) * turn_s
         turns = []
         for i, profile in enumerate(self.profiles):
+            if self._faulted():
+                self.stage(f"the rig is in FAULT ({self._faulted()}): the presentation ends here")
+                break
             self._wait_neutral(first=i == 0)
             first_chunk = len(self.chunks)
             sent = time.perf_counter()
@@ -283,7 +297,15 @@ class _Demo:
             self.stage(f"pushed {profile.id} ({profile.kind}): acknowledged in {ack_s * 1e3:.0f} ms; the hand shifts")
             later = len(self.profiles) - 1 - i
             self._wait_until(time.monotonic() + (end - time.monotonic()) / (later + 1))
-            self._wait_synchronization(profile.kind, first_chunk, end - later * MIN_TURN_S)
+            planned = end - later * MIN_TURN_S
+            if not self._wait_synchronization(profile.kind, first_chunk, planned) and not self._faulted():
+                self.stage(f"{profile.id}: no synchronization completed yet (a slow hand on a busy machine); "
+                           f"waiting up to {self.overtime_left:.0f} s more")  # fmt: skip
+                self._wait_synchronization(profile.kind, first_chunk, planned + self.overtime_left)
+                used = max(0.0, time.monotonic() - planned)
+                self.overtime_left = max(0.0, self.overtime_left - used)
+                self.overtime_s += used
+                end += used  # the later turns keep their time
         self.stage("stopping the rig")
         self.close()
         self.records = self._records()
@@ -338,23 +360,25 @@ class _Demo:
 
     def _wait_until(self, end: float) -> None:
         """Let the rig run (the current turn) until monotonic time `end`, checking that it lives."""
-        while (left := end - time.monotonic()) > 0:
+        while (left := end - time.monotonic()) > 0 and not self._faulted():
             self._check_rig()
             threading.Event().wait(min(0.1, left))
 
-    def _wait_synchronization(self, kind: str, first_chunk: int, latest: float) -> None:
+    def _wait_synchronization(self, kind: str, first_chunk: int, latest: float) -> bool:
         """Until the turn whose telemetry starts at `self.chunks[first_chunk]` holds a completed synchronization,
-        at most until monotonic time `latest` (the time a slow profile takes is the later turns' to give)."""
+        at most until monotonic time `latest` (the time a slow profile takes is the later turns' to give).
+        True when it holds one."""
         import numpy as np
 
         from author.demo_compare import rig_synchronizations
 
-        while time.monotonic() < latest:
+        while time.monotonic() < latest and not self._faulted():
             with self.lock:
                 chunks = self.chunks[first_chunk:]
             if chunks and rig_synchronizations(np.concatenate(chunks), kind):
-                return
+                return True
             self._wait_until(min(latest, time.monotonic() + SYNC_CHECK_S))
+        return False
 
     def _wait_neutral(self, first: bool = False) -> None:
         """Until the knob has just arrived in neutral (so the profile change and its crossfade come before the
@@ -437,6 +461,7 @@ class _Demo:
         return {"profiles": out, "faults": int(rig.get("faults", -1)), "ticks": ticks, "overruns": overruns,
                 "missed_deadline_fraction": None if missed is None else round(missed, 6),
                 "telemetry_lost": self.lost, "fault": rig.get("fault", ""), "startup": self.startup,
+                "overtime_s": round(self.overtime_s, 3),
                 "comparison": explanation()}  # fmt: skip
 
 
@@ -482,7 +507,7 @@ def _text(s: dict) -> str:
         err = p["max_rel_error"]
         unpaired = p.get("unpaired", {})
         lines.append(f"{p['name']} ({p['kind']}): push acknowledged in {p['ack_ms']:.0f} ms; "
-                     f"{p['rig_metrics'].get('syncs', 0)} synchronizations compared, largest difference "
+                     f"{_count(p['rig_metrics'].get('syncs', 0), 'synchronization')} compared, largest difference "
                      f"{'-' if err is None else f'{100 * err:.1f} %'}"
                      + (f" (seen on one side only: {unpaired['rig']} on the rig, {unpaired['offline']} offline)"
                         if unpaired.get("rig") or unpaired.get("offline") else ""))  # fmt: skip
@@ -507,6 +532,12 @@ def _rig_lines(s: dict) -> list[str]:
     lines = [f"rig: {s['ticks']} ticks, {s['faults']} faults" + (f" ({s['fault']})" if s["fault"] else "")
              + f", telemetry lost {s['telemetry_lost']}; RUNNING {start.get('rig_running_s', float('nan')):.1f} s "
              f"after the demo started, first push acknowledged at {start.get('first_ack_s', float('nan')):.1f} s"]  # fmt: skip
+    if (s.get("overtime_s") or 0.0) >= 0.1:
+        lines.append(f"the presentation ran {s['overtime_s']:.1f} s over --seconds: a turn waited for its first "
+                     "synchronization")  # fmt: skip
+    if s.get("telemetry_lost"):
+        lines.append(f"telemetry lost: {s['telemetry_lost']} records this process did not receive in time (a busy "
+                     "machine); the comparison uses the rest")  # fmt: skip
     missed = s.get("missed_deadline_fraction")
     if missed is None:
         return lines
@@ -521,6 +552,10 @@ def _rig_lines(s: dict) -> list[str]:
         lines.append("  Above 1 % the feel is rough: a real rig wants a dedicated core (`shiftfeel rig --self-test`")
         lines.append("  says whether a machine holds the rate).")
     return lines
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _pct(v: object) -> str:
