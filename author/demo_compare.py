@@ -21,7 +21,8 @@ the comparison uses the force metrics of the blocking phase (phase 4 of both kin
 - `sync_impulse_Ns`: integral of the knob force towards the target gear over the blocking phase;
 - `sync_time_s`: duration of the blocking phase;
 - `mean_sync_force_N`: their ratio, the force the hand holds against the blocker;
-- `peak_sync_force_N`: the largest force while blocking.
+- `peak_sync_force_N`: the largest force while blocking, as the largest mean over 5 ms (`PEAK_WINDOW_SAMPLES`
+  records, both sides alike), so that one or two ticks do not make the peak.
 
 **The drive's force bandwidth.** The load cell measures the hand, and the drive's force loop sees it through
 the load cell, read once per feedback period (1 ms) and held, and acts through the motor's first-order
@@ -30,7 +31,8 @@ has at the chamfer impact a spike of one or two ticks (the mechanism's force at 
 term estimated from 1 ms velocity samples) that the lever never transmits to the hand. The offline force is
 therefore passed through the same loop before any metric is taken (`drive_force_filter`: first order, the
 hold's mean delay of half a period plus the motor's time constant; unit gain, so a window's impulse changes
-only by the force it delays across the window's ends).
+only by the force it delays across the window's ends). The filter keeps 78 % of a one-tick spike; the 5 ms
+peak takes the rest of it out of the comparison.
 
 The rig's force is its load cell (the hand's force on the knob, `load_x_N`); the model's is its knob force:
 the mechanism's force at each recorded state plus the knob's mass (which the drive renders) times the recorded
@@ -59,6 +61,7 @@ LOAD_CELL_PERIOD_S = 1e-3  # the virtual drive reads the load cell once per 1 ms
 BLOCKING_PHASE = 4
 SETTLE_S = 0.25  # the rig's default crossfade (0.2 s) and a margin
 MIN_SYNC_S = 0.02
+PEAK_WINDOW_SAMPLES = 5  # the peak sync force of the comparison: the largest 5 ms mean (1 kHz records)
 
 
 def activation_index(records: np.ndarray, kind: str) -> int | None:
@@ -157,8 +160,16 @@ def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.
         impulse, duration = float(np.sum(f * dt[a:b])), float(t[b] - t[a])
         out.append({"start_s": float(t[a]), "end_s": float(t[b]), "sync_impulse_Ns": impulse,
                     "sync_time_s": duration, "mean_sync_force_N": impulse / duration,
-                    "peak_sync_force_N": float(np.max(f))})  # fmt: skip
+                    "peak_sync_force_N": windowed_peak(f, PEAK_WINDOW_SAMPLES)})  # fmt: skip
     return out
+
+
+def windowed_peak(force: np.ndarray, window: int) -> float:
+    """The largest mean of `window` consecutive samples of (n,) `force` (N; all of them when n < window)."""
+    if len(force) <= window:
+        return float(np.mean(force))
+    c = np.cumsum(np.concatenate([[0.0], force]))
+    return float(np.max((c[window:] - c[:-window]) / window))
 
 
 def rig_blocking_metrics(records: np.ndarray) -> list[dict[str, float]]:

@@ -122,3 +122,18 @@ def test_the_demo_text_says_what_missed_deadlines_mean_and_relays_the_rig_stages
     )
     assert "CAN bus" in _rig_stage("INFO rig-loop runtime.can_link: CAN bus open: interface=socketcand")
     assert _rig_stage("INFO numexpr.utils: NumExpr defaulting to 2 threads.") is None
+
+
+def test_a_one_tick_spike_does_not_make_the_compared_peak():
+    from author.demo_compare import windowed_peak
+
+    f = np.full(100, 40.0)
+    f[10] = 140.0  # the model's sampled impact
+    assert windowed_peak(f, 5) == pytest.approx(60.0)
+    assert windowed_peak(np.full(3, 7.0), 5) == pytest.approx(7.0)
+    t = np.arange(1000) * 1e-3
+    phase = np.where((t >= 0.4) & (t < 0.5), 4.0, 2.0)
+    force = np.where(phase == 4.0, 50.0, 5.0)
+    force[420] = 150.0
+    (m,) = blocking_metrics(t, np.full(1000, 0.03), force, phase)
+    assert m["peak_sync_force_N"] == pytest.approx(70.0)

@@ -48,6 +48,7 @@ RIG_LIFETIME_S = 900.0  # the scripted hand's sequence lasts this long past the 
 # itself (the hand has finished) should this process die without stopping it
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
 QUIET_S = 4.0  # longest time the start-up goes without a line of output
+PUSH_TIMEOUT_S = 5.0  # an ack took up to 1.3 s at load 14 here
 OVERTIME_FRACTION = 0.5  # the presentation may run this share of --seconds longer for turns without a
 # synchronization (a slow hand on a loaded machine): the demo then completes with a comparison per profile
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 100, "period_increase_factor": 1.5}
@@ -286,7 +287,7 @@ class _Demo:
             self._wait_neutral(first=i == 0)
             first_chunk = len(self.chunks)
             sent = time.perf_counter()
-            result = self.client.push(profile, self.args.rig_id, timeout_s=2.0)
+            result = self.client.push(profile, self.args.rig_id, timeout_s=PUSH_TIMEOUT_S)
             ack = next((r for r in result.replies if r.rig == self.args.rig_id), None)
             if ack is None or not ack.ok:
                 raise DemoError(f"{profile.id}: {ack if ack is not None else 'no answer from the rig'}")
