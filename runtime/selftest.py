@@ -179,9 +179,10 @@ def verdict_figures(rt_missed: float, bare_missed: float, compute_p99_us: float,
     """The figures the verdict weighs, each with its limit and what exceeding it means."""
     return [
         {"name": "runtime loop missed deadlines", "value": rt_missed, "limit": MAX_MISSED_FRACTION, "unit": "%",
-         "meaning": f"the runtime loop misses {rt_missed:.2%} of its deadlines (the bare loop {bare_missed:.2%}): "
-                    + ("its own tick is too slow for this machine" if rt_missed > 2 * bare_missed else
-                       "the machine stalls it as it stalls the bare loop")},
+         "meaning": f"the bare loop {bare_missed:.2%}, so "
+                    + ("the rig's own work (its tick, and the virtual actuator and CAN hub beside it) does not fit "
+                       "this machine's CPUs" if rt_missed > 2 * bare_missed else
+                       "the machine stalls the runtime loop as it stalls the bare loop")},
         {"name": "bare loop missed deadlines", "value": bare_missed, "limit": MAX_MISSED_FRACTION, "unit": "%",
          "meaning": "the scheduler alone misses deadlines: this machine stalls (a virtual machine or CPU "
                     "contention), so any rig run here will; a dedicated core or an RT kernel is needed"},

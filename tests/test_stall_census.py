@@ -80,7 +80,7 @@ def test_self_test_verdict_weighs_the_runtime_and_the_bare_loop_and_names_its_fi
     assert not holds and decided == {"name": "bare loop missed deadlines", "value": 0.03, "limit": 0.001}
     assert why.startswith("bare loop missed deadlines 3.00% (limit 0.10%)")
     holds, why, decided = verdict(0.054, 0.0, 300.0, 1000.0, 0)  # the runtime loop's own 5.4 %
-    assert not holds and decided["name"] == "runtime loop missed deadlines" and "too slow" in why
+    assert not holds and decided["name"] == "runtime loop missed deadlines" and "does not fit" in why
     holds, _, decided = verdict(0.0, 0.0, 300.0, 1000.0, 3)
     assert not holds and decided["name"] == "clamped catch-up ticks"
     holds, why, _ = verdict(0.0, 0.0, 300.0, 1000.0, 0, fault="feedback stale for 52 ms")
