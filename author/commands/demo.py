@@ -48,6 +48,10 @@ RIG_LIFETIME_S = 900.0  # the scripted hand's sequence lasts this long past the 
 # itself (the hand has finished) should this process die without stopping it
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
 QUIET_S = 4.0  # longest time the start-up goes without a line of output
+PUSH_TIMEOUT_S = 5.0  # an ack took up to 1.3 s at load 14 here
+OVERTIME_FRACTION = 0.5  # the presentation may run this share of --seconds longer for turns without a
+# synchronization (a slow hand on a loaded machine): the demo then completes with a comparison per profile
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 100, "period_increase_factor": 1.5}
 OFFLINE_RESERVE_S = 15.0  # the replay of every turn and the rig's shutdown
 NEUTRAL_M = 0.002
 NEUTRAL_HOLD_RECORDS = 20  # the knob in neutral for 20 ms: it has arrived
@@ -150,10 +154,15 @@ class _Demo:
         self.t0 = time.monotonic()
         self.deadline = math.inf  # the end of the presentation, set once the rig runs (`run`)
         self.startup: dict[str, float] = {}  # seconds from the demo's start: rig_running, first_ack
+        self.overtime_left = OVERTIME_FRACTION * args.seconds  # for turns without a synchronization yet
+        self.overtime_s = 0.0
         self.proc: subprocess.Popen | None = None
         self.session = None
         self.client = None
         self.sub = None
+        self.status_sub = None
+        self.status = None  # the rig's latest status (`wire.Status`)
+        self._status_changed = threading.Event()
         self.chunks: list = []
         self.records = None
         self.lost = 0
@@ -185,10 +194,11 @@ class _Demo:
 
     def close(self) -> None:
         """Stop the subscriber, the session and the rig process (SIGTERM, bounded wait, then SIGKILL)."""
-        if self.sub is not None:
-            with contextlib.suppress(Exception):
-                self.sub.undeclare()
-            self.sub = None
+        for sub in (self.sub, self.status_sub):
+            if sub is not None:
+                with contextlib.suppress(Exception):
+                    sub.undeclare()
+        self.sub = self.status_sub = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -226,6 +236,13 @@ class _Demo:
         causes = [ln for ln in lines if ln.startswith(("error", "ERROR")) or "FAULT" in ln]
         return f" (the rig: {causes[-1].strip()})" if causes else ""
 
+    def _faulted(self) -> str:
+        """The rig's fault reason while its status says FAULT (latched until a reset), else ''."""
+        st = self.status
+        if st is None or st.state != "FAULT":
+            return ""
+        return st.faults[-1] if st.faults else "no reason given"
+
     def _left(self) -> float:
         return self.deadline - time.monotonic()
 
@@ -243,9 +260,18 @@ class _Demo:
                    f"{self.endpoint}")  # fmt: skip
         self._start_rig()
         cfg = wire.zenoh_config(connect=[self.endpoint])
+        # the rig listens only once its loop runs: retry the connection often (Zenoh's default backs off to
+        # 4 s between tries, which held the first status up to 4 s after the rig ran)
+        cfg.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         self.session = wire.open_session(cfg)
         self.client = RigClient(self.session, wire.DEFAULT_PREFIX, endpoints=[self.endpoint])
-        self.sub = self.session.declare_subscriber(wire.Keys(self.args.rig_id).telemetry, self._on_telemetry)
+        keys = wire.Keys(self.args.rig_id)
+        self.sub = self.session.declare_subscriber(keys.telemetry, self._on_telemetry)
+        from zenoh import ext
+
+        self.status_sub = ext.declare_advanced_subscriber(self.session, keys.status, self._on_status,
+                                                          history=ext.HistoryConfig(detect_late_publishers=True,
+                                                                                    max_samples=1))  # fmt: skip
         self._wait_running()
         self.startup["rig_running_s"] = round(time.monotonic() - self.t0, 3)
         self.deadline = time.monotonic() + self.args.seconds
@@ -255,10 +281,13 @@ class _Demo:
         end = time.monotonic() + len(self.profiles) * turn_s
         turns = []
         for i, profile in enumerate(self.profiles):
+            if self._faulted():
+                self.stage(f"the rig is in FAULT ({self._faulted()}): the presentation ends here")
+                break
             self._wait_neutral(first=i == 0)
             first_chunk = len(self.chunks)
             sent = time.perf_counter()
-            result = self.client.push(profile, self.args.rig_id, timeout_s=2.0)
+            result = self.client.push(profile, self.args.rig_id, timeout_s=PUSH_TIMEOUT_S)
             ack = next((r for r in result.replies if r.rig == self.args.rig_id), None)
             if ack is None or not ack.ok:
                 raise DemoError(f"{profile.id}: {ack if ack is not None else 'no answer from the rig'}")
@@ -269,7 +298,15 @@ class _Demo:
             self.stage(f"pushed {profile.id} ({profile.kind}): acknowledged in {ack_s * 1e3:.0f} ms; the hand shifts")
             later = len(self.profiles) - 1 - i
             self._wait_until(time.monotonic() + (end - time.monotonic()) / (later + 1))
-            self._wait_synchronization(profile.kind, first_chunk, end - later * MIN_TURN_S)
+            planned = end - later * MIN_TURN_S
+            if not self._wait_synchronization(profile.kind, first_chunk, planned) and not self._faulted():
+                self.stage(f"{profile.id}: no synchronization completed yet (a slow hand on a busy machine); "
+                           f"waiting up to {self.overtime_left:.0f} s more")  # fmt: skip
+                self._wait_synchronization(profile.kind, first_chunk, planned + self.overtime_left)
+                used = max(0.0, time.monotonic() - planned)
+                self.overtime_left = max(0.0, self.overtime_left - used)
+                self.overtime_s += used
+                end += used  # the later turns keep their time
         self.stage("stopping the rig")
         self.close()
         self.records = self._records()
@@ -298,44 +335,51 @@ class _Demo:
         limit = RIG_START_TIMEOUT_S
         end = time.monotonic() + limit
         last = None
-        said = time.monotonic()
+        said = since = time.monotonic()
+        waiting = "the rig process imports its modules"
         while time.monotonic() < end:
             self._check_rig()
             for line in self._rig_lines():
                 text = _rig_stage(line)
                 if text:
                     self.stage(text)
-                    said = time.monotonic()
-            got = self.client.wait_status([self.args.rig_id], lambda s: True, 0.5).get(self.args.rig_id)
+                    said = since = time.monotonic()
+                    waiting = _WAITING.get(text, waiting)
+            got = self.status
             if got is not None and got.state == "RUNNING":
                 self.stage(f"the rig is RUNNING ({time.monotonic() - self.t0:.1f} s after the demo started)")
                 return
             last = got or last
             if time.monotonic() - said > QUIET_S:
-                self.stage("still starting: " + _waiting_for(last))
+                self.stage(f"still starting: {_waiting_for(last) if last is not None else waiting} "
+                           f"({time.monotonic() - since:.0f} s so far)")  # fmt: skip
                 said = time.monotonic()
+            self._status_changed.wait(0.05)  # a status, or a look at the rig's log
+            self._status_changed.clear()
         seen = f"its last status: {last.state}" if last is not None else "no status from it"
         raise DemoError(f"the rig was not RUNNING within {limit:.0f} s of its start ({seen})")
 
     def _wait_until(self, end: float) -> None:
         """Let the rig run (the current turn) until monotonic time `end`, checking that it lives."""
-        while (left := end - time.monotonic()) > 0:
+        while (left := end - time.monotonic()) > 0 and not self._faulted():
             self._check_rig()
             threading.Event().wait(min(0.1, left))
 
-    def _wait_synchronization(self, kind: str, first_chunk: int, latest: float) -> None:
+    def _wait_synchronization(self, kind: str, first_chunk: int, latest: float) -> bool:
         """Until the turn whose telemetry starts at `self.chunks[first_chunk]` holds a completed synchronization,
-        at most until monotonic time `latest` (the time a slow profile takes is the later turns' to give)."""
+        at most until monotonic time `latest` (the time a slow profile takes is the later turns' to give).
+        True when it holds one."""
         import numpy as np
 
         from author.demo_compare import rig_synchronizations
 
-        while time.monotonic() < latest:
+        while time.monotonic() < latest and not self._faulted():
             with self.lock:
                 chunks = self.chunks[first_chunk:]
             if chunks and rig_synchronizations(np.concatenate(chunks), kind):
-                return
+                return True
             self._wait_until(min(latest, time.monotonic() + SYNC_CHECK_S))
+        return False
 
     def _wait_neutral(self, first: bool = False) -> None:
         """Until the knob has just arrived in neutral (so the profile change and its crossfade come before the
@@ -353,6 +397,17 @@ class _Demo:
                 if neutral[-NEUTRAL_HOLD_RECORDS:].all() and (first or not neutral[-fresh:].all()):
                     return
             threading.Event().wait(0.005)  # the hand moves at its own pace; poll the latest telemetry
+
+    def _on_status(self, sample) -> None:
+        from profiles import wire
+
+        try:
+            status = wire.Status.from_bytes(sample.payload)
+        except wire.WireError:
+            return
+        if status.rig == self.args.rig_id:
+            self.status = status
+            self._status_changed.set()
 
     def _on_telemetry(self, sample) -> None:
         from profiles import wire
@@ -407,7 +462,12 @@ class _Demo:
         return {"profiles": out, "faults": int(rig.get("faults", -1)), "ticks": ticks, "overruns": overruns,
                 "missed_deadline_fraction": None if missed is None else round(missed, 6),
                 "telemetry_lost": self.lost, "fault": rig.get("fault", ""), "startup": self.startup,
+                "overtime_s": round(self.overtime_s, 3),
                 "comparison": explanation()}  # fmt: skip
+
+
+_LOOP_STARTS = ("the rig's loop process starts and compiles its renderers (the first run on a machine compiles "
+                "them, later runs load them from the compilation cache)")  # fmt: skip
 
 
 def _rig_stage(line: str) -> str | None:
@@ -416,8 +476,7 @@ def _rig_stage(line: str) -> str | None:
     if "socketcand hub on" in line:
         return "the rig's CAN hub is up (socketcand protocol on 127.0.0.1)"
     if line.startswith("INFO runtime.supervisor: rig settings"):
-        return ("the rig's loop process starts and compiles its renderers (the first run on a machine compiles "
-                "them, later runs load them from the compilation cache)")  # fmt: skip
+        return _LOOP_STARTS
     if "CAN bus open" in line:
         return "the rig's renderers are ready and its loop opened the CAN bus"
     if "virtual actuator process" in line:
@@ -429,9 +488,15 @@ def _rig_stage(line: str) -> str | None:
     return None
 
 
+_WAITING = {  # what the rig does after each of its start-up stages
+    "the rig's CAN hub is up (socketcand protocol on 127.0.0.1)": "the rig prepares its loop process",
+    _LOOP_STARTS: "the rig's loop compiles its renderers (or loads them from the cache)",
+    "the rig's renderers are ready and its loop opened the CAN bus": "the virtual actuator process starts",
+    "the virtual actuator is running (the simulated drive and the scripted hand)": "the rig enables the drive",
+}
+
+
 def _waiting_for(last) -> str:
-    if last is None:
-        return "no status from the rig yet (it imports and compiles; a first run on a busy machine takes longest)"
     return f"the rig is in {last.state}, waiting to run"
 
 
@@ -443,7 +508,7 @@ def _text(s: dict) -> str:
         err = p["max_rel_error"]
         unpaired = p.get("unpaired", {})
         lines.append(f"{p['name']} ({p['kind']}): push acknowledged in {p['ack_ms']:.0f} ms; "
-                     f"{p['rig_metrics'].get('syncs', 0)} synchronizations compared, largest difference "
+                     f"{_count(p['rig_metrics'].get('syncs', 0), 'synchronization')} compared, largest difference "
                      f"{'-' if err is None else f'{100 * err:.1f} %'}"
                      + (f" (seen on one side only: {unpaired['rig']} on the rig, {unpaired['offline']} offline)"
                         if unpaired.get("rig") or unpaired.get("offline") else ""))  # fmt: skip
@@ -468,18 +533,30 @@ def _rig_lines(s: dict) -> list[str]:
     lines = [f"rig: {s['ticks']} ticks, {s['faults']} faults" + (f" ({s['fault']})" if s["fault"] else "")
              + f", telemetry lost {s['telemetry_lost']}; RUNNING {start.get('rig_running_s', float('nan')):.1f} s "
              f"after the demo started, first push acknowledged at {start.get('first_ack_s', float('nan')):.1f} s"]  # fmt: skip
+    if (s.get("overtime_s") or 0.0) >= 0.1:
+        lines.append(f"the presentation ran {s['overtime_s']:.1f} s over --seconds: a turn waited for its first "
+                     "synchronization")  # fmt: skip
+    if s.get("telemetry_lost"):
+        lines.append(f"telemetry lost: {s['telemetry_lost']} records this process did not receive in time (a busy "
+                     "machine); the comparison uses the rest")  # fmt: skip
     missed = s.get("missed_deadline_fraction")
     if missed is None:
         return lines
     text = f"missed deadlines: {s['overruns']} of the 1 ms periods ({100 * missed:.2f} %)"
     if missed == 0:
         return [*lines, text + "."]
-    lines.append(text + ": periods in which this machine did not run the rig's loop in time (other work on")
-    lines.append("  its CPUs). The loop then advances the model by the elapsed periods in one tick and the offline")
-    lines.append("  replay does the same, so the comparison stays like for like; the hand felt a coarser force in")
-    lines.append("  those periods" + (". Above 1 % the feel is rough: a real rig wants a dedicated core (shiftfeel "
-                                     "rig --self-test says whether a machine holds the rate)." if missed > 0.01 else "."))  # fmt: skip
+    lines.append(text + ":")
+    lines.append("  periods in which this machine did not run the rig's loop in time (other work on its CPUs). The")
+    lines.append("  loop then advances the model by the elapsed periods in one tick and the offline replay does the")
+    lines.append("  same, so the comparison stays like for like; the hand felt a coarser force in those periods.")
+    if missed > 0.01:
+        lines.append("  Above 1 % the feel is rough: a real rig wants a dedicated core (`shiftfeel rig --self-test`")
+        lines.append("  says whether a machine holds the rate).")
     return lines
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _pct(v: object) -> str:
