@@ -481,9 +481,11 @@ def _check_timeout(timeout_s: float) -> float:
 def add_client_arguments(parser: argparse.ArgumentParser, *, rig: str | None, timeout_s: float) -> None:
     """`--rig` (None: no such option; "wildcard": an id or '*'; "id": an id), `--timeout` and the Zenoh options."""
     if rig == "wildcard":
-        parser.add_argument("--rig", required=True, metavar="ID", help="rig id, or '*' for every online rig")
+        parser.add_argument(
+            "--rig", required=True, metavar="ID", type=_rig_argument(True), help="rig id, or '*' for every online rig"
+        )
     elif rig == "id":
-        parser.add_argument("--rig", required=True, metavar="ID", help="rig id")
+        parser.add_argument("--rig", required=True, metavar="ID", type=_rig_argument(False), help="rig id")
     parser.add_argument(
         "--timeout",
         type=float,
@@ -492,6 +494,18 @@ def add_client_arguments(parser: argparse.ArgumentParser, *, rig: str | None, ti
         help=f"seconds to wait for the rigs (default {timeout_s:g})",
     )
     wire.add_zenoh_arguments(parser)
+
+
+def _rig_argument(wildcard: bool) -> Callable[[str], str]:
+    """An argparse type for `--rig`: a bad id is a usage error (one line, exit 2)."""
+
+    def check(text: str) -> str:
+        try:
+            return wire.check_rig_id(text, wildcard=wildcard)
+        except UserError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    return check
 
 
 def client_from_args(args: argparse.Namespace) -> RigClient:

@@ -101,6 +101,8 @@ def _cases(d) -> list[tuple[list[str], int, str]]:
         (["record", "--rig", "r1", "--seconds", "1", "--out", str(d / "no" / "r.csv")], 2, "no such directory"),
         (["rigs", "--connect", "udp/nowhere"], 2, "--connect"),
         (["estop", "--rig", "r1", "--timeout", "-3"], 2, "--timeout -3"),
+        (["reset", "--rig", "r1", "--timeout", "-3"], 2, "--timeout -3"),
+        (["reset", "--rig", "Bad Rig"], 2, "--rig"),
         # the rig and the demo
         (["rig", "--virtual", "--driver", "N-1-6", "--duration", "1"], 1, "the gate has no gear 6"),
         (["rig", "--virtual", "--duration", "-1"], 2, "--duration -1"),
