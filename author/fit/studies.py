@@ -19,6 +19,7 @@ chunks on a Ray cluster (`author.fit.cluster`).
 from __future__ import annotations
 
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -262,6 +263,20 @@ def parse_tolerances(items: Sequence[str] | None, profile: Profile) -> dict[str,
     return out
 
 
+def _check_memory(what: str, runs: int, inputs_per_run: int) -> None:
+    """A study's inputs and per-run results (its chunks are made as they run) must fit in half the memory."""
+    need = runs * (inputs_per_run + len(batch_engine.metrics_mod.METRIC_KEYS) + 2) * 8
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (OSError, ValueError, AttributeError):
+        have = 2**36
+    if need > have // 2:
+        raise StudyError(
+            f"{what}: the per-run inputs and results alone need {need / 2**30:.3g} GiB, more than half this "
+            f"machine's memory ({have / 2**30:.3g} GiB); split the study"
+        )
+
+
 def monte_carlo_study(
     profile: Profile,
     shift: str | None,
@@ -276,6 +291,7 @@ def monte_carlo_study(
     study that runs them (any size: the engine makes the inputs chunk by chunk)."""
     if runs < 1:
         raise StudyError(f"--monte-carlo {runs}: must be at least 1")
+    _check_memory(f"--monte-carlo {runs}", runs, 1 + sum(int(np.size(profile.parameters[n])) for n in tolerances or {}))
     rng = np.random.default_rng(seed)
     tolerances = tolerances or {}
     base = sim_input(profile, shift)
@@ -367,6 +383,7 @@ def parse_sweep(items: Sequence[str], profile: Profile) -> list[SweepAxis]:
             raise StudyError(f"--sweep {name}: START and STOP must be finite (got {parts[0]}:{parts[1]})")
         if count < 1 or (count > 1 and start == stop):
             raise StudyError(f"--sweep {name}: empty range {parts[0]}:{parts[1]}:{parts[2]} (N >= 1, START != STOP)")
+        _check_memory(f"--sweep {name}", count * math.prod(a.values.size for a in axes), len(axes) + 1)
         values = np.linspace(start, stop, count)
         for v in (values[0], values[-1]):  # each end checked like a --set before any run
             profile.with_values({name: float(v)}, "--sweep")
