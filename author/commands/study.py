@@ -91,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--params needs --sensitivity")
     if args.ray is not None and args.sensitivity:
         raise UserError("--ray runs --monte-carlo and --sweep (a sensitivity is a few chunks: run it locally)")
+    if args.ray is not None:
+        from author.fit.cluster import check_address
+
+        check_address(args.ray)
     from author.setargs import load_with_sets
 
     profile = load_with_sets(args.profile, args.set)

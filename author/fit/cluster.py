@@ -21,14 +21,14 @@ import os
 import socket
 import sys
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from physics import batch as engine
-from physics.metrics import METRIC_KEYS
 from profiles.errors import UserError
 
-from .studies import BatchStudy, StudyError
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .studies import BatchStudy
 
 TASK_CHUNKS = 4  # engine chunks per Ray task: ~0.5-2 s of work on a CPU, enough to hide a task's overhead
 TASK_RETRIES = 3  # a task whose worker dies is run again, up to this many times
@@ -53,6 +53,12 @@ def _split_address(address: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ClusterError(f"--ray {address}: expected HOST:PORT of a Ray head (e.g. 10.0.0.5:6379) or local")
     return host.strip("[]"), int(port)
+
+
+def check_address(address: str) -> None:
+    """Fail early, in one line, when `address` is neither `local` nor a reachable `HOST:PORT` (before any JAX work)."""
+    if address != "local":
+        _check_reachable(address)
 
 
 def _check_reachable(address: str) -> None:
@@ -116,7 +122,13 @@ def run_study_on_ray(
     """`physics.metrics` of every run of `study` on the Ray cluster at `address`: metric -> (N,), in run order.
 
     Raises `StudyCancelled` on Ctrl-C (after cancelling the outstanding tasks)."""
+    import numpy as np
     from tqdm import tqdm
+
+    from physics import batch as engine
+    from physics.metrics import METRIC_KEYS
+
+    from .studies import StudyError
 
     chunk = engine.chunk_for(study.total)
     bounds = engine.chunk_bounds(study.total, chunk)
