@@ -7,7 +7,7 @@
   parameter uniform within +-REL of its value: the distribution of every metric and the probability of a clash.
 - `--sweep NAME=START:STOP:N` (repeatable, a full grid): batched runs over parameter or operating values,
   one CSV row per point.
-- `--ray ADDRESS` (with `--monte-carlo` or `--sweep`): the same chunks as Ray tasks on a cluster (`HOST:PORT` of
+- `--ray ADDRESS`: the same chunks as Ray tasks on a cluster (`HOST:PORT` of
   its head, or `local`), the same result.
 """
 
@@ -61,7 +61,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument(
         "--ray",
         metavar="ADDRESS",
-        help="with --monte-carlo or --sweep: run the chunks on the Ray cluster at HOST:PORT (local: this machine's CPUs)",
+        help="run the study's chunks on the Ray cluster at HOST:PORT (local: a cluster of this machine's CPUs)",
     )
 
 
@@ -89,8 +89,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--tolerance needs --monte-carlo N")
     if args.params and not args.sensitivity:
         raise UserError("--params needs --sensitivity")
-    if args.ray is not None and args.sensitivity:
-        raise UserError("--ray runs --monte-carlo and --sweep (a sensitivity is a few chunks: run it locally)")
     if args.ray is not None:
         from author.fit.cluster import check_address
 
@@ -207,7 +205,12 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
                     f"--params {n}: {why} parameter of a {profile.kind} profile"
                     f"{profile.param_set.suggest(n) if n not in profile.param_set else ''}"
                 )
-    sens = studies.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
+    if args.ray is not None:  # the same parameter chunks as Ray tasks (author/fit/cluster.py)
+        from author.fit.cluster import sensitivity_on_ray
+
+        sens = sensitivity_on_ray(profile, sim, maneuver, n_steps, position, args.ray, names=names, progress=progress)
+    else:
+        sens = studies.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
     rows = sens.rows(profile)
     if args.out:
         keys = ["metric", "metric_value", "parameter", "value", "derivative", "elasticity"]

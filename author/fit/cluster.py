@@ -20,14 +20,15 @@ from __future__ import annotations
 import os
 import socket
 import sys
+import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING
+
+import numpy as np
 
 from profiles.errors import UserError
 
 if TYPE_CHECKING:
-    import numpy as np
-
     from .studies import BatchStudy
 
 TASK_CHUNKS = 4  # engine chunks per Ray task: ~0.5-2 s of work on a CPU, enough to hide a task's overhead
@@ -83,6 +84,8 @@ class Cluster:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         quiet = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
         try:
+            # Ray starts its processes by fork + exec, which JAX's fork warning does not concern.
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
             if self.address == "local":
                 cpus = self.num_cpus or len(os.sched_getaffinity(0))
                 ray.init(num_cpus=cpus, namespace="shiftfeel", **quiet)
@@ -177,6 +180,63 @@ def run_study_on_ray(
         finally:
             bar.close()
     return out
+
+
+def _sensitivity_task(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents):
+    """On a worker: one chunk of a sensitivity, the same jitted call a local run makes for it."""
+    from .studies import _metric_jvp
+
+    value, derivs = _metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents)
+    return np.asarray(value), np.asarray(derivs)
+
+
+def sensitivity_on_ray(
+    profile, sim, maneuver, n_steps: int, position: bool, address: str, *, names=None, progress=True
+):
+    """`author.fit.studies.sensitivity` with its parameter chunks as Ray tasks (the same chunks and tangents)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from physics.simulate import _setup_arrays
+    from physics.smooth_metrics import SMOOTH_METRIC_KEYS
+
+    from .studies import SENSITIVITY_CHUNK, Sensitivity, sensitivity_names
+
+    names = tuple(names or sensitivity_names(profile))
+    n = len(names)
+    chunks = [list(range(i, min(i + SENSITIVITY_CHUNK, n))) for i in range(0, n, SENSITIVITY_CHUNK)]
+    host = lambda tree: {k: np.asarray(v) for k, v in tree.items()}  # noqa: E731
+    setup = np.asarray(_setup_arrays(sim.setup))
+    scaled = np.zeros((len(SMOOTH_METRIC_KEYS), n))
+    values = None
+    with Cluster(address):
+        ray = _ray()
+        remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False)(_sensitivity_task)
+        refs = {}
+        for idx in chunks:
+            tangents = np.zeros((SENSITIVITY_CHUNK, n))
+            for row, j in enumerate(idx):
+                tangents[row, j] = 1.0
+            args = (sim.kind, names, host(sim.params), host(sim.gate), host(sim.operating), setup, maneuver)
+            refs[remote.remote(*args, n_steps, sim.dt, position, tangents)] = idx
+        bar = tqdm(total=len(chunks), desc="sensitivity (ray)", file=sys.stderr, leave=False, disable=not progress)
+        try:
+            pending = list(refs)
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                for ref in ready:
+                    idx = refs[ref]
+                    value, derivs = ray.get(ref)
+                    values = value
+                    scaled[:, idx] = derivs[: len(idx)].T
+                    bar.update(1)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise StudyCancelled(len(chunks) - len(pending), len(chunks), len(pending)) from None
+        finally:
+            bar.close()
+    return Sensitivity(SMOOTH_METRIC_KEYS, list(names), values, scaled)
 
 
 class StudyCancelled(UserError):
