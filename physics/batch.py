@@ -177,19 +177,23 @@ def run_lanes(
     def job(i: int, start: int, stop: int):
         return run_chunk(kind, gate, maneuver, n_steps, dt, lanes_of(start, stop), size, device_of(i))
 
-    if workers == 1:
-        for start, stop in bounds:
+    def serial(chunks) -> None:
+        nonlocal done
+        for start, stop in chunks:
             m = job(0, start, stop)
             for k in out:
                 out[k][start:stop] = m[k]
             done += stop - start
             if on_chunk is not None:
                 on_chunk(done, total)
-        return out
 
+    # The first chunk runs alone: it compiles the program (once, not once per thread).
+    serial(bounds[:1] if workers > 1 else bounds)
+    if workers == 1:
+        return out
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch")
     pending: dict[Future, tuple[int, int]] = {}
-    queue = iter(enumerate(bounds))
+    queue = iter(list(enumerate(bounds))[1:])
     try:
         # A sliding window of 2 chunks per worker: inputs are made only shortly before they run.
         for i, (start, stop) in queue:
