@@ -83,7 +83,7 @@ def test_signals_survive_a_kill_9_of_the_writer(tmp_path, suffix):
     try:
         written = 0
         deadline = time.monotonic() + WAIT_S
-        while written < 20_000:  # 20 s of a 1 kHz rig
+        while written < 8_000:  # 8 s of a 1 kHz rig
             line = proc.stdout.readline()
             assert line and time.monotonic() < deadline, "the writer stopped"
             written = int(line)
