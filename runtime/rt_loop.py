@@ -423,7 +423,9 @@ def die_with_parent(parent_pid: int, sig: int) -> bool:
     """Have the kernel send `sig` to this process when its parent dies (`PR_SET_PDEATHSIG`), and send it now
     when the parent is already gone (it may have died before the call: then `getppid()` is no longer
     `parent_pid`). True when the kernel took the request. Call it first thing in a child process of the rig:
-    no process of the rig outlives the supervisor, even after a kill -9 of it."""
+    no process of the rig outlives the supervisor, even after a kill -9 of it. The kernel's parent is the
+    *thread* that started the child: start the rig's processes from a thread that lives as long as the rig
+    (the CLI's and the tests' main thread)."""
     libc = _libc()
     armed = libc is not None and libc.prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0) == 0
     if parent_pid and os.getppid() != parent_pid:

@@ -141,7 +141,7 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
         t = np.array([s[0] for s in series])
         rss = np.array([s[1] for s in series], float)
         after = rss[t >= FIRST_MINUTE_S]
-        drift[name] = (rss[np.argmax(t >= FIRST_MINUTE_S)], after.max(), rss[-1])
+        drift[name] = (float(rss[np.argmax(t >= FIRST_MINUTE_S)]), float(after.max()), float(rss[-1]))
     # the recording: readable after the kill, every tick in order, up to at most 1 s before the kill
     from asammdf import MDF
 
