@@ -774,8 +774,8 @@ class Rig:
         """Poll the status (and record telemetry) until `predicate(status)`; raises `RigError` after `timeout_s`."""
         deadline = time.monotonic() + timeout_s
         while True:
-            self.poll()
             st = self.read_status()
+            self.poll()  # after the status: every event the loop emitted before it is in `events` on return
             if predicate(st):
                 return st
             if not self.loop_alive:

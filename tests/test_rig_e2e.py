@@ -368,6 +368,11 @@ def _gone(pid: int) -> bool:
 def test_a_dead_hub_faults_within_100_ms_and_the_rig_shuts_down(fault_rig, capsys):
     # the last test on fault_rig: the hub (the rig's CAN bus) does not come back
     rig = fault_rig
+    if rig.dead_processes:  # a test before this one failed with the actuator dead
+        rig.restart_actuator()
+    st = rig.wait_for(lambda st: st["feedback_age_s"] < 0.02, 30.0, "fresh feedback")
+    if st["state_name"] == "FAULT":
+        _reset_to_running(rig)
     wait_state(rig, State.RUNNING, 20.0)
     trace = Trace(rig)
     trace.cursor = rig.shm.telemetry.head
