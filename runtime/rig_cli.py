@@ -70,13 +70,14 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 # the machine stalls (50-120 ms measured on a shared 2-core VM), so without a rig file it gets a longer watchdog
 # than a real drive's default.
 VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
-VIRTUAL_SETUP_TIMEOUT_S = 30.0
+VIRTUAL_SETUP_TIMEOUT_S = 120.0
 VIRTUAL_SAFETY = {
     "safety.feedback_timeout_s": VIRTUAL_FEEDBACK_TIMEOUT_S,
     "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S,
 }
 """What `--virtual` without `--config` runs with on a shared machine: a watchdog that rides out its stalls, and
-time for the virtual actuator's process (started once the loop is up) to import and connect."""
+time for the virtual actuator's process (started once the loop is up) to import and connect (20-30 s measured on
+two cores with two busy loops and other test runs beside it)."""
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:

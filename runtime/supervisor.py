@@ -55,6 +55,7 @@ SIGNAL_SUFFIXES = (".mf4", ".csv")
 RAW_CAN_SUFFIXES = (".blf", ".asc", ".trc", ".log")
 ACK_TIMEOUT_S = 1.0
 RESET_TIMEOUT_S = 1.0
+ACTUATOR_START_TIMEOUT_S = 20.0
 VIRTUAL_CHANNEL = "can0"
 
 
@@ -486,7 +487,8 @@ class Rig:
             command_timeout_s=v.command_timeout_s,
         )
         self.actuator = VirtualActuatorProcess(va_cfg, self._ctx)
-        self.actuator.start()
+        # as long as the loop waits for its first feedback: a loaded machine takes 20 s and more to start it
+        self.actuator.start(timeout_s=max(ACTUATOR_START_TIMEOUT_S, self.cfg.safety.setup_timeout_s))
         self._watched["virtual actuator"] = self.actuator
         log.info(
             "virtual actuator %s",
