@@ -94,6 +94,7 @@ class Output:
                 self._cond.wait(min(left, 0.5))
 
 
+@pytest.mark.timeout(SOAK_S + START_TIMEOUT_S + 120.0)  # the suite's 300 s per test would cut a soak short
 def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the_supervisor(tmp_path, capsys):
     mf4, blf = tmp_path / "soak.mf4", tmp_path / "soak.blf"
     cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", DRIVER, "--duration",
