@@ -94,6 +94,7 @@ class Output:
                 self._cond.wait(min(left, 0.5))
 
 
+@pytest.mark.timeout(SOAK_S + START_TIMEOUT_S + 120.0)  # the suite's 300 s per test would cut a soak short
 def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the_supervisor(tmp_path, capsys):
     mf4, blf = tmp_path / "soak.mf4", tmp_path / "soak.blf"
     cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", DRIVER, "--duration",
@@ -141,7 +142,7 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
         t = np.array([s[0] for s in series])
         rss = np.array([s[1] for s in series], float)
         after = rss[t >= FIRST_MINUTE_S]
-        drift[name] = (rss[np.argmax(t >= FIRST_MINUTE_S)], after.max(), rss[-1])
+        drift[name] = (float(rss[np.argmax(t >= FIRST_MINUTE_S)]), float(after.max()), float(rss[-1]))
     # the recording: readable after the kill, every tick in order, up to at most 1 s before the kill
     from asammdf import MDF
 
