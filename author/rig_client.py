@@ -174,8 +174,7 @@ class RigClient:
 
     def _query(self, op: str, rig: str, payload: bytes, timeout_s: float) -> PushResult:
         keys = self.keys(rig)
-        replies: dict[str, Reply] = {}
-        repliers: dict[str, str | None] = {}
+        received: list[tuple[Reply, str | None]] = []
         extra: list[Reply] = []
         handler = self._session.get(
             keys.profile if op == "profile" else keys.params,
@@ -198,13 +197,19 @@ class RigClient:
             except wire.WireError as e:
                 extra.append(wire.Rejection(rig_of_key or "?", op, None, f"unreadable reply: {e}"))
                 continue
-            replies[decoded.rig] = decoded
-            repliers[decoded.rig] = _replier_zid(reply)
+            received.append((decoded, _replier_zid(reply)))
         announcers = self.announcers(rig, timeout_s=min(timeout_s, 1.0))
+        replies: dict[str, Reply] = {}
+        warnings: list[str] = []
+        for decoded, replier in received:
+            warning = wire.check_replier(decoded.rig, replier, announcers)
+            if warning is None or decoded.rig not in replies:  # the announcing node's answer wins over others
+                replies[decoded.rig] = decoded
+            if warning is not None and warning not in warnings:
+                warnings.append(warning)
         silent = tuple(r for r in sorted(announcers) if r not in replies)
         if rig != "*" and rig not in replies and rig not in silent:
             silent = (*silent, rig)
-        warnings = [w for r in sorted(replies) if (w := wire.check_replier(r, repliers[r], announcers))]
         return PushResult(tuple(sorted(replies.values(), key=lambda r: r.rig)) + tuple(extra), silent, tuple(warnings))
 
     # ------------------------------------------------------------------ discovery and status

@@ -733,6 +733,17 @@ def authentication_of(config: zenoh.Config) -> str | None:
     return None
 
 
+def open_rig_warning(config: zenoh.Config) -> str | None:
+    """What a rig without authentication says once at start (None when its configuration authenticates peers)."""
+    if authentication_of(config) is not None:
+        return None
+    return (
+        "this rig runs Zenoh without authentication: anyone who reaches its endpoints can push profiles to it, "
+        "stop it, and answer in its name; use --zenoh-config with user/password or TLS and access control "
+        "(runtime/config/, see the README)"
+    )
+
+
 def configured_endpoints(config: zenoh.Config) -> list[str]:
     """The connect endpoints of a configuration (for messages like "nothing answered at ...")."""
     value = _get(config, "connect/endpoints")

@@ -111,7 +111,10 @@ def run(args: argparse.Namespace) -> int:
         report = run_self_test(cfg, seconds=args.seconds)
         print(json.dumps(report, indent=2) if args.json else report["text"])
         return 0 if report["holds_rate"] else 3
+    from profiles.stability import validate
+
     profile = resolve_profile(args.profile)
+    validate(profile)  # as `shiftfeel validate` and as every profile the rig receives over Zenoh
     return _run_rig(args, cfg, profile)
 
 
@@ -162,7 +165,10 @@ def _start_zenoh(args: argparse.Namespace, rig):
     from .zenoh_rig import RigNode
 
     rig_id = wire.check_rig_id(args.rig_id or "rig")
-    session = wire.open_session(wire.config_from_args(args, "rig"))
+    config = wire.config_from_args(args, "rig")
+    if warning := wire.open_rig_warning(config):
+        log.warning("%s", warning)
+    session = wire.open_session(config)
     node = RigNode(session, rig_id, rig, prefix=wire.check_prefix(args.prefix)).start()
     log.info("rig %s on Zenoh (prefix %s)", rig_id, args.prefix)
     rig.on_event = lambda ev: node.status_changed() if ev["event"] == "state" else None

@@ -735,3 +735,194 @@ def test_tls_with_client_certificates_and_access_control(tmp_path):
     finally:
         session.close()
     assert backend.loaded == [make_profile().content_hash]
+
+
+# ---------------------------------------------------------------------------------------------------- issue 14
+
+
+def unstable_profile() -> dict:
+    """In range, valid as a file, but diverging: `shiftfeel validate` says so ("diverges after 187 ms")."""
+    d = make_profile().to_dict()
+    d["limits"]["limits.model_step"] = 0.001
+    return d
+
+
+def test_the_rig_runs_the_stability_check_before_it_renders(client, rig):
+    good = make_profile()
+    assert client.push(good, RIG).exit_code == 0
+    # a step of its own compiles the check once (seconds on a cold cache): a generous timeout
+    (rej,) = query_raw(client._session, wire.Keys(RIG).profile, json.dumps(unstable_profile()).encode(), 120.0)
+    assert not rej.ok and rej.field == "limits.model_step" and "diverges after" in rej.reason
+    (rej,) = query_raw(client._session, wire.Keys(RIG).params, b'{"limits.model_step": 0.001}', 120.0)
+    assert not rej.ok and rej.field == "limits.model_step" and "diverges after" in rej.reason
+    stiff = good.to_dict()
+    stiff["limits"]["limits.max_stiffness"] = 1000.0
+    (rej,) = query_raw(client._session, wire.Keys(RIG).profile, json.dumps(stiff).encode())
+    assert "above limits.max_stiffness" in rej.reason
+    assert rig.loaded == [good.content_hash] and rig.active_profile().content_hash == good.content_hash
+
+
+def test_push_and_set_validate_stability_locally(run_cli, rig, tmp_path):
+    path = tmp_path / "unstable.json"
+    path.write_text(json.dumps(unstable_profile()))
+    code, out, err = run_cli("push", str(path), "--rig", RIG)
+    assert code == 2 and out == "" and err.startswith("error: limits.model_step: 0.001 s: the simulation")
+    rig.load_profile(make_profile())
+    code, out, err = run_cli("set", "--rig", RIG, "limits.model_step=0.001")
+    assert code == 2 and out == "" and err.startswith(f"error: {RIG}: limits.model_step: 0.001 s: the simulation")
+    assert rig.loaded == [make_profile().content_hash]
+
+
+@pytest.mark.parametrize(
+    ("payload", "field", "message"),
+    [
+        (b'{"schema_version": 1, "id": "a", "name": "A", "kind": []}', "kind", "[] is not one of"),
+        (b'{"schema_version": 1, "id": "a", "name": "A", "kind": {}}', "kind", "{} is not one of"),
+        (
+            b'{"schema_version": 1, "id": "a", "name": "A", "kind": "physical", "limits": {"limits.max_force": 1'
+            + b"0" * 400
+            + b"}}",
+            "limits.max_force",
+            "expected a number",
+        ),  # fmt: skip
+    ],
+)
+def test_payloads_that_raised_get_a_reply_naming_the_field(client, rig, payload, field, message):
+    (rej,) = query_raw(client._session, wire.Keys(RIG).profile, payload)
+    assert not rej.ok and rej.field == field and message in rej.reason, rej
+
+
+def test_the_did_you_mean_search_is_bounded(client, rig, monkeypatch):
+    import difflib
+
+    calls = [0]
+    real = difflib.get_close_matches
+
+    def counted(*args, **kwargs):
+        calls[0] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(difflib, "get_close_matches", counted)
+    near_misses = {f"linkage.ratio{i}": 1.0 for i in range(8000)}  # ~200 KB: a search per key cost 4.3 s
+    d = {**make_profile().to_dict(), "parameters": near_misses}
+    (rej,) = query_raw(client._session, wire.Keys(RIG).profile, json.dumps(d).encode())
+    assert rej.field == "parameters" and "8000 unknown parameters, more than the" in rej.reason
+    d["parameters"] = {f"linkage.ratio{i}": 1.0 for i in range(20)}
+    (rej,) = query_raw(client._session, wire.Keys(RIG).profile, json.dumps(d).encode())
+    assert "did you mean linkage.ratio" in rej.reason and "(and 19 more)" in rej.reason
+    top = {**make_profile().to_dict(), **{f"x{i}": 1 for i in range(50)}}
+    (rej,) = query_raw(client._session, wire.Keys(RIG).profile, json.dumps(top).encode())
+    assert rej.field == "profile" and "50 unknown fields" in rej.reason
+    assert calls[0] <= 3
+
+
+def test_a_zenoh_timeout_is_no_answer_exit_4_even_with_a_replier_id(client, run_cli, node, rig):
+    held: list = []
+    s = node._session
+    # Zenoh's own timeout is an error reply "Timeout" (zenoh/string); eclipse-zenoh 1.10 can give it a replier id.
+    q1 = s.declare_queryable(wire.Keys("rig-slow").profile, held.append)
+    q2 = s.declare_queryable(wire.Keys("rig-tmo").profile, lambda q: q.reply_err(b"Timeout"))
+    try:
+        result = client.push(make_profile(), "rig-slow", timeout_s=0.3)
+        assert result.replies == () and result.silent == ("rig-slow",) and result.exit_code == 4
+        result = client.push(make_profile(), "rig-tmo", timeout_s=0.3)
+        assert result.replies == () and result.exit_code == 4
+        code, out, _ = run_cli("push", "crisp-sport", "--rig", "rig-tmo", "--timeout", "0.3")
+        assert code == 4 and out == "rig-tmo: no answer within 0.3 s\n"
+    finally:
+        q1.undeclare()
+        q2.undeclare()
+        held.clear()
+
+
+def test_network_text_is_printed_with_control_characters_escaped(run_cli, rig, tmp_path):
+    d = make_profile().to_dict()
+    d["name"] = "evil\x1b[2J\x07name"
+    path = tmp_path / "evil.json"
+    path.write_text(json.dumps(d))
+    code, out, _ = run_cli("push", str(path), "--rig", RIG)
+    assert code == 0 and "\x1b" not in out and "\x07" not in out and "evil\\x1b[2J\\x07name" in out
+    code, out, _ = run_cli("rigs")
+    assert code == 0 and "\x1b" not in out and "evil\\x1b[2J\\x07name" in out
+    code, out, _ = run_cli("estop", "--rig", RIG, "--reason", "bye\x1b]0;owned\x07")
+    assert code == 0 and "\x1b" not in out and "bye\\x1b]0;owned\\x07" in out
+
+
+def test_an_estop_flood_writes_a_counted_line_not_one_each(client, rig, node, caplog):
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="runtime.zenoh_rig")
+    before = node.counters.estops
+    for _ in range(300):
+        client._session.put(wire.Keys(RIG).estop, wire.encode_estop("flood"))
+    deadline = time.monotonic() + 10.0
+    while node.counters.estops < before + 300:
+        assert time.monotonic() < deadline, f"{node.counters.estops - before} of 300 e-stops arrived"
+        time.sleep(0.01)  # polling a counter, bounded above
+    lines = [r for r in caplog.records if "estop over Zenoh: flood" in r.getMessage()]
+    assert 1 <= len(lines) <= 3, len(lines)
+
+
+def test_repeated_log_lines_are_counted():
+    import logging
+
+    from runtime.zenoh_rig import RepeatFilter
+
+    now = [0.0]
+    records: list[str] = []
+
+    class Capture(logging.Handler):
+        def emit(self, record):
+            records.append(record.getMessage())
+
+    logger = logging.getLogger("test-repeat-filter")
+    logger.addHandler(Capture())
+    logger.setLevel(logging.INFO)
+    f = RepeatFilter(5.0, clock=lambda: now[0])
+    for i in range(1000):
+        now[0] = i * 0.01
+        f(logger, logging.WARNING, "same")
+    f(logger, logging.WARNING, "other")
+    now[0] = 20.0
+    f(logger, logging.WARNING, "same")
+    assert records == ["same", "same (and 499 more like it in 5 s)", "other", "same (and 499 more like it in 5 s)"]
+
+
+def test_a_reply_in_the_rigs_name_from_another_node_is_reported(endpoint, client, rig, run_cli):
+    # A peer that listens can answer in the rig's name (no authentication): its id differs from the token's.
+    spoof = wire.open_session(wire.zenoh_config(connect=[endpoint], listen=[free_endpoint()]))
+    forged = wire.Ack.of(RIG, "profile", make_profile(max_force=1.0)).to_bytes()
+    q = spoof.declare_queryable(wire.Keys(RIG).profile, lambda query: query.reply(wire.Keys(RIG).profile, forged))
+    try:
+        deadline = time.monotonic() + 5.0
+        while len(query_raw(client._session, wire.Keys(RIG).profile, forged, 1.0)) < 2:  # the spoof's declaration
+            assert time.monotonic() < deadline, "the spoofing queryable did not show"
+        result = client.push(make_profile(), RIG)
+        (warning,) = result.warnings
+        assert f"came from Zenoh node {spoof.zid()}" in warning and "pretends to be it" in warning
+        token = spoof.liveliness().declare_token(wire.Keys(RIG).alive_of(str(spoof.zid())))
+        try:
+            deadline = time.monotonic() + 5.0
+            while len(client.announcers(RIG, 0.5).get(RIG, ())) < 2:
+                assert time.monotonic() < deadline, "the second token did not show"
+            (info,) = client.rigs(1.0)
+            assert info.warnings and "announced by 2 Zenoh nodes" in info.warnings[0]
+            code, out, _ = run_cli("rigs")
+            assert code == 0 and "announced by 2 Zenoh nodes" in out
+        finally:
+            token.undeclare()
+    finally:
+        q.undeclare()
+        spoof.close()
+
+
+def test_an_honest_rig_gives_no_warning(client, rig, node):
+    assert client.push(make_profile(), RIG).warnings == ()
+    (info,) = client.rigs(1.0)
+    assert info.warnings == () and client.announcers(RIG)[RIG] == {str(node._session.zid())}
+
+
+def test_a_rig_without_authentication_says_so():
+    assert "without authentication" in wire.open_rig_warning(wire.zenoh_config(listen=[free_endpoint()]))
+    for name in ("zenoh-userpass-rig.json5", "zenoh-acl-rig.json5", "zenoh-tls-rig.json5"):
+        assert wire.open_rig_warning(wire.zenoh_config(config_file=CONFIG_DIR / name)) is None, name
