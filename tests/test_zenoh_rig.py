@@ -926,3 +926,71 @@ def test_a_rig_without_authentication_says_so():
     assert "without authentication" in wire.open_rig_warning(wire.zenoh_config(listen=[free_endpoint()]))
     for name in ("zenoh-userpass-rig.json5", "zenoh-acl-rig.json5", "zenoh-tls-rig.json5"):
         assert wire.open_rig_warning(wire.zenoh_config(config_file=CONFIG_DIR / name)) is None, name
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024.0
+
+
+NEAR_MISS = st.integers(1, 300).map(
+    lambda n: (json.dumps({**VALID, "parameters": {f"linkage.ratio{i}": 1 for i in range(n)}}).encode(), None)
+)
+RAISED = st.sampled_from(
+    [
+        (json.dumps({**VALID, "kind": []}).encode(), "kind"),
+        (json.dumps({**VALID, "kind": {}}).encode(), "kind"),
+        (json.dumps({**VALID, "kind": ["physical"]}).encode(), "kind"),
+        (json.dumps({**VALID, "limits": {"limits.max_force": 10**400}}).encode(), "limits.max_force"),
+        (json.dumps({**VALID, "gate": {"gate.layout": [10**500]}}).encode(), "gate.layout"),
+        (json.dumps({**VALID, "operating": {"shift": {}}}).encode(), "operating.shift"),
+        (json.dumps({**VALID, "operating": {"engaged_gear": []}}).encode(), "operating.engaged_gear"),
+    ]
+)
+OVERSIZED = st.integers(1, 200_000).map(lambda n: (b"{" + b" " * (wire.MAX_PROFILE_BYTES + n) + b"}", "profile"))
+ALL_PROFILE_PAYLOADS = st.one_of(PROFILE_PAYLOADS, NEAR_MISS, RAISED, OVERSIZED)
+ESTOP_PAYLOADS = st.one_of(
+    st.binary(max_size=64),
+    st.integers(1, 100_000).map(lambda n: b'{"reason": "' + b"x" * (wire.MAX_ESTOP_BYTES + n) + b'"}'),
+    st.text(max_size=40).map(lambda t: wire.encode_estop(t)),
+)
+
+
+@pytest.mark.slow
+def test_2000_hostile_payloads_each_get_an_answer_and_cost_no_memory(client, backend, node, tmp_path):
+    backend.reset()
+    good = make_profile()
+    assert client.push(good, RIG).exit_code == 0
+    keys = wire.Keys(RIG)
+    counts = {"profile": 0, "params": 0, "estop": 0}
+    estops_before = node.counters.estops
+    rss: list[float] = []
+
+    @settings(HOSTILE, max_examples=2000)
+    @given(st.one_of(ALL_PROFILE_PAYLOADS.map(lambda c: ("profile", c)), PARAMS_PAYLOADS.map(lambda c: ("params", c)),
+                     ESTOP_PAYLOADS.map(lambda p: ("estop", (p, None)))))  # fmt: skip
+    def hostile(case):
+        op, (payload, field) = case
+        if op == "estop":
+            client._session.put(keys.estop, payload)
+        else:
+            replies = query_raw(client._session, getattr(keys, op), payload, timeout_s=10.0)
+            assert len(replies) == 1 and replies[0] != "timeout" and not replies[0].ok, (op, payload[:200], replies)
+            if field is not None:
+                assert field in (replies[0].field or ""), (field, replies[0])
+        counts[op] += 1
+        if sum(counts.values()) in (300, 1990):  # after the first compiles and allocations, and at the end
+            rss.append(_rss_mb())
+
+    hostile()
+    assert sum(counts.values()) >= 2000 and min(counts.values()) >= 100, counts
+    deadline = time.monotonic() + 10.0
+    while node.counters.estops < estops_before + counts["estop"]:  # every e-stop arrived (a subscriber: no reply)
+        assert time.monotonic() < deadline, (node.counters.estops - estops_before, counts["estop"])
+        time.sleep(0.01)  # polling a counter, bounded above
+    assert len(rss) == 2 and rss[1] - rss[0] <= 20.0, f"memory grew from {rss[0]:.1f} to {rss[1]:.1f} MB"
+    assert node.counters.internal_errors == 0
+    backend.reset()  # clears the e-stops' FAULT of this in-memory rig; it still renders what it is sent
+    assert client.push(good, RIG).exit_code == 0 and backend.active_profile().content_hash == good.content_hash
+    summary = client.record(RIG, 0.2, tmp_path / "after.csv")
+    assert summary.records > 0 and summary.lost == 0
