@@ -9,8 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from profiles.errors import UserError
+from profiles.files import FileError, check_regular_file, read_regular_file
 
 REQUIRED = ("time_s", "knob_position_m")
+MAX_TRACE_BYTES = 256 * 1024 * 1024
+"""Largest trace file read (a minute at 10 kHz is about 25 MB)."""
 
 
 class TraceError(UserError):
@@ -19,13 +22,12 @@ class TraceError(UserError):
 
 def read_csv_trace(path: str | Path, required: tuple[str, ...] = REQUIRED) -> dict[str, np.ndarray]:
     """Columns of a CSV trace as float64 arrays. Requires `required` columns, finite values, increasing time."""
-    p = Path(path)
     try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise TraceError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise TraceError(f"{path}: cannot read ({e})") from None
+        text = read_regular_file(path, MAX_TRACE_BYTES).decode("utf-8")
+    except FileError as e:  # missing, a device or FIFO, larger than the limit
+        raise TraceError(str(e)) from None
+    except UnicodeDecodeError as e:
+        raise TraceError(f"{path}: cannot read (not UTF-8 text at byte {e.start})") from None
     reader = csv.reader(line for line in text.splitlines() if line.strip() and not line.startswith("#"))
     try:
         header = [h.strip() for h in next(reader)]
@@ -81,8 +83,10 @@ def read_mdf_trace(path: str | Path, channels: dict[str, str]) -> dict[str, np.n
     from asammdf.blocks.utils import MdfException
 
     p = Path(path)
-    if not p.exists():
-        raise TraceError(f"{path}: no such file")
+    try:
+        check_regular_file(p, MAX_TRACE_BYTES, str(path))  # asammdf opens it itself: no device or FIFO
+    except FileError as e:
+        raise TraceError(str(e)) from None
     try:
         mdf = MDF(p)
     except MdfException as e:

@@ -41,6 +41,25 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
+def check_regular_file(path: str | Path, limit: int, what: str | None = None) -> int:
+    """The size of the regular file at `path` (symlinks followed), for a reader that opens it itself (asammdf).
+
+    Raises `FileError` as `read_regular_file` does; reads nothing.
+    """
+    label = what or str(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FileError(label, "no such file") from None
+    except OSError as e:
+        raise FileError(label, f"cannot read: {e.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise FileError(label, f"{_kind(st.st_mode)}, not a regular file")
+    if st.st_size > limit:
+        raise FileError(label, f"{st.st_size} bytes is larger than the limit of {limit}")
+    return st.st_size
+
+
 def read_regular_file(path: str | Path, limit: int, what: str | None = None) -> bytes:
     """The bytes of the regular file at `path` (symlinks followed), at most `limit` bytes.
 

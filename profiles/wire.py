@@ -75,7 +75,6 @@ it still gets a reply naming its size); larger ones are dropped by Zenoh before 
 
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 _ZID_RE = re.compile(r"^[0-9a-f]{1,32}$")
-_CONTROL_RE = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -170,9 +169,11 @@ class Keys:
 
 
 def printable(text: object, limit: int = MAX_TEXT) -> str:
-    """Text from the network for a terminal or a log: control characters (ESC, BEL, CR, bidi overrides, ...)
-    escaped as `\\xNN` / `\\uNNNN`, at most `limit` characters."""
-    s = _CONTROL_RE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+    """Text from the network for a terminal or a log: every character Python does not call printable (ESC,
+    BEL, CR, bidi overrides, ...) escaped as `\\xNN` / `\\uNNNN`, at most `limit` characters."""
+    s = str(text)
+    if not s.isprintable():
+        s = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in s)
     return _cut(s, limit)
 
 

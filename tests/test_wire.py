@@ -427,3 +427,57 @@ def test_listening_on_a_busy_port_is_user_error():
         with pytest.raises(UserError, match="cannot open a Zenoh session") as e:
             wire.open_session(config)
     assert "\n" not in str(e.value)
+
+
+# ---------------------------------------------------------------------------------------------------- files
+
+
+def _hostile_files(tmp_path, suffix: str) -> list[tuple[object, str]]:
+    import os
+
+    fifo = tmp_path / f"fifo{suffix}"
+    os.mkfifo(fifo)
+    zero = tmp_path / f"zero{suffix}"
+    zero.symlink_to("/dev/zero")
+    sparse = tmp_path / f"sparse{suffix}"
+    with open(sparse, "wb") as f:
+        f.truncate(2 * 1024**3)  # 2 GiB without blocks on disk: refused by its size, nothing read
+    return [
+        (fifo, "a FIFO, not a regular file"),
+        (zero, "a character device, not a regular file"),
+        (sparse, "2147483648 bytes is larger than the limit of"),
+        (tmp_path / f"none{suffix}", "no such file"),
+    ]
+
+
+def test_profile_files_are_regular_files_read_with_a_cap(tmp_path):
+    for path, message in _hostile_files(tmp_path, ".json"):
+        with pytest.raises(ProfileError) as e:
+            profiles.resolve_profile(str(path))
+        assert str(e.value).startswith(f"{path}: {message}")
+    (tmp_path / "dir.json").mkdir()
+    with pytest.raises(ProfileError, match="a directory, not a regular file"):
+        profiles.load_profile(tmp_path / "dir.json")
+
+
+def test_trace_files_are_regular_files_read_with_a_cap(tmp_path):
+    from author.traces import TraceError, read_csv_trace, read_mdf_trace
+
+    for path, message in _hostile_files(tmp_path, ".csv"):
+        with pytest.raises(TraceError, match=message):
+            read_csv_trace(path)
+    (tmp_path / "mdf").mkdir()
+    for path, message in _hostile_files(tmp_path / "mdf", ".mf4"):
+        with pytest.raises(TraceError, match=message):
+            read_mdf_trace(path, {"knob_position_m": "x"})
+
+
+@FAST
+@given(
+    st.binary(max_size=300)
+    | st.integers(0, 10**600).map(lambda n: f'{{"limits": {{"limits.max_force": {n}}}}}'.encode())
+)
+def test_printable_escapes_every_control_character(raw):
+    text = raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else raw
+    out = wire.printable("\x1b[31m" + text + "\x07", 10_000)
+    assert out.isprintable() and out.startswith("\\x1b[31m"), repr(out)
