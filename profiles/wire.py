@@ -708,6 +708,11 @@ def zenoh_config(
             # Zenoh keeps the reassembly buffer of a session's largest message (and the allocator the freed
             # memory): without the bound, each session that sends 10 MB grows the rig for good.
             config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
+            # and no larger payload on any key (e-stop included) reaches a callback of this session
+            big = {"id": "shiftfeel-size-limit", "flows": ["ingress"], "messages": ["put", "delete", "query", "reply"],
+                   "key_exprs": ["**"], "size_limit": int(max_message_bytes)}  # fmt: skip
+            filters = _get(config, "low_pass_filter")
+            config.insert_json5("low_pass_filter", json.dumps([*(filters if isinstance(filters, list) else []), big]))
         for option, given, default, key in (
             ("--connect", connect, default_connect, "connect/endpoints"),
             ("--listen", listen, default_listen, "listen/endpoints"),

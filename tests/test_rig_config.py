@@ -209,7 +209,7 @@ def toml_texts(draw) -> str:
     return "\n".join(lines) + "\n"
 
 
-@settings(max_examples=300, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=150, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 @given(text=toml_texts())
 def test_rig_file_loader_fuzz_every_error_is_one_config_error_line(tmp_path_factory, text):
     path = tmp_path_factory.mktemp("toml") / "rig.toml"

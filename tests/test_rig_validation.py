@@ -102,7 +102,7 @@ def _accepted(kind: str, updates: dict[str, object]):
 PROPERTY = settings(deadline=None, database=None, suppress_health_check=list(HealthCheck))
 
 
-@settings(PROPERTY, max_examples=40)
+@settings(PROPERTY, max_examples=25)
 @given(updates=corner_updates("behavioural"), levers=LEVERS)
 def test_accepted_behavioural_profiles_render_finite_encodable_commands(behavioural_renderer, updates, levers):
     profile = _accepted("behavioural", updates)

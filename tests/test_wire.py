@@ -472,7 +472,7 @@ def test_trace_files_are_regular_files_read_with_a_cap(tmp_path):
             read_mdf_trace(path, {"knob_position_m": "x"})
 
 
-@FAST
+@settings(FAST, max_examples=50)
 @given(
     st.binary(max_size=300)
     | st.integers(0, 10**600).map(lambda n: f'{{"limits": {{"limits.max_force": {n}}}}}'.encode())

@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 import profiles
 from author import cli
-from author.rig_client import RigClient, check_updates, parse_assignments
+from author.rig_client import RigClient, check_updates, is_zenoh_timeout, parse_assignments
 from physics.registry import MODEL_PARAMS
 from profiles import Profile, ProfileError, UserError, wire
 from profiles.model import SECTION_SETS
@@ -177,7 +177,7 @@ def query_raw(session: zenoh.Session, key: str, payload: bytes, timeout_s: float
     ):
         if reply.ok is not None:
             out.append(wire.decode_reply(reply.ok.payload, ok=True, rig=wire.Keys("*").rig_of(reply.ok.key_expr)))
-        elif reply.replier_id is None:
+        elif is_zenoh_timeout(reply):
             out.append("timeout")
         else:
             out.append(wire.decode_reply(reply.err.payload, ok=False))
@@ -975,9 +975,11 @@ def test_2000_hostile_payloads_each_get_an_answer_and_cost_no_memory(client, bac
             client._session.put(keys.estop, payload)
         else:
             replies = query_raw(client._session, getattr(keys, op), payload, timeout_s=10.0)
-            assert len(replies) == 1 and replies[0] != "timeout" and not replies[0].ok, (op, payload[:200], replies)
+            # one answer; on a loaded machine Zenoh's own end of the query may come late, after the answer
+            answers = [r for r in replies if r != "timeout"]
+            assert len(answers) == 1 and not answers[0].ok, (op, payload[:200], replies)
             if field is not None:
-                assert field in (replies[0].field or ""), (field, replies[0])
+                assert field in (answers[0].field or ""), (field, answers[0])
         counts[op] += 1
         if sum(counts.values()) in (300, 1990):  # after the first compiles and allocations, and at the end
             rss.append(_rss_mb())
@@ -994,3 +996,17 @@ def test_2000_hostile_payloads_each_get_an_answer_and_cost_no_memory(client, bac
     assert client.push(good, RIG).exit_code == 0 and backend.active_profile().content_hash == good.content_hash
     summary = client.record(RIG, 0.2, tmp_path / "after.csv")
     assert summary.records > 0 and summary.lost == 0
+
+
+def test_messages_over_the_rigs_limit_never_reach_its_callbacks(client, rig, node):
+    keys = wire.Keys(RIG)
+    before = (node.counters.estops, node.counters.rejected, node.counters.accepted)
+    big = b"{" + b" " * (2 * wire.MAX_RIG_MESSAGE_BYTES) + b"}"
+    client._session.put(keys.estop, big)
+    assert set(query_raw(client._session, keys.profile, big, timeout_s=0.5)) <= {"timeout"}  # no rig answer
+    # dropped on arrival: Zenoh ends the query, at times with "Timeout" carrying the rig's id (eclipse-zenoh 1.10)
+    result = client._query("profile", RIG, big, 0.5)
+    assert result.replies == () and result.silent == (RIG,) and result.exit_code == 4
+    client._session.put(keys.estop, wire.encode_estop("small"))  # after the large one on the same session
+    assert rig.estopped.wait(5.0) and rig.faults == ["estop over Zenoh: small"]
+    assert (node.counters.estops, node.counters.rejected, node.counters.accepted) == (before[0] + 1, *before[1:])
