@@ -888,32 +888,40 @@ def test_repeated_log_lines_are_counted():
     assert records == ["same", "same (and 499 more like it in 5 s)", "other", "same (and 499 more like it in 5 s)"]
 
 
-def test_a_reply_in_the_rigs_name_from_another_node_is_reported(endpoint, client, rig, run_cli):
+def test_a_reply_in_the_rigs_name_from_another_node_is_reported():
     # A peer that listens can answer in the rig's name (no authentication): its id differs from the token's.
-    spoof = wire.open_session(wire.zenoh_config(connect=[endpoint], listen=[free_endpoint()]))
-    forged = wire.Ack.of(RIG, "profile", make_profile(max_force=1.0)).to_bytes()
-    q = spoof.declare_queryable(wire.Keys(RIG).profile, lambda query: query.reply(wire.Keys(RIG).profile, forged))
+    # Its own rig, client and spoof: the shared sessions never meet the spoof (a departed peer they once
+    # connected to made their later queries hang past the timeout in eclipse-zenoh 1.10).
+    ep = free_endpoint()
+    rig_session = wire.open_session(wire.zenoh_config(listen=[ep]))
+    spoof = wire.open_session(wire.zenoh_config(connect=[ep], listen=[free_endpoint()]))
+    backend, keys = MemoryBackend(), wire.Keys("rig-s")
+    forged = wire.Ack.of("rig-s", "profile", make_profile(max_force=1.0)).to_bytes()
     try:
-        deadline = time.monotonic() + 5.0
-        while len(query_raw(client._session, wire.Keys(RIG).profile, forged, 1.0)) < 2:  # the spoof's declaration
-            assert time.monotonic() < deadline, "the spoofing queryable did not show"
-        result = client.push(make_profile(), RIG)
-        (warning,) = result.warnings
-        assert f"came from Zenoh node {spoof.zid()}" in warning and "pretends to be it" in warning
-        token = spoof.liveliness().declare_token(wire.Keys(RIG).alive_of(str(spoof.zid())))
-        try:
+        with (
+            RigNode(rig_session, "rig-s", backend, warm_validator=False),
+            RigClient.open(wire.zenoh_config(connect=[ep])) as client,
+        ):
+            wait_online(client, "rig-s")
+            q = spoof.declare_queryable(keys.profile, lambda query: query.reply(keys.profile, forged))
             deadline = time.monotonic() + 5.0
-            while len(client.announcers(RIG, 0.5).get(RIG, ())) < 2:
+            while len(query_raw(client._session, keys.profile, forged, 1.0)) < 2:  # the spoof's declaration
+                assert time.monotonic() < deadline, "the spoofing queryable did not show"
+            result = client.push(make_profile(), "rig-s")
+            (warning,) = result.warnings
+            assert f"came from Zenoh node {spoof.zid()}" in warning and "pretends to be it" in warning
+            assert result.replies[0].hash == make_profile().content_hash  # the announcing node's answer wins
+            q.undeclare()
+            token = spoof.liveliness().declare_token(keys.alive_of(str(spoof.zid())))
+            deadline = time.monotonic() + 5.0
+            while len(client.announcers("rig-s", 0.5).get("rig-s", ())) < 2:
                 assert time.monotonic() < deadline, "the second token did not show"
             (info,) = client.rigs(1.0)
             assert info.warnings and "announced by 2 Zenoh nodes" in info.warnings[0]
-            code, out, _ = run_cli("rigs")
-            assert code == 0 and "announced by 2 Zenoh nodes" in out
-        finally:
             token.undeclare()
     finally:
-        q.undeclare()
         spoof.close()
+        rig_session.close()
 
 
 def test_an_honest_rig_gives_no_warning(client, rig, node):
