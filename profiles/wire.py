@@ -16,7 +16,7 @@ Key space, under a prefix (default `shiftfeel`), per rig id:
 | `<prefix>/rig/<id>/estop` | subscriber: any sample stops the rig; payload `{"reason": text}` (optional) |
 
 Payload sizes are checked before anything is parsed (`MAX_*_BYTES`), and a rig's session drops any message
-over `MAX_RIG_MESSAGE_BYTES` before it is reassembled (`zenoh_config(max_message_bytes=...)`).
+over `MAX_RIG_MESSAGE_BYTES` before a callback sees it (`zenoh_config(max_message_bytes=...)`).
 
 A reply names the Zenoh node that sent it (`replier_id`); the rig's liveliness token carries the id of the
 node that runs it, so a client can tell a reply in the rig's name from another node (`check_replier`). Without
@@ -70,8 +70,8 @@ OPS = ("profile", "params")
 ACTIVE_PARAMETER = "active"
 """Selector parameter of a payload-less `params` query that asks for the active profile."""
 MAX_RIG_MESSAGE_BYTES = 1024 * 1024
-"""Largest Zenoh message a rig's session reassembles (above every `MAX_*_BYTES`, so an oversized payload up to
-it still gets a reply naming its size); larger ones are dropped by Zenoh before they are kept."""
+"""Largest Zenoh message a rig's session delivers (above every `MAX_*_BYTES`, so an oversized payload up to it
+still gets a reply naming its size); larger ones are dropped by Zenoh before any callback sees them."""
 
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 _ZID_RE = re.compile(r"^[0-9a-f]{1,32}$")
