@@ -679,7 +679,7 @@ def zenoh_config(
       The file may set `mode` (e.g. `client` to go through a router); multicast scouting is always off.
     - `default_connect`, `default_listen`: used when neither the command line nor the file gives endpoints.
       Without them a node listens nowhere (Zenoh's default would be every interface).
-    - `max_message_bytes`: largest message the session reassembles; larger ones are dropped on arrival
+    - `max_message_bytes`: largest message the session delivers; larger ones are dropped on arrival
       (a rig: `MAX_RIG_MESSAGE_BYTES`). None keeps Zenoh's (or the file's) limit, 1 GiB by default.
 
     Raises `UserError` (one line) for a missing or malformed file or endpoint.
@@ -705,8 +705,7 @@ def zenoh_config(
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("timestamping/enabled", "true")  # the status cache (advanced publisher) needs it
         if max_message_bytes is not None:
-            # Zenoh keeps the reassembly buffer of a session's largest message (and the allocator the freed
-            # memory): without the bound, each session that sends 10 MB grows the rig for good.
+            # Zenoh's own bound on a reassembled message; it lets some through, so the filter below as well.
             config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
             # and no larger payload on any key (e-stop included) reaches a callback of this session
             big = {"id": "shiftfeel-size-limit", "flows": ["ingress"], "messages": ["put", "delete", "query", "reply"],
