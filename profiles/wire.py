@@ -16,7 +16,7 @@ Key space, under a prefix (default `shiftfeel`), per rig id:
 | `<prefix>/rig/<id>/estop` | subscriber: any sample stops the rig; payload `{"reason": text}` (optional) |
 
 Payload sizes are checked before anything is parsed (`MAX_*_BYTES`), and a rig's session drops any message
-over `MAX_RIG_MESSAGE_BYTES` before it is reassembled (`zenoh_config(max_message_bytes=...)`).
+over `MAX_RIG_MESSAGE_BYTES` before a callback sees it (`zenoh_config(max_message_bytes=...)`).
 
 A reply names the Zenoh node that sent it (`replier_id`); the rig's liveliness token carries the id of the
 node that runs it, so a client can tell a reply in the rig's name from another node (`check_replier`). Without
@@ -70,12 +70,11 @@ OPS = ("profile", "params", "reset")
 ACTIVE_PARAMETER = "active"
 """Selector parameter of a payload-less `params` query that asks for the active profile."""
 MAX_RIG_MESSAGE_BYTES = 1024 * 1024
-"""Largest Zenoh message a rig's session reassembles (above every `MAX_*_BYTES`, so an oversized payload up to
-it still gets a reply naming its size); larger ones are dropped by Zenoh before they are kept."""
+"""Largest Zenoh message a rig's session delivers (above every `MAX_*_BYTES`, so an oversized payload up to it
+still gets a reply naming its size); larger ones are dropped by Zenoh before any callback sees them."""
 
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 _ZID_RE = re.compile(r"^[0-9a-f]{1,32}$")
-_CONTROL_RE = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -174,9 +173,11 @@ class Keys:
 
 
 def printable(text: object, limit: int = MAX_TEXT) -> str:
-    """Text from the network for a terminal or a log: control characters (ESC, BEL, CR, bidi overrides, ...)
-    escaped as `\\xNN` / `\\uNNNN`, at most `limit` characters."""
-    s = _CONTROL_RE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+    """Text from the network for a terminal or a log: every character Python does not call printable (ESC,
+    BEL, CR, bidi overrides, ...) escaped as `\\xNN` / `\\uNNNN`, at most `limit` characters."""
+    s = str(text)
+    if not s.isprintable():
+        s = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in s)
     return _cut(s, limit)
 
 
@@ -684,7 +685,7 @@ def zenoh_config(
       The file may set `mode` (e.g. `client` to go through a router); multicast scouting is always off.
     - `default_connect`, `default_listen`: used when neither the command line nor the file gives endpoints.
       Without them a node listens nowhere (Zenoh's default would be every interface).
-    - `max_message_bytes`: largest message the session reassembles; larger ones are dropped on arrival
+    - `max_message_bytes`: largest message the session delivers; larger ones are dropped on arrival
       (a rig: `MAX_RIG_MESSAGE_BYTES`). None keeps Zenoh's (or the file's) limit, 1 GiB by default.
 
     Raises `UserError` (one line) for a missing or malformed file or endpoint.
@@ -710,9 +711,13 @@ def zenoh_config(
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("timestamping/enabled", "true")  # the status cache (advanced publisher) needs it
         if max_message_bytes is not None:
-            # Zenoh keeps the reassembly buffer of a session's largest message (and the allocator the freed
-            # memory): without the bound, each session that sends 10 MB grows the rig for good.
+            # Zenoh's own bound on a reassembled message; it lets some through, so the filter below as well.
             config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
+            # and no larger payload on any key (e-stop included) reaches a callback of this session
+            big = {"id": "shiftfeel-size-limit", "flows": ["ingress"], "messages": ["put", "delete", "query", "reply"],
+                   "key_exprs": ["**"], "size_limit": int(max_message_bytes)}  # fmt: skip
+            filters = _get(config, "low_pass_filter")
+            config.insert_json5("low_pass_filter", json.dumps([*(filters if isinstance(filters, list) else []), big]))
         for option, given, default, key in (
             ("--connect", connect, default_connect, "connect/endpoints"),
             ("--listen", listen, default_listen, "listen/endpoints"),
@@ -737,6 +742,17 @@ def authentication_of(config: zenoh.Config) -> str | None:
     if _get(config, "transport/link/tls/enable_mtls") is True:
         return "TLS client certificates"
     return None
+
+
+def open_rig_warning(config: zenoh.Config) -> str | None:
+    """What a rig without authentication says once at start (None when its configuration authenticates peers)."""
+    if authentication_of(config) is not None:
+        return None
+    return (
+        "this rig runs Zenoh without authentication: anyone who reaches its endpoints can push profiles to it, "
+        "stop it, and answer in its name; use --zenoh-config with user/password or TLS and access control "
+        "(runtime/config/, see the README)"
+    )
 
 
 def configured_endpoints(config: zenoh.Config) -> list[str]:
