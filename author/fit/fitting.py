@@ -32,6 +32,8 @@ class FitResult:
     @property
     def simulations(self) -> int:
         """Shifts simulated: every residual and Jacobian evaluation simulates each target at each phase once."""
+        if self.lm.parameter_sets:
+            return self.lm.parameter_sets * self.problem.shifts_per_evaluation
         return (self.lm.residual_evaluations + self.lm.jacobian_evaluations) * self.problem.shifts_per_evaluation
 
 
@@ -54,6 +56,7 @@ def _merge(stages: list[LMResult], lm: LMResult, initial: float) -> LMResult:
         history,
         stage_iterations=tuple(s.iterations for s in stages),
         secant_updates=sum(s.secant_updates for s in stages) + lm.secant_updates,
+        parameter_sets=sum(s.parameter_sets for s in stages) + lm.parameter_sets,
     )
 
 
@@ -75,6 +78,7 @@ def _optimise(
     progress: bool,
     desc: str,
     report: Callable[[int, float, float], None] | None = None,
+    method: str = "exact",
     **options,
 ) -> LMResult:
     """One stage of `run_fit`: LM from z0, with a progress bar and/or `report(iteration, loss, damping)`."""
@@ -100,6 +104,10 @@ def _optimise(
             report(it, loss, lam)
 
     try:
+        if method == "population":
+            from .population import population_lm
+
+            return population_lm(problem, z0, max_iterations=max_iterations, on_iteration=on_iteration, **options)
         return levenberg_marquardt(
             problem.residuals,
             problem.residuals_and_jacobian,
@@ -120,11 +128,18 @@ def run_fit(
     progress: bool = True,
     stages: Sequence[Problem] = (),
     on_iteration: Callable[[int, float, float], None] | None = None,
+    method: str = "exact",
+    search: bool = True,
     **options,
 ) -> FitResult:
     """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
 
-    `options` go to `optimizer.levenberg_marquardt` (`max_step`, `damping`, tolerances).
+    `options` go to `optimizer.levenberg_marquardt` (`max_step`, `damping`, tolerances), or with `method`
+    "population" to `population.population_lm`: smoothed Jacobians and batched candidate steps, each stage's
+    time windows weighted by the fitted force's spread over the tooth phases where it starts
+    (`population.spread_weighted`), the final problem weighted again at its own start; with `search` a
+    derivative-free stage (`population.global_search`) comes first. "exact": forward-mode
+    Jacobians of the whole shift (smooth trajectories only).
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
     stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
     `stages`: problems on the same free parameters minimised in turn (each from where the one before ended,
@@ -148,25 +163,60 @@ def run_fit(
             return None
         return lambda it, loss, lam: on_iteration(before + it, loss, lam)
 
+    def weighted(p: Problem, at: np.ndarray) -> Problem:
+        if method != "population" or not any(tl.phase_mean for tl in p.layout.targets):
+            return p
+        from .population import spread_reference, spread_weighted
+
+        return spread_weighted(p, at, spread_reference(p))
+
+    search_sets = 0
+    if method == "population" and search:
+        from .population import global_search
+
+        first = weighted(stages[0] if stages else problem, z0)
+        z_start, search_sets = global_search(first, z0)
     for k, stage in enumerate(stages):
         before = sum(d.iterations for d in done)
-        pre = _optimise(stage, z_start, max_iterations, progress, f"stage {k + 1}", numbered_on(before), **options)
+        stage = weighted(stage, z_start)
+        pre = _optimise(
+            stage, z_start, max_iterations, progress, f"stage {k + 1}", numbered_on(before), method, **options
+        )
         done.append(pre)
         z_start = pre.z
         if pre.interrupted:
             break
+
+    def residuals(p: Problem, at: np.ndarray) -> np.ndarray:
+        if method == "population":
+            from .population import population_residuals
+
+            return population_residuals(p, at[None, :])[0]
+        return p.residuals(at)
+
+    def residuals_and_jacobian(p: Problem, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if method == "population":
+            from .population import smoothed_jacobian
+
+            return smoothed_jacobian(p, at)
+        return p.residuals_and_jacobian(at)
+
     if done and done[-1].interrupted:  # interrupted in a stage: its best point is the best so far
-        r = problem.residuals(z_start)
+        problem = weighted(problem, z_start)
+        r = residuals(problem, z_start)
         lm = LMResult(z_start, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)
     else:
         before = sum(d.iterations for d in done)
-        lm = _optimise(problem, z_start, max_iterations, progress, "fit", numbered_on(before), **options)
+        problem = weighted(problem, z_start)
+        lm = _optimise(problem, z_start, max_iterations, progress, "fit", numbered_on(before), method, **options)
     if done:
-        r0 = problem.residuals(z0)
+        r0 = residuals(problem, z0)
         lm = _merge(done, lm, float(r0 @ r0))
+    if search_sets:
+        lm.parameter_sets += search_sets
     seconds = time.perf_counter() - t0
     if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
-        r, jac = problem.residuals_and_jacobian(lm.z)
+        r, jac = residuals_and_jacobian(problem, lm.z)
     else:
         r, jac = lm.residuals, lm.jacobian
     start_values = {p.name: np.asarray(problem.start.all_values()[p.name], np.float64) for p in problem.transform.free}

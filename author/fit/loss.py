@@ -124,6 +124,8 @@ class TargetLayout:
     impulse: bool
     work: bool
     metrics: tuple[str, ...]
+    huber: bool = False
+    phase_mean: bool = False
 
 
 @dataclass(frozen=True)
@@ -175,32 +177,47 @@ def _simulation_args(tl, td, params, gate) -> tuple:
             tl.position)  # fmt: skip
 
 
+def target_residuals(tl: TargetLayout, td, params, gate):
+    """One target's residuals (see the module docstring) for the model values `params`, `gate`: (m_t,)."""
+    cols = phase_columns(*_simulation_args(tl, td, params, gate))
+    parts = []
+    if tl.phase_mean:  # the phases' mean force (a smoothed trace) against the target's first phase
+        d = jnp.mean(window_mean(cols["force"], tl.stride), axis=0) - td["time_target"][0]
+        parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["time_w"] * td["time_wv"])
+        if tl.travel:
+            at = jnp.mean(jax.vmap(force_at_travel, in_axes=(0, 0, None))(cols["x"], cols["force"], td["grid"]), 0)
+            d = at - td["travel_target"][0]
+            parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["travel_w"])
+        return jnp.concatenate([p.reshape(-1) for p in parts])
+    if tl.time:
+        d = window_mean(cols["force"], tl.stride) - td["time_target"]
+        parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["time_w"])
+    if tl.impulse:
+        impulse = jnp.cumsum(cols["force"], axis=-1)[:, :: tl.stride] * td["dt"]
+        parts.append((impulse - td["impulse_target"]) * td["impulse_w"])
+    if tl.travel or tl.work:
+        at = jax.vmap(force_at_travel, in_axes=(0, 0, None))(cols["x"], cols["force"], td["grid"])
+    if tl.travel:
+        d = at - td["travel_target"]
+        parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["travel_w"])
+    if tl.work:
+        parts.append((_work(at, td["grid"]) - td["work_target"]) * td["work_w"])
+    if tl.metrics:
+        m = columns_metrics(tl.kind, params, gate, cols, td["dt"])
+        values = jnp.stack([m[k] for k in tl.metrics], axis=-1)
+        d = values - td["metric_target"]
+        parts.append(jnp.where(jnp.isfinite(d), d, 0.0) * td["metric_w"])
+    return jnp.concatenate([p.reshape(-1) for p in parts])
+
+
 def residuals(z, data, layout: Layout):
     """The residual vector (see the module docstring) at unbounded variables z (n,)."""
     theta = _theta(z, data)
     parts = []
     for tl, td in zip(layout.targets, data["targets"], strict=True):
         params, gate = _candidate(theta, layout, td)
-        cols = phase_columns(*_simulation_args(tl, td, params, gate))
-        if tl.time:
-            d = window_mean(cols["force"], tl.stride) - td["time_target"]
-            parts.append((_huber(d, td["huber"]) if layout.huber else d) * td["time_w"])
-        if tl.impulse:
-            impulse = jnp.cumsum(cols["force"], axis=-1)[:, :: tl.stride] * td["dt"]
-            parts.append((impulse - td["impulse_target"]) * td["impulse_w"])
-        if tl.travel or tl.work:
-            at = jax.vmap(force_at_travel, in_axes=(0, 0, None))(cols["x"], cols["force"], td["grid"])
-        if tl.travel:
-            d = at - td["travel_target"]
-            parts.append((_huber(d, td["huber"]) if layout.huber else d) * td["travel_w"])
-        if tl.work:
-            parts.append((_work(at, td["grid"]) - td["work_target"]) * td["work_w"])
-        if tl.metrics:
-            m = columns_metrics(tl.kind, params, gate, cols, td["dt"])
-            values = jnp.stack([m[k] for k in tl.metrics], axis=-1)
-            d = values - td["metric_target"]
-            parts.append(jnp.where(jnp.isfinite(d), d, 0.0) * td["metric_w"])
-    return jnp.concatenate([p.reshape(-1) for p in parts])
+        parts.append(target_residuals(tl, td, params, gate))
+    return jnp.concatenate(parts)
 
 
 @partial(jax.jit, static_argnames=("layout",))
@@ -252,6 +269,11 @@ class Problem:
         """The weight of each residual (m,), in the order of `residuals`: residual = weight x (fit - target)."""
         parts = []
         for tl, td in zip(self.layout.targets, self.data["targets"], strict=True):
+            if tl.phase_mean:
+                parts.append(float(td["time_w"]) * np.asarray(td["time_wv"]))
+                if tl.travel:
+                    parts.append(np.full(td["travel_target"].shape[-1], float(td["travel_w"])))
+                continue
             if tl.time:
                 parts.append(np.full(td["time_target"].size, float(td["time_w"])))
             if tl.impulse:
@@ -358,6 +380,7 @@ def build_problem(
     duration_s: float | None = None,
     terms: dict[str, float] | None = None,
     huber_N: float | None = None,
+    phase_mean: bool = False,
 ) -> Problem:
     """Simulate the profile targets, resample the traces and lay out the residual data of a fit.
 
@@ -374,11 +397,16 @@ def build_problem(
       default: each profile's own `operating.tooth_phase`.
     - `duration_s`: simulated time per shift (default 0.7 s, or the trace's length).
     - `terms`: term weights (`parse_terms`); `huber_N`: Huber threshold in N, or None for least squares.
+    - `phase_mean`: compare the mean over `phases` of the fitted force (over time and travel) with the target's
+      (first phase) instead of each phase with it: a trace smoothed over the tooth phases, for the population
+      fit (`author.fit.population`); only the time and travel terms.
     """
     from profiles import parse_shift
 
     terms = dict(DEFAULT_TERMS if terms is None else terms)
     metric_terms = tuple(k for k in SMOOTH_METRIC_KEYS if terms.get(k, 0.0) > 0)
+    if phase_mean and any(terms.get(k, 0.0) > 0 for k in terms if k not in ("time", "travel")):
+        raise LossError("--terms: a fit over the phases' mean force takes only the time and travel terms")
     shift = shift or start.shift
     shift_from, _ = parse_shift(shift, "--shift")
     transform = Transform.of(free)
@@ -456,7 +484,7 @@ def build_problem(
         if time_target.shape[0] != len(cand_phases):
             time_target = np.repeat(time_target, len(cand_phases), axis=0)
         share = target.weight / total_w
-        n_ph = len(cand_phases)
+        n_ph = 1 if phase_mean else len(cand_phases)
         td = {
             "params": sim.params,
             "gate": sim.gate,
@@ -468,6 +496,7 @@ def build_problem(
             "time_target": jnp.asarray(time_target),
             "time_w": jnp.asarray(math.sqrt(share * terms.get("time", 0.0) / (n_ph * t_sample.size))),
             "huber": jnp.asarray(huber_N if huber_N is not None else 1.0),
+            "time_wv": jnp.ones(t_sample.size),
         }
         impulse = terms.get("impulse", 0.0) > 0
         if impulse:
@@ -516,7 +545,17 @@ def build_problem(
         data_targets.append(td)
         layouts.append(
             TargetLayout(
-                sim.kind, n_steps, position, stride, terms.get("time", 0.0) > 0, travel, impulse, work, metric_terms
+                sim.kind,
+                n_steps,
+                position,
+                stride,
+                terms.get("time", 0.0) > 0,
+                travel,
+                impulse,
+                work,
+                metric_terms,
+                huber_N is not None,
+                phase_mean,
             )
         )
         setups.append(TargetSetup(target, sim, man, cand_phases, n_steps, position, columns, metrics))

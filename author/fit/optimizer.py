@@ -74,6 +74,7 @@ class LMResult:
     history: list[tuple[int, float, float]] = field(default_factory=list)
     stage_iterations: tuple[int, ...] = ()  # of `iterations`, those of each stage before this fit (fitting.run_fit)
     secant_updates: int = 0  # Jacobians that were Broyden updates instead of evaluations
+    parameter_sets: int = 0  # population fits: parameter sets simulated in all (Jacobians' difference points too)
 
 
 def _damped_step(jac: np.ndarray, r: np.ndarray, lam: float, scale: np.ndarray) -> np.ndarray:

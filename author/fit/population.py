@@ -1,0 +1,314 @@
+"""Fits that hold on chaotic shifts: batched populations of simulations and a smoothed Levenberg-Marquardt.
+
+With a library profile's light blocker-ring damping the ring rattles between the sleeve teeth on leaving a
+gear and after turn-back, and the dog teeth pick a flank at engagement: a relative change of 1e-8 in one
+parameter moves the knob force by 0.1 N in neutral and by several N after release (measured on fwd-midsize,
+20 ms windows), and the exact forward-mode tangents of a whole shift reach 1e20-1e24. The loss is smooth only
+above that scale: along `sync.cone_mu` it jumps by 0.2 N^2 at 1e-8 and by 10-40 N^2 at 1e-3 in the fit's
+variables, on a basin 150 N^2 deep. A Jacobian of exact tangents is then noise, and so is one of finite
+differences at float steps (scipy's default).
+
+So the Jacobian here is a central difference over `REL_STEP` of each value (a secant over the scale at
+which the loss is smooth: the gradient of the loss smoothed over that width, as randomized smoothing takes it),
+and every simulation a fit needs is batched: the 2n difference points of a Jacobian are one population, the
+candidate steps of an iteration (Levenberg-Marquardt steps at `len(STEP_DAMPINGS)` dampings around the
+current one) another. Each population runs as `jax.vmap` lanes of one compiled function per target structure
+(`LANES` lanes a call, the calls spread over the CPUs), so a fit compiles once whatever its free parameters
+and whichever physical profile it starts from. A candidate is taken only when it lowers the user's loss (the
+residuals as they are, not a smoothed stand-in); the fit ends where no candidate does, or where the decrease
+falls below `ftol`. `chaos_floor` measures, at the end, how far a relative change of `CHAOS_PROBE` moves the
+residuals: the part of the loss no parameter can explain, which the report compares with the residuals.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from functools import cache, partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .jacobian import _pool
+from .loss import Problem, TargetLayout, target_residuals
+from .optimizer import LMResult
+from .simulation import JACOBIAN_COMPILER_OPTIONS
+
+LANES = 5  # simulations per compiled call (vmap lanes); the calls of a population run on the CPUs at once
+REL_STEP = 0.01  # central-difference step: this share of each value (of 1 % of its range near 0)
+STEP_DAMPINGS = (1.0e-3, 1.0e-2, 1.0e-1, 1.0, 10.0)  # dampings tried each iteration, times the current one
+CHAOS_PROBE = 1.0e-9  # relative change of every free value for the chaos floor
+MAX_FAILED = 2  # iterations in a row without a lower loss (damping raised 100x each time) before stopping
+
+
+@partial(jax.jit, static_argnames=("tl",), compiler_options=JACOBIAN_COMPILER_OPTIONS)
+def _lanes(tl: TargetLayout, td, params, gate):
+    """Residuals (B, m_t) of one target for B model value sets (every leaf of `params`, `gate` has B first)."""
+    return jax.vmap(lambda p, g: target_residuals(tl, td, p, g))(params, gate)
+
+
+@cache
+def _cpus() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+_compiled: set = set()
+
+
+def _target_data(td: dict) -> dict:
+    return {k: v for k, v in td.items() if k not in ("params", "gate")}
+
+
+def population_residuals(problem: Problem, zs: np.ndarray) -> np.ndarray:
+    """Residuals (B, m) of the problem at B points `zs` (B, n), in batched calls of `LANES` lanes."""
+    zs = np.atleast_2d(np.asarray(zs, np.float64))
+    b = zs.shape[0]
+    calls = -(-b // LANES)
+    padded = np.concatenate([zs, np.repeat(zs[-1:], calls * LANES - b, axis=0)])
+    values = [problem.transform.values(z) for z in padded]
+    out = []
+    sections = {p.name: p.section for p in problem.transform.free}
+    for tl, td in zip(problem.layout.targets, problem.data["targets"], strict=True):
+        base_p = {k: np.asarray(v) for k, v in td["params"].items()}
+        base_g = {k: np.asarray(v) for k, v in td["gate"].items()}
+
+        def stacked(lanes: range, base: dict, section: str) -> dict:
+            return {
+                k: jnp.asarray(
+                    np.stack(
+                        [
+                            np.asarray(values[i][k], np.float64).reshape(np.shape(v))
+                            if sections.get(k) == section
+                            else v
+                            for i in lanes
+                        ]
+                    )
+                )
+                for k, v in base.items()
+            }
+
+        data = _target_data(td)
+
+        def call(c: int, tl=tl, data=data, base_p=base_p, base_g=base_g) -> np.ndarray:
+            lanes = range(c * LANES, (c + 1) * LANES)
+            return np.asarray(_lanes(tl, data, stacked(lanes, base_p, "parameters"), stacked(lanes, base_g, "gate")))
+
+        first = tl not in _compiled
+        head = [call(0)] if first or calls == 1 else []
+        rest = list(range(len(head), calls))
+        if len(rest) > 1 and _cpus() > 1:
+            tail = list(_pool(min(_cpus(), len(rest))).map(call, rest))
+        else:
+            tail = [call(c) for c in rest]
+        _compiled.add(tl)
+        out.append(np.concatenate(head + tail, axis=0)[:b])
+    return np.concatenate(out, axis=1)
+
+
+def difference_steps(problem: Problem, z: np.ndarray) -> np.ndarray:
+    """Central-difference step (n,) in z: `REL_STEP` of each value (of 1 % of its range where the value is
+    near 0), mapped through the transform; at most 0.5 in z."""
+    tr = problem.transform
+    theta = tr.theta(z)
+    span = tr.upper - tr.lower
+    h_theta = REL_STEP * np.maximum(np.abs(theta), 0.01 * span)
+    return np.minimum(h_theta / tr.dtheta_dz(z), 0.5)
+
+
+def smoothed_jacobian(problem: Problem, z: np.ndarray, r_center: np.ndarray | None = None):
+    """`(r (m,), J (m, n))`: residuals at z and their central differences over `difference_steps`."""
+    n = z.size
+    h = difference_steps(problem, z)
+    pts = [z] if r_center is None else []
+    for i in range(n):
+        for s in (1.0, -1.0):
+            zi = z.copy()
+            zi[i] += s * h[i]
+            pts.append(zi)
+    rs = population_residuals(problem, np.asarray(pts))
+    r = rs[0] if r_center is None else r_center
+    d = rs[1:] if r_center is None else rs
+    jac = ((d[0::2] - d[1::2]) / (2.0 * h[:, None])).T
+    return r, jac
+
+
+def chaos_floor(problem: Problem, z: np.ndarray, r: np.ndarray) -> float:
+    """RMS change (in residual units) of the residuals when every free value moves by `CHAOS_PROBE` of itself,
+    both ways: the scale below which the loss is the trajectory's chaos, not the parameters'."""
+    theta = problem.transform.theta(z)
+    dz = CHAOS_PROBE * np.abs(theta) / problem.transform.dtheta_dz(z)
+    rs = population_residuals(problem, np.stack([z + dz, z - dz]))
+    return float(np.sqrt(np.mean((rs - r[None, :]) ** 2)))
+
+
+def _steps(jac: np.ndarray, r: np.ndarray, lams: np.ndarray, max_step: float) -> np.ndarray:
+    """Levenberg-Marquardt steps (K, n) at dampings `lams` (K,), Marquardt's scaling, clipped to `max_step`."""
+    jtj = jac.T @ jac
+    g = jac.T @ r
+    d = np.maximum(np.diag(jtj), 1e-12 * max(float(np.max(np.diag(jtj))), 1e-300))
+    out = []
+    for lam in lams:
+        try:
+            step = -np.linalg.solve(jtj + lam * np.diag(d), g)
+        except np.linalg.LinAlgError:
+            step = -g / (lam * d)
+        out.append(np.clip(step, -max_step, max_step))
+    return np.asarray(out)
+
+
+def population_lm(
+    problem: Problem,
+    z0: np.ndarray,
+    *,
+    max_iterations: int = 30,
+    max_step: float = 2.0,
+    damping: float = 1.0e-2,
+    ftol: float = 1.0e-4,
+    on_iteration: Callable[[int, float, float], None] | None = None,
+) -> LMResult:
+    """Levenberg-Marquardt with smoothed Jacobians (`smoothed_jacobian`) and a population of candidate steps.
+
+    Each iteration (counted in `iterations`, at most `max_iterations`) computes the Jacobian at the current
+    point and tries the steps of every damping of `STEP_DAMPINGS` times the current one at once; the best
+    candidate that lowers the loss is taken and its damping kept. `ftol`: stop when a taken step lowers the loss
+    by less than this share of it. `max_step`: box trust region in z. Ctrl-C returns the best point so far.
+    """
+    z = np.asarray(z0, np.float64).copy()
+    r = population_residuals(problem, z[None, :])[0]
+    loss = float(r @ r)
+    initial = loss
+    history: list[tuple[int, float, float]] = []
+    n_res, n_jac, it, failed, sets = 1, 0, 0, 0, 1
+    lam = damping
+    jac = None
+    reason = f"{max_iterations} iterations"
+    interrupted = False
+    try:
+        while it < max_iterations:
+            if loss == 0.0:
+                reason = "zero loss"
+                break
+            _, jac = smoothed_jacobian(problem, z, r)
+            n_jac += 1
+            sets += 2 * z.size
+            it += 1
+            lams = lam * np.asarray(STEP_DAMPINGS)
+            cand = z[None, :] + _steps(jac, r, lams, max_step)
+            rs = population_residuals(problem, cand)
+            n_res += len(cand)
+            sets += len(cand)
+            losses = np.einsum("ij,ij->i", rs, rs)
+            losses = np.where(np.isfinite(losses), losses, np.inf)
+            k = int(np.argmin(losses))
+            if losses[k] < loss:
+                decrease = loss - float(losses[k])
+                z, r, loss = cand[k], rs[k], float(losses[k])
+                lam, failed = float(lams[k]), 0
+                history.append((it, loss, lam))
+                if on_iteration is not None:
+                    on_iteration(it, loss, lam)
+                if decrease <= ftol * (loss + decrease):
+                    reason = "loss decrease below ftol"
+                    break
+            else:
+                failed += 1
+                lam *= 100.0
+                history.append((it, loss, lam))
+                if on_iteration is not None:
+                    on_iteration(it, loss, lam)
+                if failed >= MAX_FAILED:
+                    reason = "no step lowers the loss"
+                    break
+        _, jac = smoothed_jacobian(problem, z, r)  # the report's covariance at the point returned
+        n_jac += 1
+        sets += 2 * z.size
+    except KeyboardInterrupt:
+        interrupted = True
+        reason = "interrupted"
+    return LMResult(z, loss, initial, it, n_res, n_jac, reason, interrupted, r, jac, history, parameter_sets=sets)
+
+
+SPREAD_WIDEN_S = 0.01  # a window's phase spread is the largest within this time of it (features move in a fit)
+
+
+def spread_weighted(problem: Problem, z: np.ndarray, reference_N: float) -> Problem:
+    """The problem with each time window weighted `1 / sqrt(1 + (s / reference_N)^2)`, `s` the spread (standard
+    deviation, N) of the fitted force's window means over the tooth phases at z, widened by `SPREAD_WIDEN_S`.
+
+    Where the phases disagree (the dog teeth pick a flank, the ring rattles) the force is the trajectory's
+    chance as much as the parameters', and a single target trace is one draw of it: those windows count as
+    that much noisier (weighted least squares), the rest as they are. Only targets with `phase_mean`.
+    """
+    from scipy.ndimage import maximum_filter1d
+
+    from .loss import window_mean
+
+    sims = problem.simulate(z)
+    targets = []
+    for tl, td, (cols, _) in zip(problem.layout.targets, problem.data["targets"], sims, strict=True):
+        d = dict(td)
+        if tl.phase_mean:
+            means = window_mean(np.asarray(cols["force"]), tl.stride)
+            spread = np.std(means, axis=0) if means.shape[0] > 1 else np.zeros(means.shape[-1])
+            width = max(1, int(round(SPREAD_WIDEN_S / (float(td["dt"]) * tl.stride))))
+            spread = maximum_filter1d(spread, 2 * width + 1)[: np.asarray(td["time_wv"]).size]
+            d["time_wv"] = jnp.asarray(1.0 / np.sqrt(1.0 + (spread / reference_N) ** 2))
+        targets.append(d)
+    import dataclasses
+
+    return dataclasses.replace(problem, data={**problem.data, "targets": tuple(targets)})
+
+
+def spread_reference(problem: Problem) -> float:
+    """The force (N) below which a phase spread does not lower a window's weight: `SPREAD_REFERENCE` of the
+    largest target force of the problem."""
+    top = max(float(np.max(np.abs(np.asarray(td["time_target"])))) for td in problem.data["targets"])
+    return max(SPREAD_REFERENCE * top, 1.0e-3)
+
+
+SPREAD_REFERENCE = 0.01
+
+
+SEARCH_ROUNDS = ((20, 0.35), (10, 0.12))  # (candidates, spread): a derivative-free stage before the LM
+
+
+def global_search(problem: Problem, z0: np.ndarray, rounds=SEARCH_ROUNDS, seed: int = 0) -> tuple[np.ndarray, int]:
+    """`(z, parameter sets)`: the best of seeded populations around the best point so far, each candidate's
+    values the best's times `exp(spread * N(0, 1))` (inside the ranges by the transform), round by round.
+
+    A far-off start (10-40 % on several values) sits in a loss with local minima (a blocking wall that stands
+    elsewhere, a stiffness traded against a ratio); the populations look over that scale before the smoothed
+    Levenberg-Marquardt refines. The draws are seeded, so a fit is repeatable.
+    """
+    rng = np.random.default_rng(seed)
+    tr = problem.transform
+    best = np.asarray(z0, np.float64)
+    r = population_residuals(problem, best[None, :])[0]
+    best_loss, sets = float(r @ r), 1
+    lo, hi = tr.lower, tr.upper
+    for count, spread in rounds:
+        theta = tr.theta(best)
+        draws = theta[None, :] * np.exp(spread * rng.standard_normal((count, best.size)))
+        near_zero = np.abs(theta) < 1e-12
+        draws = np.where(
+            near_zero[None, :], theta + spread * (hi - lo) * 0.05 * rng.standard_normal(draws.shape), draws
+        )
+        draws = np.clip(draws, lo + 1e-6 * (hi - lo), hi - 1e-6 * (hi - lo))
+        zs = np.stack([tr.to_z(tr.values(np.zeros(best.size)) | _named(tr, d)) for d in draws])
+        rs = population_residuals(problem, zs)
+        sets += count
+        losses = np.einsum("ij,ij->i", rs, rs)
+        losses = np.where(np.isfinite(losses), losses, np.inf)
+        k = int(np.argmin(losses))
+        if losses[k] < best_loss:
+            best, best_loss = zs[k], float(losses[k])
+    return best, sets
+
+
+def _named(tr, flat: np.ndarray) -> dict[str, np.ndarray]:
+    out, i = {}, 0
+    for p in tr.free:
+        out[p.name] = flat[i] if not p.shape else flat[i : i + p.size].reshape(p.shape)
+        i += p.size
+    return out

@@ -1,0 +1,197 @@
+"""Seeded recovery problems: a library profile with some parameters changed, its simulated trace as the target.
+
+The acceptance battery (tests/test_fit.py) and the fit benchmark (tests/benchmarks/fit.py) draw their cases
+here, so that both count the same problems. A case changes 2-5 parameters of `RECOVERY_PARAMS` (the ones a
+knob force shows: friction, stiffness, play, efficiency, ratio, masses, drag, where the blocker and the dog
+teeth stand) by 10-40 % each, up or down, simulates the changed profile under the robot or the force
+manoeuvre (alternately), adds force noise if asked, and fits the unchanged library profile to the trace.
+
+Left out of one case together: `sync.cone_mu` and `gearbox.drag_torque`. In a shift whose knob follows the
+recorded motion both act only through the time the ring takes to synchronize (cone torque plus drag against
+the inertia), so one trace pins down one combination of them: a fit of both reports them correlated
+(measured: |r| > 0.99) rather than recovering each.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+LIBRARY_PHYSICAL = ("fwd-midsize", "rwd-sports", "truck-heavy", "worn-synchro", "cable-shifter")
+RECOVERY_PARAMS = (
+    "sync.cone_mu",
+    "linkage.stiffness",
+    "linkage.backlash",
+    "linkage.efficiency",
+    "linkage.ratio",
+    "linkage.outer_mass",
+    "gearbox.drag_torque",
+    "sync.blocker_travel",
+)
+EXCLUSIVE = (frozenset({"sync.cone_mu", "gearbox.drag_torque"}),)
+TOLERANCE = 0.02  # a case is recovered when every free value is within this share of the truth
+DURATION_S = 0.6
+PHASES = 8
+
+
+@dataclass(frozen=True)
+class Case:
+    """One recovery problem: `factors` (name -> true value over the library value)."""
+
+    profile: str
+    index: int
+    maneuver: str
+    factors: tuple[tuple[str, float], ...]
+    noise_rel: float = 0.0  # force noise (standard deviation) as a share of the trace's largest force
+    seed: int = 0
+
+    @property
+    def names(self) -> list[str]:
+        return [n for n, _ in self.factors]
+
+    @property
+    def label(self) -> str:
+        return f"{self.profile}#{self.index}"
+
+
+@dataclass
+class CaseResult:
+    case: Case
+    truth: dict[str, float]
+    fitted: dict[str, float]
+    stderr: dict[str, float]
+    errors: dict[str, float] = field(default_factory=dict)  # relative error per free value
+    recovered: bool = False
+    covered: dict[str, bool] = field(default_factory=dict)  # 95 % interval contains the truth
+    stop_reason: str = ""
+    simulations: int = 0
+    seconds: float = 0.0
+    loss: float = math.nan
+    warnings: list[str] = field(default_factory=list)
+
+
+def _valid_geometry(values: dict[str, float]) -> bool:
+    return values["sync.blocker_travel"] < values["sync.dog_travel"] < values["sync.engaged_travel"]
+
+
+def draw_cases(profile: str, count: int, seed: int = 0, noise_rel: float = 0.0) -> list[Case]:
+    """`count` cases of `profile`, seeded by (seed, profile): 2-5 free parameters, factors 1 +- U(0.1, 0.4),
+    inside each range and the synchronizer's order of travels (a draw outside is drawn again)."""
+    from physics.registry import MODEL_PARAMS
+    from profiles import resolve_profile
+
+    specs = MODEL_PARAMS["physical"]
+    base = resolve_profile(profile).all_values()
+    rng = np.random.default_rng([seed, zlib.crc32(profile.encode())])
+    out = []
+    for i in range(count):
+        while True:
+            k = int(rng.integers(2, 6))
+            names = [str(n) for n in rng.permutation(RECOVERY_PARAMS)[:k]]
+            if any(pair <= set(names) for pair in EXCLUSIVE):
+                continue
+            factors = [(n, float(1.0 + rng.choice([-1.0, 1.0]) * rng.uniform(0.1, 0.4))) for n in names]
+            values = {n: float(np.asarray(base[n])) for n in ("sync.blocker_travel", "sync.dog_travel")}
+            values["sync.engaged_travel"] = float(np.asarray(base["sync.engaged_travel"]))
+            inside = True
+            for n, f in factors:
+                v = float(np.asarray(base[n])) * f
+                inside &= specs[n].lower < v < specs[n].upper
+                if n in values:
+                    values[n] = v
+            if inside and _valid_geometry(values):
+                break
+        maneuver = "robot" if i % 2 == 0 else "force"
+        out.append(Case(profile, i, maneuver, tuple(factors), noise_rel, seed))
+    return out
+
+
+def case_trace(case: Case, duration_s: float = DURATION_S) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """(trace columns `time_s, knob_position_m, knob_force_N`, true values) of a case: the changed profile
+    simulated under its manoeuvre, with `noise_rel` force noise (seeded by the case)."""
+    from physics.simulate import default_maneuver, sim_input, simulate
+    from profiles import resolve_profile
+
+    start = resolve_profile(case.profile)
+    truth = {n: float(np.asarray(start.all_values()[n])) * f for n, f in case.factors}
+    profile = start.with_values(truth)
+    sim = sim_input(profile)
+    trace = simulate(sim, default_maneuver(sim, case.maneuver), duration_s)
+    c = trace.columns
+    force = np.array(c["knob_force_N"], np.float64)
+    if case.noise_rel > 0:
+        rng = np.random.default_rng([case.seed, case.index, zlib.crc32(case.profile.encode()), 1])
+        force = force + case.noise_rel * float(np.max(np.abs(force))) * rng.standard_normal(force.size)
+    cols = {
+        "time_s": np.asarray(c["time_s"]),
+        "knob_position_m": np.asarray(c["knob_position_m"]),
+        "knob_force_N": force,
+    }
+    return cols, truth
+
+
+def fit_case(case: Case, *, duration_s: float = DURATION_S, phases: int = PHASES, max_iterations: int = 20,
+             z_jitter: float = 0.0, trace: dict[str, np.ndarray] | None = None) -> CaseResult:  # fmt: skip
+    """Fit the unchanged library profile to the case's trace with the population fit (`population`), as
+    `shiftfeel fit TRACE.csv --start PROFILE --free ...` does. `z_jitter`: relative change of the start
+    values (a robustness check: the result must not depend on the last bits)."""
+    from physics.simulate import phase_grid
+    from profiles import resolve_profile
+
+    from .fitting import run_fit
+    from .loss import build_problem
+    from .report import analyse
+    from .targets import Target
+    from .transforms import resolve_free
+
+    cols, truth = case_trace(case, duration_s)
+    if trace is not None:
+        cols = trace
+    start = resolve_profile(case.profile)
+    if z_jitter:
+        start = start.with_values({n: float(np.asarray(start.all_values()[n])) * (1.0 + z_jitter) for n in case.names})
+    free = resolve_free("physical", case.names)
+    problem = build_problem(
+        start, [Target(case.label, trace=cols)], free, phases=phase_grid(phases), phase_mean=True, terms={"time": 1.0}
+    )
+    t0 = time.perf_counter()
+    result = run_fit(problem, stages=[problem], max_iterations=max_iterations, progress=False, method="population")
+    seconds = time.perf_counter() - t0
+    analysis = analyse(result)
+    fitted = {n: float(result.fitted_values[n]) for n in case.names}
+    stderr = {p.name: float(p.stderr) for p in analysis.params}
+    errors = {n: fitted[n] / truth[n] - 1.0 for n in case.names}
+    covered = {n: bool(abs(fitted[n] - truth[n]) <= 1.96 * stderr[n]) for n in case.names}
+    return CaseResult(
+        case,
+        truth,
+        fitted,
+        stderr,
+        errors,
+        all(abs(e) <= TOLERANCE for e in errors.values()),
+        covered,
+        result.lm.stop_reason,
+        result.simulations,
+        seconds,
+        result.lm.loss,
+        list(analysis.warnings),
+    )
+
+
+def table(results: list[CaseResult]) -> str:
+    """The battery's table: case, manoeuvre, parameters with their error, recovered, simulations, seconds."""
+    lines = [f"{'case':<16} {'manoeuvre':<6} {'recovered':<9} {'sims':>5} {'s':>6}  errors (fitted/true - 1)"]
+    for r in results:
+        errs = ", ".join(
+            f"{n} {100 * e:+.2f} %" + ("" if not r.case.noise_rel else (" in" if r.covered[n] else " OUT"))
+            for n, e in r.errors.items()
+        )
+        lines.append(
+            f"{r.case.label:<16} {r.case.maneuver:<6} {'yes' if r.recovered else 'NO':<9} {r.simulations:>5} "
+            f"{r.seconds:>6.2f}  {errs}"
+        )
+    return "\n".join(lines)
