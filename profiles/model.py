@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -203,6 +204,10 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
         problems.append(Problem("operating.engaged_gear", f"{_short(engaged)} is not one of {' '.join(GEAR_NAMES)}"))
     if not problems:
         problems.extend(_check_gate(sections["gate"], shift, engaged))
+    if not problems and kind == "physical":
+        problems.extend(
+            Problem(f"parameters.{name}", why) for name, why in sync_geometry_problems(sections["parameters"])
+        )
     if problems:
         raise ProfileError(problems)
     profile = Profile(
@@ -218,6 +223,49 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
         engaged_gear=engaged,
     )
     return replace(profile, content_hash=_content_hash(profile))
+
+
+def sync_geometry_problems(p: Mapping[str, object]) -> list[tuple[str, str]]:
+    """(parameter, why) for each way a physical profile's synchronizer cannot shift; values in SI.
+
+    The sleeve meets the blocker chamfers, passes them, then meets the dog teeth, passes their chamfers and
+    stops at the end stop, in this order along its travel; each tooth pair (tip-to-side thickness) fits in half a
+    tooth pitch (`2 pi r_b / teeth`), the ring's index travel at the pitch radius too, and a flat or rounded tip
+    is smaller than its tooth.
+    """
+
+    def v(name: str) -> float:
+        return float(np.asarray(p[name]))
+
+    out: list[tuple[str, str]] = []
+    blocker, dog, engaged = v("sync.blocker_travel"), v("sync.dog_travel"), v("sync.engaged_travel")
+    ring_through = blocker + v("sync.tooth_thickness") / math.tan(v("sync.chamfer_angle"))
+    dog_through = dog + v("sync.dog_tooth_thickness") / math.tan(v("sync.dog_chamfer_angle"))
+    if not blocker < dog:
+        out.append(("sync.dog_travel", f"{dog:g} m must be more than sync.blocker_travel {blocker:g} m"))
+    elif not ring_through < dog:
+        out.append(
+            ("sync.dog_travel", f"{dog:g} m: the sleeve meets the dog teeth before it is past the blocker chamfers "
+             f"(at {ring_through:g} m: sync.blocker_travel + sync.tooth_thickness / tan(sync.chamfer_angle))")
+        )  # fmt: skip
+    if not dog_through < engaged:
+        out.append(
+            ("sync.engaged_travel", f"{engaged:g} m must be more than the end of the dog chamfers at "
+             f"{dog_through:g} m (sync.dog_travel + sync.dog_tooth_thickness / tan(sync.dog_chamfer_angle))")
+        )  # fmt: skip
+    half_pitch = math.pi * v("sync.blocker_radius") / v("sync.teeth")
+    for name in ("sync.tooth_thickness", "sync.dog_tooth_thickness"):
+        if not v(name) < half_pitch:
+            out.append((name, f"{v(name):g} m does not fit in half a tooth pitch ({half_pitch:g} m)"))
+    arc = v("sync.index_travel") * v("sync.blocker_radius")
+    if not arc < half_pitch:
+        out.append(
+            ("sync.index_travel", f"{arc:g} m at the pitch radius is more than half a tooth pitch ({half_pitch:g} m)")
+        )
+    for tip, tooth in (("sync.tip_size", "sync.tooth_thickness"), ("sync.dog_tip_size", "sync.dog_tooth_thickness")):
+        if not v(tip) < v(tooth):
+            out.append((tip, f"{v(tip):g} m must be less than {tooth} {v(tooth):g} m"))
+    return out
 
 
 def _check_gate(gate: Mapping[str, np.ndarray], shift: str, engaged: str) -> list[Problem]:

@@ -465,3 +465,120 @@ def test_recovery_battery_on_the_library_profiles(capsys):
         assert all(math.isfinite(v) for v in r.fitted.values()), r.case.label
     assert rate >= BATTERY_FLOOR
     assert coverage >= COVERAGE_FLOOR
+
+
+# --- issue 13: honest reports, geometry, rig recordings ---------------------------------------------------------
+
+
+def _synthetic_trace_result(residual_scale: float):
+    """A fit result of two well-identified parameters on a trace target whose noise is 0.01 N (synthetic)."""
+    from types import SimpleNamespace
+
+    from author.fit.optimizer import LMResult
+    from author.fit.transforms import Transform, resolve_free
+
+    tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "linkage.stiffness"]))
+    values = {"sync.cone_mu": 0.1, "linkage.stiffness": 4e5}
+    z = tr.to_z(values)
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 1.0, 400)
+    target = 50.0 * np.sin(3.0 * t) + 0.01 * rng.standard_normal(t.size)  # a smooth curve, 0.01 N of noise
+    jac_theta = np.column_stack([np.sin(5.0 * t) * 100.0, np.cos(7.0 * t) * 1e-5])
+    setup = SimpleNamespace(target=SimpleNamespace(is_profile=False, label="trace"))
+    problem = SimpleNamespace(
+        transform=tr,
+        residual_weights=lambda: np.full(t.size, 1.0 / 20.0),
+        setups=[setup],
+        data={"targets": ({"time_target": target[None, :]},)},
+        start=SimpleNamespace(id="start"),
+    )
+    r = residual_scale * rng.standard_normal(t.size) / 20.0
+    return SimpleNamespace(
+        problem=problem,
+        jacobian=jac_theta * tr.dtheta_dz(z)[None, :],
+        residuals=r,
+        lm=LMResult(z, float(r @ r), 1.0, 5, 5, 5, "test", False, r, None),
+        fitted_values=values,
+        start_values=values,
+        seconds=1.0,
+        simulations=10,
+    )
+
+
+def test_report_withholds_intervals_far_above_the_noise():
+    """Residuals of 5 N on a trace whose noise is 0.01 N: a local minimum or a model that cannot reach the
+    target is said so, and no interval is printed; at the noise the intervals are given."""
+    from author.fit.report import analyse, format_text, summary, target_noise_N
+
+    far = _synthetic_trace_result(5.0)
+    assert target_noise_N(far.problem) == pytest.approx(0.01, rel=0.3)
+    analysis = analyse(far)
+    assert any("local minimum" in w for w in analysis.warnings)
+    assert all(math.isnan(p.stderr) for p in analysis.params)
+    assert "not shown" in format_text(far, analysis)
+    json.dumps(summary(far, analysis), allow_nan=False)
+    near = analyse(_synthetic_trace_result(0.01))
+    assert not any("local minimum" in w for w in near.warnings)
+    assert all(math.isfinite(p.stderr) and p.stderr > 0 for p in near.params)
+    assert np.all(np.abs(near.correlation) <= 1.0)
+
+
+def test_sync_geometry_makes_impossible_designs_invalid():
+    """The issue's fitted design (dog teeth at 8.95 mm beyond an end stop at 5.41 mm) and other impossible orders
+    are invalid, naming the field; the library's physical profiles are valid."""
+    from author.fit.recovery import LIBRARY_PHYSICAL
+    from profiles.model import sync_geometry_problems
+
+    for name in LIBRARY_PHYSICAL:
+        assert sync_geometry_problems(resolve_profile(name).parameters) == [], name
+    base = resolve_profile("fwd-midsize")
+    for updates, field in (
+        ({"sync.dog_travel": 0.00895, "sync.engaged_travel": 0.00541}, "sync.engaged_travel"),
+        ({"sync.blocker_travel": 0.007, "sync.dog_travel": 0.0065}, "sync.dog_travel"),
+        ({"sync.blocker_travel": 0.005}, "sync.dog_travel"),  # dog teeth before the blocker chamfers end
+        ({"sync.tooth_thickness": 0.0045}, "sync.tooth_thickness"),  # half the pitch is 3.7 mm
+        ({"sync.dog_tip_shape": "flat", "sync.dog_tip_size": 0.0019, "sync.dog_tooth_thickness": 0.0015},
+         "sync.dog_tip_size"),
+    ):  # fmt: skip
+        with pytest.raises(UserError) as err:
+            base.with_values(updates)
+        assert f"parameters.{field}" in str(err.value), (updates, str(err.value))
+
+
+@pytest.mark.parametrize("blocker_mm", [1.5, 3.0, 5.0, 7.0])
+@pytest.mark.parametrize("dog_mm", [4.0, 6.1, 8.0, 11.0])
+def test_sync_geometry_order_of_travels(blocker_mm, dog_mm):
+    """Valid exactly when blocker < dog (past the chamfers) and the dog chamfers end before the end stop."""
+    from profiles.model import sync_geometry_problems
+
+    p = dict(resolve_profile("fwd-midsize").parameters)
+    p["sync.blocker_travel"], p["sync.dog_travel"] = blocker_mm * 1e-3, dog_mm * 1e-3
+    ring_through = p["sync.blocker_travel"] + float(p["sync.tooth_thickness"]) / math.tan(
+        float(p["sync.chamfer_angle"])
+    )
+    dog_through = p["sync.dog_travel"] + float(p["sync.dog_tooth_thickness"]) / math.tan(
+        float(p["sync.dog_chamfer_angle"])
+    )
+    ok = ring_through < p["sync.dog_travel"] and dog_through < float(p["sync.engaged_travel"])
+    assert (sync_geometry_problems(p) == []) == ok
+
+
+def test_rig_recording_csv_is_a_trace_target(tmp_path):
+    """A recorder CSV (`seq, time_s, x_m, load_x_N, ...`) reads as knob position and force without renaming;
+    a file with neither set of names names what it has."""
+    from author.fit.targets import read_trace
+    from author.traces import TraceError
+
+    t = np.arange(0.0, 0.05, 1e-3)
+    rows = "\n".join(f"{i},{ti + 12.5},{0.001 * i},{2.0 * i},0.0" for i, ti in enumerate(t))
+    (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N,y_m\n" + rows + "\n")
+    tr = read_trace(str(tmp_path / "run.csv"))
+    assert tr["time_s"][0] == 0.0
+    np.testing.assert_allclose(tr["knob_position_m"], 0.001 * np.arange(t.size))
+    np.testing.assert_allclose(tr["knob_force_N"], 2.0 * np.arange(t.size))
+    (tmp_path / "bad.csv").write_text("time_s,pos\n0,1\n1,2\n")
+    with pytest.raises(TraceError, match="missing column knob_position_m"):
+        read_trace(str(tmp_path / "bad.csv"))
+    (tmp_path / "nan.csv").write_text("time_s,x_m,load_x_N\n0,0,1\n0.1,nan,2\n")
+    with pytest.raises(TraceError, match="non-finite knob_position_m"):
+        read_trace(str(tmp_path / "nan.csv"))

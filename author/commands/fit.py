@@ -79,6 +79,13 @@ def add_parser(sub, name: str) -> None:
         action="store_true",
         help="skip the first stage that matches the smooth metrics of profile targets",
     )
+    p.add_argument(
+        "--method",
+        choices=("population", "exact"),
+        help="population: smoothed Jacobians, batched steps, the force averaged over tooth phases and weighted "
+        "by their spread (holds on a chattering ring; default for a physical start fitted to traces); exact: "
+        "forward-mode Jacobians of the whole shift (smooth trajectories; default otherwise)",
+    )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -125,7 +132,18 @@ def run(args: argparse.Namespace) -> int:
     from author.fit.report import analyse, format_text, summary, write_report
     from physics.simulate import phase_grid
 
-    phases = phase_grid(args.phases) if args.phases else None
+    method = args.method
+    if method is None:
+        method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
+    if method == "population":
+        from author.fit.recovery import PHASES
+
+        phases = phase_grid(args.phases or PHASES)
+        terms = {k: w for k, w in terms.items() if k in ("time", "travel")} or {"time": 1.0}
+        if args.terms is None:
+            terms = {"time": 1.0}
+    else:
+        phases = phase_grid(args.phases) if args.phases else None
     problem = build_problem(
         start,
         targets,
@@ -137,18 +155,22 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         terms=terms,
         huber_N=args.huber,
+        phase_mean=method == "population",
     )
-    align = None if args.no_align else alignment_problem(problem)
+    align = None if args.no_align or method == "population" else alignment_problem(problem)
     stages = [align] if align is not None else []
     if refine is not None:
         stages.append(problem)
         problem = problem.with_terms(refine)
+    elif method == "population":
+        stages.append(problem)  # the final problem weighted again where the first stage ended
     result = run_fit(
         problem,
         max_iterations=args.max_iterations,
         progress=not args.no_progress,
         stages=stages,
         max_step=args.max_step,
+        method=method,
     )
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())

@@ -106,6 +106,17 @@ def population_residuals(problem: Problem, zs: np.ndarray) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
+def feasible(problem: Problem, zs: np.ndarray) -> np.ndarray:
+    """Whether each point of `zs` (B, n) gives a synchronizer that can shift (`profiles.model.
+    sync_geometry_problems`): (B,) bool. A fit takes no step outside, so it never returns an impossible design."""
+    from profiles.model import sync_geometry_problems
+
+    if problem.start.kind != "physical":
+        return np.ones(len(zs), bool)
+    base = {k: np.asarray(v) for k, v in problem.data["targets"][0]["params"].items()}
+    return np.array([not sync_geometry_problems({**base, **problem.transform.values(z)}) for z in zs])
+
+
 def difference_steps(problem: Problem, z: np.ndarray) -> np.ndarray:
     """Central-difference step (n,) in z: `REL_STEP` of each value (of 1 % of its range where the value is
     near 0), mapped through the transform; at most 0.5 in z."""
@@ -199,7 +210,7 @@ def population_lm(
             n_res += len(cand)
             sets += len(cand)
             losses = np.einsum("ij,ij->i", rs, rs)
-            losses = np.where(np.isfinite(losses), losses, np.inf)
+            losses = np.where(np.isfinite(losses) & feasible(problem, cand), losses, np.inf)
             k = int(np.argmin(losses))
             if losses[k] < loss:
                 decrease = loss - float(losses[k])
@@ -299,7 +310,7 @@ def global_search(problem: Problem, z0: np.ndarray, rounds=SEARCH_ROUNDS, seed: 
         rs = population_residuals(problem, zs)
         sets += count
         losses = np.einsum("ij,ij->i", rs, rs)
-        losses = np.where(np.isfinite(losses), losses, np.inf)
+        losses = np.where(np.isfinite(losses) & feasible(problem, zs), losses, np.inf)
         k = int(np.argmin(losses))
         if losses[k] < best_loss:
             best, best_loss = zs[k], float(losses[k])

@@ -42,6 +42,9 @@ CORRELATION_WARN = 0.95
 CHAOTIC_DERIVATIVE = 1.0e8  # |d residual / d z| beyond this: the trajectory's derivatives explode
 RANK_RCOND = 1.0e-9
 REACH_REL = 0.1
+REACH_NOISE = 3.0  # a fit whose weighted RMS force error exceeds this many times the trace's noise is no optimum
+MIN_NOISE_N = 0.05  # N: the noise floor below which a noiseless trace counts as this noisy
+MEANINGLESS_REL = 1.0  # a standard error above this share of its value is not an interval
 REACH_PHASE_N = 2.0
 PHASE_NAMES = {
     1: "leaving the old gear",
@@ -96,6 +99,23 @@ def _nanmean(v) -> float:
     return float(np.mean(v[np.isfinite(v)])) if np.any(np.isfinite(v)) else math.nan
 
 
+def target_noise_N(problem) -> float | None:
+    """The force noise of the trace targets' 1 ms window means (N), from their second differences (a robust
+    spread: the median absolute value over 0.6745 sqrt(6)), the largest over the targets; None when no target
+    is a trace (a simulated profile has no noise)."""
+    out = None
+    for k, setup in enumerate(problem.setups):
+        if setup.target.is_profile or "time_target" not in problem.data["targets"][k]:
+            continue
+        f = np.asarray(problem.data["targets"][k]["time_target"])[0]
+        if f.size < 5:
+            continue
+        d2 = f[2:] - 2.0 * f[1:-1] + f[:-2]
+        sigma = float(np.median(np.abs(d2))) / (0.6745 * math.sqrt(6.0))
+        out = sigma if out is None else max(out, sigma)
+    return out
+
+
 def covariance(result: FitResult) -> tuple[np.ndarray, float, np.ndarray]:
     """`(cov_unit (n, n), noise_N, weak (n,) bool)`: the covariance for 1 N of force noise, the estimated noise,
     and the elements in directions the target does not see. Multiply `cov_unit` by noise^2."""
@@ -132,7 +152,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     stderr = np.where(weak, np.inf, stderr)
     d = np.sqrt(np.where(diag > 0, diag, 1.0))
     corr = cov / d[:, None] / d[None, :]
-    corr = np.where(np.outer(diag > 0, diag > 0), corr, np.nan)
+    corr = np.where(np.outer(diag > 0, diag > 0), np.clip(corr, -1.0, 1.0), np.nan)
     np.fill_diagonal(corr, 1.0)
     theta = tr.flatten(result.fitted_values)
     warnings: list[str] = []
@@ -144,10 +164,27 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
             "as the blocker ring's chatter make this trajectory chaotic for gradients, so the fit cannot move; "
             "fit with more damping of the ring (e.g. --set sync.ring_damping=0.05) or over a shorter --duration"
         )
+    floor = target_noise_N(result.problem)
+    c = result.problem.residual_weights()
+    fit_rms = math.sqrt(float(result.residuals @ result.residuals) / max(float(c @ c), 1e-300))
+    withheld = floor is not None and fit_rms > REACH_NOISE * max(floor, MIN_NOISE_N)
+    if withheld:
+        warnings.append(
+            f"the fit ended far above the target's noise (weighted RMS force error {fit_rms:.3g} N, the trace's "
+            f"own noise about {floor:.2g} N): a local minimum, or the model cannot reach the target; the "
+            f"standard errors are not shown, as they would not hold"
+        )
+        stderr = np.full_like(stderr, np.nan)
     noise_id = max(noise, IDENT_NOISE_N)
     ref = np.maximum(np.abs(theta), 0.01 * (tr.upper - tr.lower))
     for i, label in enumerate(labels):
         rel = noise_id * math.sqrt(diag[i]) / ref[i]
+        if np.isfinite(stderr[i]) and stderr[i] > MEANINGLESS_REL * ref[i]:
+            warnings.append(
+                f"{label}: its interval is meaningless (standard error {stderr[i]:.3g}, "
+                f"{stderr[i] / ref[i]:.0%} of its value): not shown"
+            )
+            stderr[i] = np.nan
         if weak[i]:
             unidentified.append(label)
             warnings.append(f"{label}: the target cannot identify it (the fit does not change in its direction)")
@@ -279,6 +316,8 @@ def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
 def _fmt(v, unit: str) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    if math.isnan(v):
+        return "not shown"
     return f"{v:.6g}" if math.isfinite(v) else "inf"
 
 

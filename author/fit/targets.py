@@ -36,6 +36,9 @@ CHANNEL_ROLES = {
     "vehicle_speed": "vehicle_speed_m_s",
 }
 DEFAULT_CHANNELS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
+# Columns of a rig recording (runtime telemetry: knob position and the load cell, the force the hand applies)
+# read as the trace's when the trace's own names are absent.
+RECORDER_COLUMNS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
 
 
 class TargetError(UserError):
@@ -86,7 +89,20 @@ def read_trace(path: str, channels: dict[str, str] | None = None) -> dict[str, n
     if Path(path).suffix.lower() in MDF_SUFFIXES:
         cols = read_mdf_trace(path, channels or dict(DEFAULT_CHANNELS))
     else:
-        cols = read_csv_trace(path, required=TRACE_COLUMNS)
+        cols = read_csv_trace(path, required=("time_s",))
+        for column, alias in RECORDER_COLUMNS.items():  # a rig recording (`shiftfeel record`, `rig --log`)
+            if column not in cols and alias in cols:
+                cols[column] = cols[alias]
+        missing = [c for c in TRACE_COLUMNS if c not in cols]
+        if missing:
+            raise TraceError(
+                f"{path}: missing column {', '.join(missing)} (has {', '.join(cols)}; a rig recording's "
+                f"{', '.join(RECORDER_COLUMNS.values())} are read as {', '.join(RECORDER_COLUMNS)})"
+            )
+        for name in TRACE_COLUMNS:
+            if not np.all(np.isfinite(cols[name])):
+                row = int(np.argmax(~np.isfinite(cols[name]))) + 2
+                raise TraceError(f"{path}: row {row} has a non-finite {name}")
         for name in SPEED_COLUMNS:
             if name in cols and not np.all(np.isfinite(cols[name])):
                 row = int(np.argmax(~np.isfinite(cols[name]))) + 2
