@@ -582,3 +582,18 @@ def test_rig_recording_csv_is_a_trace_target(tmp_path):
     (tmp_path / "nan.csv").write_text("time_s,x_m,load_x_N\n0,0,1\n0.1,nan,2\n")
     with pytest.raises(TraceError, match="non-finite knob_position_m"):
         read_trace(str(tmp_path / "nan.csv"))
+
+
+@pytest.mark.slow
+def test_population_fit_does_not_depend_on_the_last_bits():
+    """The first battery case of fwd-midsize fitted from the library start and from a start moved by 1e-12 of
+    each free value: every fitted value agrees within 0.5 % (exact forward-mode tangents of this shift reach
+    1e20 and more, and a 1e-8 change moves the force by several N after release)."""
+    from author.fit.recovery import draw_cases, fit_case
+
+    case = draw_cases("fwd-midsize", 1)[0]
+    a = fit_case(case)
+    b = fit_case(case, z_jitter=1e-12)
+    for name in case.names:
+        assert b.fitted[name] == pytest.approx(a.fitted[name], rel=0.005), name
+    assert a.simulations > 0 and math.isfinite(a.loss)

@@ -136,12 +136,12 @@ def run(args: argparse.Namespace) -> int:
     if method is None:
         method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
     if method == "population":
-        from author.fit.recovery import PHASES
+        from author.fit.recovery import PHASES, POPULATION_TERMS
 
         phases = phase_grid(args.phases or PHASES)
-        terms = {k: w for k, w in terms.items() if k in ("time", "travel")} or {"time": 1.0}
+        terms = {k: w for k, w in terms.items() if k in ("time", "impulse", "travel")} or {"time": 1.0}
         if args.terms is None:
-            terms = {"time": 1.0}
+            terms = dict(POPULATION_TERMS)
     else:
         phases = phase_grid(args.phases) if args.phases else None
     problem = build_problem(

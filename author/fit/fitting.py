@@ -209,6 +209,18 @@ def run_fit(
         before = sum(d.iterations for d in done)
         problem = weighted(problem, z_start)
         lm = _optimise(problem, z_start, max_iterations, progress, "fit", numbered_on(before), method, **options)
+    if method == "population" and search and not lm.interrupted:
+        from .population import POLISH_ROUNDS, POLISH_SEARCH, global_search, population_lm
+
+        for round_ in range(POLISH_ROUNDS):  # look around the end for a lower loss the smoothed steps missed
+            z_s, sets = global_search(problem, lm.z, rounds=POLISH_SEARCH, seed=1 + round_)
+            search_sets += sets
+            if np.array_equal(z_s, lm.z):
+                break
+            done.append(lm)
+            lm = population_lm(problem, z_s, max_iterations=max_iterations, **options)
+            if lm.interrupted:
+                break
     if done:
         r0 = residuals(problem, z0)
         lm = _merge(done, lm, float(r0 @ r0))

@@ -184,6 +184,9 @@ def target_residuals(tl: TargetLayout, td, params, gate):
     if tl.phase_mean:  # the phases' mean force (a smoothed trace) against the target's first phase
         d = jnp.mean(window_mean(cols["force"], tl.stride), axis=0) - td["time_target"][0]
         parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["time_w"] * td["time_wv"])
+        if tl.impulse:  # an edge that moves in time changes the running integral over the whole span after it
+            impulse = jnp.cumsum(jnp.mean(cols["force"], axis=0))[:: tl.stride] * td["dt"]
+            parts.append((impulse - td["impulse_target"][0]) * td["impulse_w"] * td["time_wv"])
         if tl.travel:
             at = jnp.mean(jax.vmap(force_at_travel, in_axes=(0, 0, None))(cols["x"], cols["force"], td["grid"]), 0)
             d = at - td["travel_target"][0]
@@ -271,6 +274,8 @@ class Problem:
         for tl, td in zip(self.layout.targets, self.data["targets"], strict=True):
             if tl.phase_mean:
                 parts.append(float(td["time_w"]) * np.asarray(td["time_wv"]))
+                if tl.impulse:
+                    parts.append(float(td["impulse_w"]) * np.asarray(td["time_wv"]))
                 if tl.travel:
                     parts.append(np.full(td["travel_target"].shape[-1], float(td["travel_w"])))
                 continue
@@ -405,8 +410,8 @@ def build_problem(
 
     terms = dict(DEFAULT_TERMS if terms is None else terms)
     metric_terms = tuple(k for k in SMOOTH_METRIC_KEYS if terms.get(k, 0.0) > 0)
-    if phase_mean and any(terms.get(k, 0.0) > 0 for k in terms if k not in ("time", "travel")):
-        raise LossError("--terms: a fit over the phases' mean force takes only the time and travel terms")
+    if phase_mean and any(terms.get(k, 0.0) > 0 for k in terms if k not in ("time", "travel", "impulse")):
+        raise LossError("--terms: a fit over the phases' mean force takes only the time, impulse and travel terms")
     shift = shift or start.shift
     shift_from, _ = parse_shift(shift, "--shift")
     transform = Transform.of(free)

@@ -282,6 +282,11 @@ SPREAD_REFERENCE = 0.01
 
 
 SEARCH_ROUNDS = ((20, 0.35), (10, 0.12))  # (candidates, spread): a derivative-free stage before the LM
+# After the LM: populations at 8 % and 3 % around its end, then the LM again from a better point, up to
+# POLISH_ROUNDS times. Measured on a fwd-midsize trace (cone mu x1.25, stiffness x0.7): the loss along cone mu
+# has local minima 2-8 % from the truth at the 1 % scale of the differences (0.16, 0.15 N^2, the truth 0.015).
+POLISH_SEARCH = ((12, 0.08), (12, 0.03))
+POLISH_ROUNDS = 2
 
 
 def global_search(problem: Problem, z0: np.ndarray, rounds=SEARCH_ROUNDS, seed: int = 0) -> tuple[np.ndarray, int]:

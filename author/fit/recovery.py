@@ -36,6 +36,11 @@ EXCLUSIVE = (frozenset({"sync.cone_mu", "gearbox.drag_torque"}),)
 TOLERANCE = 0.02  # a case is recovered when every free value is within this share of the truth
 DURATION_S = 0.6
 PHASES = 8
+# The population fit's loss: the force over time and its running integral (an edge that moves in time, as the
+# release does with the cone friction, changes the integral over the whole span after it: a loss that grows with
+# the square of the shift instead of its size). Measured on a fwd-midsize trace (cone mu x1.25, stiffness x0.7):
+# time alone ends at cone mu -11 %, with the integral -5 %, stiffness within 0.2 % both.
+POPULATION_TERMS = {"time": 1.0, "impulse": 1.0}
 
 
 @dataclass(frozen=True)
@@ -156,7 +161,12 @@ def fit_case(case: Case, *, duration_s: float = DURATION_S, phases: int = PHASES
         start = start.with_values({n: float(np.asarray(start.all_values()[n])) * (1.0 + z_jitter) for n in case.names})
     free = resolve_free("physical", case.names)
     problem = build_problem(
-        start, [Target(case.label, trace=cols)], free, phases=phase_grid(phases), phase_mean=True, terms={"time": 1.0}
+        start,
+        [Target(case.label, trace=cols)],
+        free,
+        phases=phase_grid(phases),
+        phase_mean=True,
+        terms=POPULATION_TERMS,
     )
     t0 = time.perf_counter()
     result = run_fit(problem, stages=[problem], max_iterations=max_iterations, progress=False, method="population")
