@@ -273,6 +273,10 @@ class FitPanel:
                 "setting up: simulating the target, compiling the shift and its Jacobian "
                 "(first fit of a shape: tens of seconds)..."
             )
+            # as `shiftfeel fit` chooses: the population fit for a physical start fitted to a trace
+            from author.fit.recovery import PHASES, POPULATION_TERMS
+
+            population = job.start.kind == "physical" and not job.target.is_profile
             problem = build_problem(
                 job.start,
                 [job.target],
@@ -280,8 +284,10 @@ class FitPanel:
                 shift=s.shift,
                 maneuver=s.maneuver if job.target.is_profile else None,
                 push_force=s.push_force_N,
-                phases=phase_grid(s.phases) if s.phases else None,
+                phases=phase_grid(s.phases or PHASES) if population else phase_grid(s.phases) if s.phases else None,
                 duration_s=s.duration_s,
+                terms=dict(POPULATION_TERMS) if population else None,
+                phase_mean=population,
             )
             setup = problem.setups[0]
             self._session.set_target(
@@ -307,10 +313,15 @@ class FitPanel:
 
             # as `shiftfeel fit` does: a profile target's smooth metrics first, then the force curves
             align = alignment_problem(problem) if job.target.is_profile else None
-            stages = [align] if align is not None else []
+            stages = [align] if align is not None else [problem] if population else []
             total = job.max_iterations * (len(stages) + 1)
             result = run_fit(
-                problem, max_iterations=job.max_iterations, progress=False, stages=stages, on_iteration=on_iteration
+                problem,
+                max_iterations=job.max_iterations,
+                progress=False,
+                stages=stages,
+                on_iteration=on_iteration,
+                method="population" if population else "exact",
             )
             lm = result.lm
             fitted = result.fitted_values
