@@ -176,3 +176,23 @@ def test_bad_study_input():
     assert "not a model parameter" in _error(["fwd-midsize", "--sweep", "gate.plane_pitch=0.02:0.03:2"])
     assert "--tolerance needs --monte-carlo" in _error(["fwd-midsize", "--sensitivity", "--tolerance", "a=0.1"])
     assert "sync.teeth" in _error(["fwd-midsize", "--sensitivity", "--params", "sync.teeth"])
+
+
+def test_sensitivity_flags_exploding_and_missing_entries():
+    """Elasticities through a chaotic shift (1e8 and more) and NaN ones are flagged untrusted and sorted last; the
+    CLI text lists them by name instead of printing them as numbers."""
+    import numpy as np
+
+    from author.fit.studies import Sensitivity
+    from profiles import resolve_profile
+
+    profile = resolve_profile("fwd-midsize")
+    names = ["linkage.ratio", "sync.cone_mu", "driveline.final_drive"]
+    scaled = np.array([[-2.0, 0.5, -1.5e8], [np.nan, 1.0, 6.4e16]])
+    sens = Sensitivity(("peak_sync_force_N", "release_dip_N"), names, np.array([100.0, 10.0]), scaled)
+    ok = sens.trusted()
+    assert ok.tolist() == [[True, True, False], [False, True, False]]
+    rows = sens.rows(profile)
+    first = [r for r in rows if r["metric"] == "peak_sync_force_N"]
+    assert [r["parameter"] for r in first] == ["linkage.ratio", "sync.cone_mu", "driveline.final_drive"]
+    assert [r["trusted"] for r in first] == [True, True, False]

@@ -184,7 +184,7 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
     sens = studies.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
     rows = sens.rows(profile)
     if args.out:
-        keys = ["metric", "metric_value", "parameter", "value", "derivative", "elasticity"]
+        keys = ["metric", "metric_value", "parameter", "value", "derivative", "elasticity", "trusted"]
         _write_csv(args.out, keys, [[r[k] for k in keys] for r in rows])
     if args.json:
         json.dump(_clean({"profile": profile.id, "shift": sim.setup.name, "rows": rows}), sys.stdout)
@@ -198,6 +198,12 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
         if not math.isfinite(value):
             print("    (no such event in this shift)")
             continue
-        for r in mine[:SHOW_TOP]:
+        for r in [r for r in mine if r["trusted"]][:SHOW_TOP]:
             print(f"    {r['parameter']:<34} {r['elasticity']:+9.3f}")
+        flagged = [r["parameter"] for r in mine if not r["trusted"]]
+        if flagged:
+            print(
+                f"    untrusted ({len(flagged)}: derivative not finite or exploding through the shift's chaotic "
+                f"trajectory): {', '.join(flagged[:SHOW_TOP])}{', ...' if len(flagged) > SHOW_TOP else ''}"
+            )
     return 0

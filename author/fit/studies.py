@@ -56,6 +56,9 @@ def _progress(total: int, desc: str, enabled: bool):
 # --- sensitivity ---------------------------------------------------------------------------------------------
 
 
+ELASTICITY_TRUST = 50.0  # a larger elasticity is a derivative through a chaotic trajectory, not a sensitivity
+
+
 def sensitivity_names(profile: Profile) -> list[str]:
     """Every fittable model parameter of the profile's kind (the ones a derivative exists for)."""
     return [s.name for s in profile.param_set if s.fittable]
@@ -92,12 +95,21 @@ class Sensitivity:
         m = self.values[:, None]
         return np.where(np.isfinite(m) & (m != 0), self.scaled / np.where(m != 0, m, 1.0), np.nan)
 
-    def rows(self, profile: Profile) -> list[dict[str, object]]:
-        """One row per (metric, parameter), each metric's parameters sorted by |elasticity|, largest first."""
+    def trusted(self) -> np.ndarray:
+        """(M, P) bool: a finite elasticity of at most `ELASTICITY_TRUST` in size. A shift whose trajectory is
+        chaotic for tangents (a library profile's chattering ring) gives derivatives of 1e8 to 1e22 instead:
+        those entries are flagged, not printed as numbers."""
         el = self.elasticity()
+        return np.isfinite(el) & (np.abs(np.nan_to_num(el, nan=np.inf)) <= ELASTICITY_TRUST)
+
+    def rows(self, profile: Profile) -> list[dict[str, object]]:
+        """One row per (metric, parameter), each metric's trusted parameters sorted by |elasticity|, largest
+        first, then the untrusted ones (`trusted` False: their elasticity is no measure of anything)."""
+        el = self.elasticity()
+        ok = self.trusted()
         out = []
         for i, metric in enumerate(self.metrics):
-            order = sorted(range(len(self.names)), key=lambda j: -abs(el[i, j]) if np.isfinite(el[i, j]) else 0.0)
+            order = sorted(range(len(self.names)), key=lambda j: (not ok[i, j], -abs(el[i, j]) if ok[i, j] else 0.0))
             for j in order:
                 value = np.asarray(profile.parameters[self.names[j]], np.float64)
                 scalar = value.shape == ()
@@ -112,6 +124,7 @@ class Sensitivity:
                         if scalar and value != 0
                         else float(self.scaled[i, j]),
                         "elasticity": float(el[i, j]),
+                        "trusted": bool(ok[i, j]),
                     }
                 )
         return out

@@ -484,10 +484,14 @@ def _result_html(analysis, kind: str, initial_loss: float, final_loss: float) ->
 
 def _sensitivity_html(result, profile: Profile, seconds: float, top: int = 4) -> str:
     el = result.elasticity()
+    ok = result.trusted()
     rows = []
     for i, metric in enumerate(result.metrics):
-        order = [j for j in np.argsort(-np.nan_to_num(np.abs(el[i]), nan=0.0)) if np.isfinite(el[i, j])][:top]
+        order = [j for j in np.argsort(-np.nan_to_num(np.abs(el[i]), nan=0.0)) if ok[i, j]][:top]
         cells = ", ".join(f"{html.escape(result.names[j])} {el[i, j]:+.2f}" for j in order) or "&mdash;"
+        flagged = int(np.sum(~ok[i]))
+        if flagged:
+            cells += f" ({flagged} untrusted: the derivative explodes)"
         rows.append([html.escape(metric), f"{result.values[i]:.4g}", cells])
     return table_html(
         "sf-sensitivity",
