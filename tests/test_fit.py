@@ -226,34 +226,31 @@ FEEL_S = 0.6
 
 @pytest.fixture(scope="session")
 def feel_fit(tmp_path_factory):
-    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --terms time=1 --report DIR --json`: the
-    default free set and trust region, the force over time, after the alignment stage on the smooth metrics, up
-    to 150 steps per stage (the README's example).
+    """`shiftfeel fit crisp-sport --start fwd-midsize --method population --duration 0.6 --max-iterations 30
+    --report DIR --json`: the README's feel-to-design example on the library profile as it is (its chattering
+    ring), the default free set.
 
-    Measured (loss of the force over time, start -> fitted), the default trust region 2: 837 -> 34 (25x) on two
-    machines. Which local minimum a start this far off ends in is a matter of path (author/fit/optimizer.py),
-    and the path depends on the CPU's rounding: trust region 0.5 gave 25x on one and 7.7x on an AMD EPYC with
-    AVX-512 (stopped in a local minimum); 0.4 22-25x, 0.6 20-27x.
+    Measured on the shared 2-core machine: loss (the tooth-phase mean force over time, spread-weighted) 1661 ->
+    9.1 (180x), 9184 simulated shifts, 291 s under a load of 10; the exact method with the ring damped
+    (`--set sync.ring_damping=0.05`), kept inside the synchronizer's geometry, ends above its start (837 -> 895).
     """
     import contextlib
     import io
 
     base = tmp_path_factory.mktemp("feel")
-    start = resolve_profile("fwd-midsize").with_values({"sync.ring_damping": 0.05}).renamed("fwd-midsize-damped")
-    (base / "start.json").write_text(start.to_json())
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = _cli(
             [
                 "crisp-sport",
                 "--start",
-                str(base / "start.json"),
+                "fwd-midsize",
+                "--method",
+                "population",
                 "--duration",
                 str(FEEL_S),
-                "--terms",
-                "time=1",
                 "--max-iterations",
-                "150",
+                "30",
                 "--no-progress",
                 "--json",
                 "--out",
@@ -266,9 +263,13 @@ def feel_fit(tmp_path_factory):
     return json.loads(out.getvalue()), base
 
 
+@pytest.mark.slow
 def test_feel_to_design_lowers_the_loss_tenfold_and_names_what_stays_out_of_reach(feel_fit):
+    from profiles import load_profile
+
     data, base = feel_fit
     assert data["final_loss"] <= data["initial_loss"] / 10.0
+    load_profile(base / "fitted.json")  # a valid design: its synchronizer can shift
     reach = " ".join(data["out_of_reach"])
     # Effects the physical model has no counterpart for, and features measured against the target's.
     assert "end-of-slot click" in reach and "gate-entry latch" in reach

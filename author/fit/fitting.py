@@ -108,8 +108,16 @@ def _optimise(
             from .population import population_lm
 
             return population_lm(problem, z0, max_iterations=max_iterations, on_iteration=on_iteration, **options)
+        from .population import feasible
+
+        def residuals(z: np.ndarray) -> np.ndarray:
+            """The residuals, or infinite ones (a rejected step) where the synchronizer could not shift."""
+            if not feasible(problem, np.asarray(z)[None, :])[0]:
+                return np.full(problem.residual_weights().size, np.inf)
+            return problem.residuals(z)
+
         return levenberg_marquardt(
-            problem.residuals,
+            residuals,
             problem.residuals_and_jacobian,
             z0,
             max_iterations=max_iterations,
