@@ -625,3 +625,28 @@ def test_population_fit_does_not_depend_on_the_last_bits():
     for name in case.names:
         assert b.fitted[name] == pytest.approx(a.fitted[name], rel=0.005), name
     assert a.simulations > 0 and math.isfinite(a.loss)
+
+
+@pytest.mark.slow
+def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_path, capsys):
+    """`shiftfeel fit run.csv --start fwd-midsize --free ...` on a rig-recorder style CSV (x_m, load_x_N): the
+    population method by default, a valid fitted design, a lower loss, numbers that hold together."""
+    from author.fit.recovery import case_trace, draw_cases
+    from profiles import load_profile
+
+    case = draw_cases("fwd-midsize", 1)[0]
+    cols, _ = case_trace(case)
+    rows = "\n".join(f"{i},{t:.6f},{x:.9g},{f:.9g}" for i, (t, x, f) in enumerate(zip(*cols.values(), strict=True)))
+    (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N\n" + rows + "\n")
+    out = tmp_path / "fitted.json"
+    code = _cli([str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names),
+                 "--max-iterations", "3", "--no-progress", "--json", "--out", str(out)])  # fmt: skip
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["final_loss"] < data["initial_loss"]
+    assert 1 <= data["iterations"] <= 3 * 4  # two stages and at most two polish runs of 3 steps
+    assert data["simulations"] > 0
+    load_profile(out)
+    for name, p in data["params"].items():
+        assert p["lower"] <= p["fitted"] <= p["upper"], name
+        assert p["stderr"] is None or p["stderr"] > 0, name

@@ -65,7 +65,14 @@ def add_parser(sub, name: str) -> None:
     p.add_argument(
         "--duration", type=float, metavar="S", help="simulated time per shift, s (default 0.7, or a trace's length)"
     )
-    p.add_argument("--max-iterations", type=int, default=50, metavar="N", help="optimiser steps (default 50)")
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        default=50,
+        metavar="N",
+        help="optimiser steps per stage (default 50); a fit runs one to three stages, and with --method "
+        "population up to two more from a better point found around its end",
+    )
     p.add_argument(
         "--max-step",
         type=float,
