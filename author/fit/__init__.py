@@ -12,6 +12,8 @@ from .loss import build_problem as build_problem
 from .loss import parse_terms as parse_terms
 from .optimizer import LMResult as LMResult
 from .optimizer import levenberg_marquardt as levenberg_marquardt
+from .population import population_lm as population_lm
+from .population import smoothed_jacobian as smoothed_jacobian
 from .report import Analysis as Analysis
 from .report import analyse as analyse
 from .report import summary as summary
