@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -225,34 +226,31 @@ FEEL_S = 0.6
 
 @pytest.fixture(scope="session")
 def feel_fit(tmp_path_factory):
-    """`shiftfeel fit crisp-sport --start fwd-midsize(damped ring) --terms time=1 --report DIR --json`: the
-    default free set and trust region, the force over time, after the alignment stage on the smooth metrics, up
-    to 150 steps per stage (the README's example).
+    """`shiftfeel fit crisp-sport --start fwd-midsize --method population --duration 0.6 --max-iterations 30
+    --report DIR --json`: the README's feel-to-design example on the library profile as it is (its chattering
+    ring), the default free set.
 
-    Measured (loss of the force over time, start -> fitted), the default trust region 2: 837 -> 34 (25x) on two
-    machines. Which local minimum a start this far off ends in is a matter of path (author/fit/optimizer.py),
-    and the path depends on the CPU's rounding: trust region 0.5 gave 25x on one and 7.7x on an AMD EPYC with
-    AVX-512 (stopped in a local minimum); 0.4 22-25x, 0.6 20-27x.
+    Measured on the shared 2-core machine: loss (the tooth-phase mean force over time, spread-weighted) 1661 ->
+    9.1 (180x), 9184 simulated shifts, 291 s under a load of 10; the exact method with the ring damped
+    (`--set sync.ring_damping=0.05`), kept inside the synchronizer's geometry, ends above its start (837 -> 895).
     """
     import contextlib
     import io
 
     base = tmp_path_factory.mktemp("feel")
-    start = resolve_profile("fwd-midsize").with_values({"sync.ring_damping": 0.05}).renamed("fwd-midsize-damped")
-    (base / "start.json").write_text(start.to_json())
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = _cli(
             [
                 "crisp-sport",
                 "--start",
-                str(base / "start.json"),
+                "fwd-midsize",
+                "--method",
+                "population",
                 "--duration",
                 str(FEEL_S),
-                "--terms",
-                "time=1",
                 "--max-iterations",
-                "150",
+                "30",
                 "--no-progress",
                 "--json",
                 "--out",
@@ -265,9 +263,13 @@ def feel_fit(tmp_path_factory):
     return json.loads(out.getvalue()), base
 
 
+@pytest.mark.slow
 def test_feel_to_design_lowers_the_loss_tenfold_and_names_what_stays_out_of_reach(feel_fit):
+    from profiles import load_profile
+
     data, base = feel_fit
     assert data["final_loss"] <= data["initial_loss"] / 10.0
+    load_profile(base / "fitted.json")  # a valid design: its synchronizer can shift
     reach = " ".join(data["out_of_reach"])
     # Effects the physical model has no counterpart for, and features measured against the target's.
     assert "end-of-slot click" in reach and "gate-entry latch" in reach
@@ -436,3 +438,215 @@ def test_default_free_sets_are_fittable():
 
     for kind in DEFAULT_FREE:
         assert resolve_free(kind, None)
+
+
+# The recovery battery (issue 13): every physical library profile as it is (its own light ring damping), 8
+# seeded cases each of 2-5 parameters changed by 10-40 %, robot and force manoeuvres alternately, the simulated
+# trace as the target and the unchanged profile as the start; every case is counted. The issue's goal is 90 %
+# of the cases within 2 % on every free value; this method does not reach it: measured 6 of the first 16 cases
+# (fwd-midsize 5 of 8, rwd-sports 1 of 8) on the shared 2-core machine, 10-160 s a case, so the whole battery
+# (50 fits) takes 15-60 minutes and runs only when asked (SHIFTFEEL_FIT_BATTERY=1); `BATTERY_FLOOR` keeps the
+# measured rate. `test_population_fit_on_each_library_profile` runs one case of each profile in every CI run.
+BATTERY_CASES = 8
+BATTERY_FLOOR = 0.3
+NOISY_CASES = 2  # per profile, 1 % force noise: the 95 % intervals are counted
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(7200)
+@pytest.mark.skipif(not os.environ.get("SHIFTFEEL_FIT_BATTERY"), reason="the full battery takes 15-60 min")
+def test_recovery_battery_on_the_library_profiles(capsys):
+    from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases, fit_case, table
+
+    results = [fit_case(c) for p in LIBRARY_PHYSICAL for c in draw_cases(p, BATTERY_CASES)]
+    noisy = [fit_case(c) for p in LIBRARY_PHYSICAL for c in draw_cases(p, NOISY_CASES, seed=1, noise_rel=0.01)]
+    rate = sum(r.recovered for r in results) / len(results)
+    covered = [v for r in noisy for v in r.covered.values()]
+    with capsys.disabled():
+        print("\n" + table(results + noisy))
+        print(
+            f"recovered {rate:.0%} of {len(results)} noiseless cases; 95 % intervals cover "
+            f"{sum(covered)} of {len(covered)} parameters"
+        )
+    for r in results + noisy:
+        assert all(math.isfinite(v) for v in r.fitted.values()), r.case.label
+    assert rate >= BATTERY_FLOOR
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_population_fit_on_each_library_profile(capsys):
+    """The first battery case of every physical library profile (one compiled simulation shared by all): the
+    loss falls, the fitted design is valid (its synchronizer can shift) and simulates to finite metrics."""
+    from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases, fit_case, table
+    from physics.simulate import default_maneuver, sim_input, simulate
+
+    results = []
+    for name in LIBRARY_PHYSICAL:
+        case = draw_cases(name, 1)[0]
+        r = fit_case(case)
+        results.append(r)
+        fitted = resolve_profile(name).with_values(r.fitted)  # raises for an impossible design
+        sim = sim_input(fitted)
+        m = simulate(sim, default_maneuver(sim, "robot"), 0.8, record=False).metrics
+        assert all(math.isfinite(m[k]) for k in ("peak_sync_force_N", "sync_time_s")), (name, m)
+        assert all(math.isfinite(v) for v in r.fitted.values())
+    with capsys.disabled():
+        print("\n" + table(results))
+
+
+# --- issue 13: honest reports, geometry, rig recordings ---------------------------------------------------------
+
+
+def _synthetic_trace_result(residual_scale: float):
+    """A fit result of two well-identified parameters on a trace target whose noise is 0.01 N (synthetic)."""
+    from types import SimpleNamespace
+
+    from author.fit.optimizer import LMResult
+    from author.fit.transforms import Transform, resolve_free
+
+    tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "linkage.stiffness"]))
+    values = {"sync.cone_mu": 0.1, "linkage.stiffness": 4e5}
+    z = tr.to_z(values)
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 1.0, 400)
+    target = 50.0 * np.sin(3.0 * t) + 0.01 * rng.standard_normal(t.size)  # a smooth curve, 0.01 N of noise
+    jac_theta = np.column_stack([np.sin(5.0 * t) * 100.0, np.cos(7.0 * t) * 1e-5])
+    setup = SimpleNamespace(target=SimpleNamespace(is_profile=False, label="trace"))
+    problem = SimpleNamespace(
+        transform=tr,
+        residual_weights=lambda: np.full(t.size, 1.0 / 20.0),
+        setups=[setup],
+        data={"targets": ({"time_target": target[None, :]},)},
+        start=SimpleNamespace(id="start"),
+    )
+    r = residual_scale * rng.standard_normal(t.size) / 20.0
+    return SimpleNamespace(
+        problem=problem,
+        jacobian=jac_theta * tr.dtheta_dz(z)[None, :],
+        residuals=r,
+        lm=LMResult(z, float(r @ r), 1.0, 5, 5, 5, "test", False, r, None),
+        fitted_values=values,
+        start_values=values,
+        seconds=1.0,
+        simulations=10,
+    )
+
+
+def test_report_withholds_intervals_far_above_the_noise():
+    """Residuals of 5 N on a trace whose noise is 0.01 N: a local minimum or a model that cannot reach the
+    target is said so, and no interval is printed; at the noise the intervals are given."""
+    from author.fit.report import analyse, format_text, summary, target_noise_N
+
+    far = _synthetic_trace_result(5.0)
+    assert target_noise_N(far.problem) == pytest.approx(0.01, rel=0.3)
+    analysis = analyse(far)
+    assert any("local minimum" in w for w in analysis.warnings)
+    assert all(math.isnan(p.stderr) for p in analysis.params)
+    assert "not shown" in format_text(far, analysis)
+    json.dumps(summary(far, analysis), allow_nan=False)
+    near = analyse(_synthetic_trace_result(0.01))
+    assert not any("local minimum" in w for w in near.warnings)
+    assert all(math.isfinite(p.stderr) and p.stderr > 0 for p in near.params)
+    assert np.all(np.abs(near.correlation) <= 1.0)
+
+
+def test_sync_geometry_makes_impossible_designs_invalid():
+    """The issue's fitted design (dog teeth at 8.95 mm beyond an end stop at 5.41 mm) and other impossible orders
+    are invalid, naming the field; the library's physical profiles are valid."""
+    from author.fit.recovery import LIBRARY_PHYSICAL
+    from profiles.model import sync_geometry_problems
+
+    for name in LIBRARY_PHYSICAL:
+        assert sync_geometry_problems(resolve_profile(name).parameters) == [], name
+    base = resolve_profile("fwd-midsize")
+    for updates, field in (
+        ({"sync.dog_travel": 0.00895, "sync.engaged_travel": 0.00541}, "sync.engaged_travel"),
+        ({"sync.blocker_travel": 0.007, "sync.dog_travel": 0.0065}, "sync.dog_travel"),
+        ({"sync.blocker_travel": 0.005}, "sync.dog_travel"),  # dog teeth before the blocker chamfers end
+        ({"sync.tooth_thickness": 0.0045}, "sync.tooth_thickness"),  # half the pitch is 3.7 mm
+        ({"sync.dog_tip_shape": "flat", "sync.dog_tip_size": 0.0019, "sync.dog_tooth_thickness": 0.0015},
+         "sync.dog_tip_size"),
+    ):  # fmt: skip
+        with pytest.raises(UserError) as err:
+            base.with_values(updates)
+        assert f"parameters.{field}" in str(err.value), (updates, str(err.value))
+
+
+@pytest.mark.parametrize("blocker_mm", [1.5, 3.0, 5.0, 7.0])
+@pytest.mark.parametrize("dog_mm", [4.0, 6.1, 8.0, 11.0])
+def test_sync_geometry_order_of_travels(blocker_mm, dog_mm):
+    """Valid exactly when blocker < dog (past the chamfers) and the dog chamfers end before the end stop."""
+    from profiles.model import sync_geometry_problems
+
+    p = dict(resolve_profile("fwd-midsize").parameters)
+    p["sync.blocker_travel"], p["sync.dog_travel"] = blocker_mm * 1e-3, dog_mm * 1e-3
+    ring_through = p["sync.blocker_travel"] + float(p["sync.tooth_thickness"]) / math.tan(
+        float(p["sync.chamfer_angle"])
+    )
+    dog_through = p["sync.dog_travel"] + float(p["sync.dog_tooth_thickness"]) / math.tan(
+        float(p["sync.dog_chamfer_angle"])
+    )
+    ok = ring_through < p["sync.dog_travel"] and dog_through < float(p["sync.engaged_travel"])
+    assert (sync_geometry_problems(p) == []) == ok
+
+
+def test_rig_recording_csv_is_a_trace_target(tmp_path):
+    """A recorder CSV (`seq, time_s, x_m, load_x_N, ...`) reads as knob position and force without renaming;
+    a file with neither set of names names what it has."""
+    from author.fit.targets import read_trace
+    from author.traces import TraceError
+
+    t = np.arange(0.0, 0.05, 1e-3)
+    rows = "\n".join(f"{i},{ti + 12.5},{0.001 * i},{2.0 * i},0.0" for i, ti in enumerate(t))
+    (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N,y_m\n" + rows + "\n")
+    tr = read_trace(str(tmp_path / "run.csv"))
+    assert tr["time_s"][0] == 0.0
+    np.testing.assert_allclose(tr["knob_position_m"], 0.001 * np.arange(t.size))
+    np.testing.assert_allclose(tr["knob_force_N"], 2.0 * np.arange(t.size))
+    (tmp_path / "bad.csv").write_text("time_s,pos\n0,1\n1,2\n")
+    with pytest.raises(TraceError, match="missing column knob_position_m"):
+        read_trace(str(tmp_path / "bad.csv"))
+    (tmp_path / "nan.csv").write_text("time_s,x_m,load_x_N\n0,0,1\n0.1,nan,2\n")
+    with pytest.raises(TraceError, match="non-finite knob_position_m"):
+        read_trace(str(tmp_path / "nan.csv"))
+
+
+@pytest.mark.slow
+def test_population_fit_does_not_depend_on_the_last_bits():
+    """The first battery case of fwd-midsize fitted from the library start and from a start moved by 1e-12 of
+    each free value: every fitted value agrees within 0.5 % (exact forward-mode tangents of this shift reach
+    1e20 and more, and a 1e-8 change moves the force by several N after release)."""
+    from author.fit.recovery import draw_cases, fit_case
+
+    case = draw_cases("fwd-midsize", 1)[0]
+    a = fit_case(case)
+    b = fit_case(case, z_jitter=1e-12)
+    for name in case.names:
+        assert b.fitted[name] == pytest.approx(a.fitted[name], rel=0.005), name
+    assert a.simulations > 0 and math.isfinite(a.loss)
+
+
+@pytest.mark.slow
+def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_path, capsys):
+    """`shiftfeel fit run.csv --start fwd-midsize --free ...` on a rig-recorder style CSV (x_m, load_x_N): the
+    population method by default, a valid fitted design, a lower loss, numbers that hold together."""
+    from author.fit.recovery import case_trace, draw_cases
+    from profiles import load_profile
+
+    case = draw_cases("fwd-midsize", 1)[0]
+    cols, _ = case_trace(case)
+    rows = "\n".join(f"{i},{t:.6f},{x:.9g},{f:.9g}" for i, (t, x, f) in enumerate(zip(*cols.values(), strict=True)))
+    (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N\n" + rows + "\n")
+    out = tmp_path / "fitted.json"
+    code = _cli([str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names),
+                 "--max-iterations", "3", "--no-progress", "--json", "--out", str(out)])  # fmt: skip
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["final_loss"] < data["initial_loss"]
+    assert 1 <= data["iterations"] <= 3 * 4  # two stages and at most two polish runs of 3 steps
+    assert data["simulations"] > 0
+    load_profile(out)
+    for name, p in data["params"].items():
+        assert p["lower"] <= p["fitted"] <= p["upper"], name
+        assert p["stderr"] is None or p["stderr"] > 0, name

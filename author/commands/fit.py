@@ -65,7 +65,14 @@ def add_parser(sub, name: str) -> None:
     p.add_argument(
         "--duration", type=float, metavar="S", help="simulated time per shift, s (default 0.7, or a trace's length)"
     )
-    p.add_argument("--max-iterations", type=int, default=50, metavar="N", help="optimiser steps (default 50)")
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        default=50,
+        metavar="N",
+        help="optimiser steps per stage (default 50); a fit runs one to three stages, and with --method "
+        "population up to two more from a better point found around its end",
+    )
     p.add_argument(
         "--max-step",
         type=float,
@@ -78,6 +85,13 @@ def add_parser(sub, name: str) -> None:
         "--no-align",
         action="store_true",
         help="skip the first stage that matches the smooth metrics of profile targets",
+    )
+    p.add_argument(
+        "--method",
+        choices=("population", "exact"),
+        help="population: smoothed Jacobians, batched steps, the force averaged over tooth phases and weighted "
+        "by their spread (holds on a chattering ring; default for a physical start fitted to traces); exact: "
+        "forward-mode Jacobians of the whole shift (smooth trajectories; default otherwise)",
     )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
@@ -126,7 +140,18 @@ def run(args: argparse.Namespace) -> int:
     from author.fit.report import analyse, format_text, summary, write_report
     from physics.simulate import phase_grid
 
-    phases = phase_grid(args.phases) if args.phases else None
+    method = args.method
+    if method is None:
+        method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
+    if method == "population":
+        from author.fit.recovery import PHASES, POPULATION_TERMS
+
+        phases = phase_grid(args.phases or PHASES)
+        terms = {k: w for k, w in terms.items() if k in ("time", "impulse", "travel")} or {"time": 1.0}
+        if args.terms is None:
+            terms = dict(POPULATION_TERMS)
+    else:
+        phases = phase_grid(args.phases) if args.phases else None
     problem = build_problem(
         start,
         targets,
@@ -138,18 +163,22 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         terms=terms,
         huber_N=args.huber,
+        phase_mean=method == "population",
     )
-    align = None if args.no_align else alignment_problem(problem)
+    align = None if args.no_align or method == "population" else alignment_problem(problem)
     stages = [align] if align is not None else []
     if refine is not None:
         stages.append(problem)
         problem = problem.with_terms(refine)
+    elif method == "population":
+        stages.append(problem)  # the final problem weighted again where the first stage ended
     result = run_fit(
         problem,
         max_iterations=args.max_iterations,
         progress=not args.no_progress,
         stages=stages,
         max_step=args.max_step,
+        method=method,
     )
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())
