@@ -263,11 +263,10 @@ def wait_drawn(page, session, timeout_s: float = FIRST_RESULT_S) -> None:
 
 
 def screenshot(page, name: str) -> None:
-    """Save the page for the test log, after closing the software-rendering notice of headless chromium."""
+    """Save the page for the test log, once the studio has moved headless chromium's software-rendering notice
+    into its panel."""
     ARTIFACTS.mkdir(exist_ok=True)
-    notice = page.locator(".mantine-Notification-root", has_text="Software WebGL")
-    for i in range(notice.count()):
-        notice.nth(i).locator("button").click()
+    page.locator(".mantine-Notification-root", has_text="Software WebGL").wait_for(state="detached")
     settle(page)
     page.screenshot(path=str(ARTIFACTS / f"studio_{name}.png"))
 
@@ -648,3 +647,85 @@ def test_live_tweaks_telemetry_and_estop(client, rig):
     screenshot(page, "estop")
     backend.reset()
     node.status_changed()
+
+
+# ---------------------------------------------------------------------------------------------------- keys, notice
+
+JS_HOLD_FRAMES = (
+    "(n) => new Promise(done => { const step = k => k ? requestAnimationFrame(() => step(k - 1)) : done(); step(n); })"
+)
+"""Resolves after `n` animation frames: how long a held key is held (viser moves the camera once a frame)."""
+
+JS_3D_VIEW = """() => {
+    const views = [...document.querySelectorAll('canvas')].filter(c => !c.closest('.uplot'))
+        .map(c => c.getBoundingClientRect()).filter(r => r.width > 0 && r.height > 0);
+    return views.sort((a, b) => b.width * b.height - a.width * a.height)[0].toJSON();
+}"""
+
+JS_WEBGL_RENDERER = """() => {
+    const gl = document.createElement('canvas').getContext('webgl2') || document.createElement('canvas').getContext('webgl');
+    const info = gl && gl.getExtension('WEBGL_debug_renderer_info');
+    return info ? String(gl.getParameter(info.UNMASKED_RENDERER_WEBGL)) : '';
+}"""
+
+
+def camera_pose(session) -> np.ndarray:
+    camera = session.client.camera
+    return np.concatenate([camera.position, camera.wxyz])
+
+
+def hold_key(page, key: str, frames: int = 20) -> None:
+    page.keyboard.down(key)
+    page.evaluate(JS_HOLD_FRAMES, frames)
+    page.keyboard.up(key)
+
+
+def test_arrow_keys_on_a_focused_slider_move_the_slider_and_not_the_camera(client):
+    """An arrow key held on a focused slider steps the slider; the 3D camera stays where it was. With nothing
+    focused (after a click on the 3D view) the same key still turns the camera."""
+    page, session = client
+    until(page, lambda: session.client.camera._state.update_timestamp > 0.0, "the page's first camera pose")
+    tab(page, "Parameters")
+    thumb = slider(page, "ratio")
+    thumb.focus()
+    before = float(thumb.get_attribute("aria-valuenow"))
+    pose = camera_pose(session)
+    hold_key(page, "ArrowLeft")
+    stepped = float(thumb.get_attribute("aria-valuenow"))
+    assert stepped < before
+    until(
+        page,
+        lambda: float(session.state.profile.parameters["linkage.ratio"]) == pytest.approx(stepped),
+        "the stepped value in the client's state",
+    )
+    hold_key(page, "ArrowRight")  # back: its update reaches the studio after every camera pose sent before it
+    until(
+        page,
+        lambda: float(session.state.profile.parameters["linkage.ratio"]) == pytest.approx(before),
+        "the slider stepped back in the client's state",
+    )
+    np.testing.assert_allclose(camera_pose(session), pose, atol=1e-9, err_msg="the camera moved")
+    page.evaluate("() => document.activeElement.blur()")
+    hold_key(page, "ArrowLeft")
+    until(page, lambda: not np.allclose(camera_pose(session), pose, atol=1e-6), "the camera turning")
+    screenshot(page, "arrow_keys_on_slider")
+
+
+def test_the_software_rendering_notice_moves_off_the_3d_view_into_the_panel(client):
+    """viser's "Software WebGL rendering detected" notice does not stay over the 3D view; its text is in the
+    control panel's render note instead."""
+    page, _ = client
+    renderer = page.evaluate(JS_WEBGL_RENDERER).lower()
+    if not any(word in renderer for word in ("swiftshader", "llvmpipe", "softpipe", "software")):
+        pytest.skip(f"this browser renders WebGL on a GPU ({renderer or 'renderer unknown'}): no notice to place")
+    note = page.locator(".sf-render-note")
+    note.wait_for()
+    assert note.inner_text().strip() == "3D view: Software WebGL rendering detected"  # one line, closed
+    note.locator("summary").click()
+    note.get_by_text("WebGL is running in software mode, not on your GPU", exact=False).wait_for()
+    page.locator(".mantine-Notification-root", has_text="Software WebGL").wait_for(state="detached")
+    view = page.evaluate(JS_3D_VIEW)
+    box = note.bounding_box()
+    assert box["x"] + box["width"] <= view["x"] + 1, "the note is over the 3D view"
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "studio_render_note.png"))

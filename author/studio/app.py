@@ -20,6 +20,7 @@ import zenoh
 
 from profiles import DEFAULT_PROFILE, UserError, wire
 
+from . import page
 from .rigs import RigLink
 from .session import ClientSession, default_profile
 from .simulation import CompileGate, WarmUp
@@ -125,6 +126,7 @@ class Studio:
 
     def _connect(self, client: viser.ClientHandle) -> None:
         profile, source = default_profile(self.start_profile)
+        page.install(client)  # above the session's tabs: the render note; and the page script
         session = ClientSession(self, client, profile, source)
         with self._connected:
             self._sessions[client.client_id] = session
