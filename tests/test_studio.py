@@ -289,8 +289,8 @@ def slider(page, label: str):
 
 def move_slider(page, label: str, fraction: float) -> float:
     """Click the track of the slider labelled `label` at `fraction` of its length (the thumb jumps there, as
-    when a user clicks or drags it) and return the value the slider shows. The mouse, not the arrow keys:
-    viser's 3D view takes arrow keys for its camera too."""
+    when a user clicks or drags it) and return the value the slider shows. The mouse, not the arrow keys: a
+    click reaches any value in one step (the arrow keys are tested on their own, at the end)."""
     thumb = slider(page, label)
     thumb.scroll_into_view_if_needed()
     settle(page)  # a folder that just opened is still sliding into place
