@@ -17,8 +17,12 @@ public method for it, so this uses the client's message queue, as viser's Plotly
 
 from __future__ import annotations
 
+import json
+import logging
+
 import viser
-from viser import _messages
+
+log = logging.getLogger(__name__)
 
 RENDER_NOTE_HTML = (
     '<div class="sf-render-note" hidden style="font-size: 0.78em; line-height: 1.35; color: #5c3c00;'
@@ -84,13 +88,20 @@ PAGE_SCRIPT = """
 
 def page_script() -> str:
     """The JavaScript the studio runs in every page (see the module's docstring)."""
-    import json
-
     return PAGE_SCRIPT % {"title": json.dumps(SOFTWARE_NOTICE_TITLE)}
 
 
 def install(client: viser.ClientHandle) -> viser.GuiHtmlHandle:
-    """Add the render note at the current place of `client`'s GUI and run the page script there."""
+    """Add the render note at the current place of `client`'s GUI and run the page script there.
+
+    A viser whose internals moved leaves the page as viser draws it (logged), not the client without a GUI.
+    """
     note = client.gui.add_html(RENDER_NOTE_HTML)
-    client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=page_script()))
+    try:
+        from viser import _messages
+
+        message = _messages.RunJavascriptMessage(source=page_script())
+        client._websock_connection.queue_message(message)
+    except (ImportError, AttributeError) as e:
+        log.warning("studio page script not sent (this viser has no %s): arrow keys on controls move the camera", e)
     return note
