@@ -681,8 +681,9 @@ def hold_key(page, key: str, frames: int = 20) -> None:
 
 
 def test_arrow_keys_on_a_focused_slider_move_the_slider_and_not_the_camera(client):
-    """An arrow key held on a focused slider steps the slider; the 3D camera stays where it was. With nothing
-    focused (after a click on the 3D view) the same key still turns the camera."""
+    """An arrow key held on a focused slider steps the slider, on a focused button it does nothing; the 3D
+    camera stays where it was. With nothing focused (after a click on the 3D view) the same key still turns the
+    camera."""
     page, session = client
     until(page, lambda: session.client.camera._state.update_timestamp > 0.0, "the page's first camera pose")
     tab(page, "Parameters")
@@ -698,6 +699,11 @@ def test_arrow_keys_on_a_focused_slider_move_the_slider_and_not_the_camera(clien
         lambda: float(session.state.profile.parameters["linkage.ratio"]) == pytest.approx(stepped),
         "the stepped value in the client's state",
     )
+    tab(page, "Profile")
+    page.get_by_role("button", name="Open library profile").focus()
+    hold_key(page, "ArrowLeft")  # a focused button: nothing to step, and still not the camera's key
+    tab(page, "Parameters")
+    thumb.focus()
     hold_key(page, "ArrowRight")  # back: its update reaches the studio after every camera pose sent before it
     until(
         page,
