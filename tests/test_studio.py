@@ -674,7 +674,7 @@ def camera_pose(session) -> np.ndarray:
     return np.concatenate([camera.position, camera.wxyz])
 
 
-def hold_key(page, key: str, frames: int = 20) -> None:
+def hold_key(page, key: str, frames: int = 6) -> None:
     page.keyboard.down(key)
     page.evaluate(JS_HOLD_FRAMES, frames)
     page.keyboard.up(key)
