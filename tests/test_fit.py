@@ -636,11 +636,12 @@ def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_pa
 
     case = draw_cases("fwd-midsize", 1)[0]
     cols, _ = case_trace(case)
+    cols = {k: np.asarray(v)[:-3] for k, v in cols.items()}  # a length that is not a whole number of windows
     rows = "\n".join(f"{i},{t:.6f},{x:.9g},{f:.9g}" for i, (t, x, f) in enumerate(zip(*cols.values(), strict=True)))
     (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N\n" + rows + "\n")
     out = tmp_path / "fitted.json"
     code = _cli([str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names),
-                 "--max-iterations", "3", "--no-progress", "--json", "--out", str(out)])  # fmt: skip
+                 "--max-iterations", "3", "--terms", "time=1,impulse=1", "--no-progress", "--json", "--out", str(out)])  # fmt: skip
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert data["final_loss"] < data["initial_loss"]

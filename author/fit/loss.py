@@ -185,7 +185,7 @@ def target_residuals(tl: TargetLayout, td, params, gate):
         d = jnp.mean(window_mean(cols["force"], tl.stride), axis=0) - td["time_target"][0]
         parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["time_w"] * td["time_wv"])
         if tl.impulse:  # an edge that moves in time changes the running integral over the whole span after it
-            impulse = jnp.cumsum(jnp.mean(cols["force"], axis=0))[:: tl.stride] * td["dt"]
+            impulse = jnp.cumsum(jnp.mean(cols["force"], axis=0))[:: tl.stride][: tl.n_steps // tl.stride] * td["dt"]
             parts.append((impulse - td["impulse_target"][0]) * td["impulse_w"] * td["time_wv"])
         if tl.travel:
             at = jnp.mean(jax.vmap(force_at_travel, in_axes=(0, 0, None))(cols["x"], cols["force"], td["grid"]), 0)
@@ -196,7 +196,7 @@ def target_residuals(tl: TargetLayout, td, params, gate):
         d = window_mean(cols["force"], tl.stride) - td["time_target"]
         parts.append((_huber(d, td["huber"]) if tl.huber else d) * td["time_w"])
     if tl.impulse:
-        impulse = jnp.cumsum(cols["force"], axis=-1)[:, :: tl.stride] * td["dt"]
+        impulse = jnp.cumsum(cols["force"], axis=-1)[:, :: tl.stride][:, : tl.n_steps // tl.stride] * td["dt"]
         parts.append((impulse - td["impulse_target"]) * td["impulse_w"])
     if tl.travel or tl.work:
         at = jax.vmap(force_at_travel, in_axes=(0, 0, None))(cols["x"], cols["force"], td["grid"])
@@ -511,7 +511,7 @@ def build_problem(
                     np.interp(t_full, columns["time_s"], np.cumsum(f) * (columns["time_s"][1] - columns["time_s"][0]))
                     for f in columns["force"]
                 ]
-            )[:, ::stride]
+            )[:, ::stride][:, : t_sample.size]  # one value per window of the force over time
             if cum.shape[0] != n_ph:
                 cum = np.repeat(cum, n_ph, axis=0)
             td["impulse_target"] = jnp.asarray(cum)
