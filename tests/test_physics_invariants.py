@@ -77,7 +77,19 @@ def _blocks(profile, push):
 
 @pytest.mark.parametrize("angle_deg, blocks", [(57.5, True), (42.0, False)])
 def test_blocking_does_not_depend_on_push_force(ideal, angle_deg, blocks):
-    profile = ideal.with_values({"sync.chamfer_angle": math.radians(angle_deg)})
+    p = ideal.parameters
+    # A flatter chamfer is longer along the shaft: the dog teeth move back by as much, so the sleeve still passes
+    # the blocker chamfers before it meets them (the profile validator's synchronizer geometry).
+    past_ring = p["sync.blocker_travel"] + p["sync.tooth_thickness"] / math.tan(math.radians(angle_deg))
+    dog = max(float(p["sync.dog_travel"]), past_ring + 2e-4)
+    shift = dog - float(p["sync.dog_travel"])
+    profile = ideal.with_values(
+        {
+            "sync.chamfer_angle": math.radians(angle_deg),
+            "sync.dog_travel": dog,
+            "sync.engaged_travel": float(p["sync.engaged_travel"]) + shift,
+        }
+    )
     p = profile.parameters
     # Locking safety T_c / T_i from geometry alone (reference/physics.md section 1).
     t_c = p["sync.cone_mu"] * p["sync.cone_radius"] / math.sin(p["sync.cone_half_angle"])
