@@ -33,7 +33,10 @@ MAX_SPIN_FRACTION = 0.5
 
 
 class ConfigError(UserError):
-    """A rig configuration value that is missing, of the wrong type or out of range."""
+    """A rig configuration value that is missing, of the wrong type or out of range: exit status 2, as an
+    invalid profile."""
+
+    exit_code = 2
 
 
 @dataclass(frozen=True)

@@ -105,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
                         "--can-channel and --can-bitrate")  # fmt: skip
     if not args.virtual and (args.driver or args.driver_force is not None or args.human):
         raise UserError("--driver, --driver-force and --human drive the virtual actuator: add --virtual")
+    if not args.driver and (args.driver_force is not None or args.human):
+        raise UserError("--driver-force and --human shape the scripted hand's shifts: add --driver SEQUENCE")
     cfg = load_config(args.config, _overrides(args))
     if args.self_test:
         from .selftest import run_self_test
