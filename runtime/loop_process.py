@@ -727,6 +727,7 @@ def plausibility_limits(cfg: RigConfig) -> PlausibilityLimits:
         travel_m=(cfg.shift.travel_m, cfg.select.travel_m),
         max_velocity_m_s=(cfg.shift.max_velocity_m_s, cfg.select.max_velocity_m_s),
         step_tolerance_m=sf.position_step_tolerance_m,
+        step_gap_s=1.5 / cfg.loop.rate_hz,
         count=sf.implausible_count,
         window_s=sf.implausible_window_s,
     )

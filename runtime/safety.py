@@ -233,8 +233,9 @@ class PlausibilityLimits:
       velocities give (their mean times the time between the samples), m. It covers the bus timestamps'
       jitter (a frame stamped late by a busy interface or hub: about `max_velocity` times that jitter) and the
       acceleration within a sample period; 5 mm at 3 m/s leaves 1.6 ms of jitter.
-    - `step_gap_s`: the step is checked only between samples at most this far apart (s): over a longer gap
-      (lost frames, a stall) the velocity changed too much to predict the position.
+    - `step_gap_s`: the step is checked only between samples at most this far apart (s), about one sample
+      period: over a longer gap (lost frames, a stall of the drive, the bus or the loop) the velocity changed too
+      much to predict the position.
     - `count`, `window_s`: `count` implausible samples within `window_s` seconds are a FAULT; fewer are
       dropped and counted only (a single corrupted sample that passed the CRC does not stop the rig).
     """
@@ -242,7 +243,7 @@ class PlausibilityLimits:
     travel_m: tuple[float, float] = (0.1, 0.1)
     max_velocity_m_s: tuple[float, float] = (3.0, 3.0)
     step_tolerance_m: float = 0.005
-    step_gap_s: float = 0.005
+    step_gap_s: float = 0.0015
     count: int = 5
     window_s: float = 0.1
 
