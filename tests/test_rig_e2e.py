@@ -389,7 +389,8 @@ def test_a_dead_hub_faults_within_100_ms_and_the_rig_shuts_down(fault_rig, capsy
     # the loop's bus fails at once, or the supervisor's next poll tells it; stalls of either delay it
     assert fault["t_s"] - t_kill <= 0.1 + stalled_s + late, (fault["t_s"] - t_kill, stalled_s, late)
     assert st["fault_code"] in (FaultCode.PROCESS_DIED, FaultCode.CAN_ERROR), st["fault_text"]
-    assert rig.process_exits[-1] == "the socketcand hub process died (killed by SIGKILL)"
+    # the actuator, whose bus the hub was, may end after it (a broken pipe): the hub's death is the first noticed
+    assert rig.process_fault == "the socketcand hub process died (killed by SIGKILL)", rig.process_exits
     t0 = time.monotonic()
     rig.stop()
     stop_s = time.monotonic() - t0
