@@ -14,7 +14,7 @@ import traceback
 from collections.abc import Sequence
 from typing import NoReturn
 
-from profiles.errors import UserError
+from physics.errors import UserError
 
 COMMANDS: dict[str, str] = {
     "simulate": "author.commands.simulate",

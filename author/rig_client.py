@@ -23,9 +23,10 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
-from physics.params import Problem, check_value
+from physics.errors import NoRigError, Problem, ProfileError, UserError
+from physics.params import check_value
 from physics.registry import MODEL_PARAMS
-from profiles import GEAR_NAMES, Profile, ProfileError, UsageError, UserError, parse_shift, section_of, wire
+from profiles import GEAR_NAMES, Profile, parse_shift, section_of, wire
 from profiles.model import SECTION_SETS
 
 Reply = wire.Ack | wire.Rejection
@@ -33,12 +34,6 @@ RECORD_SUFFIXES = (".mf4", ".csv")
 MAX_RECORD_S = 3600.0
 RECORD_GRACE_S = 5.0  # wall-clock time beyond `--seconds` a recording waits for the rig's records
 """Longest recording (about 400 MB of records in memory at 1 kHz)."""
-
-
-class NoRigError(UserError):
-    """No rig (or not the named one) answered in time."""
-
-    exit_code = 4
 
 
 @dataclass(frozen=True)
@@ -453,25 +448,6 @@ def check_updates(updates: Mapping[str, object]) -> None:
             problems.append(Problem(name, f"{json.dumps(value)[:40]} is not one of {' '.join(GEAR_NAMES)}"))
     if problems:
         raise ProfileError(problems)
-
-
-def parse_assignments(items: Iterable[str]) -> dict[str, object]:
-    """`NAME=VALUE` arguments to a dict; VALUE is JSON when it parses (`250`, `[0.1, 0.2]`), else text
-    (`rounded`, `2-3`). Raises `UserError` for an item without `=`."""
-    out: dict[str, object] = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or not name.strip():
-            raise UsageError(f"{item!r} is not NAME=VALUE (e.g. limits.max_force=150)")
-        try:
-            out[name.strip()] = json.loads(text, parse_constant=_reject_constant)
-        except ValueError:
-            out[name.strip()] = text
-    return out
-
-
-def _reject_constant(name: str) -> float:
-    raise ValueError(name)
 
 
 def _check_timeout(timeout_s: float) -> float:

@@ -3,31 +3,35 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from physics.params import Problem
+from physics.errors import Problem, ProfileError, UsageError, UserError
 from profiles import Profile
-from profiles.errors import ProfileError, UsageError, UserError
 
 
-def parse_assignments(items: Sequence[str] | None, option: str = "--set") -> dict[str, object]:
+def parse_assignments(items: Iterable[str] | None, option: str = "--set") -> dict[str, object]:
     """`["linkage.ratio=6.5", "sync.cones=[1,2,1,1,1,1,1]", "sync.tip_shape=flat"]` -> dict of values.
 
-    A value is JSON (number or list) when it parses as JSON, else taken as text (for choices and shifts).
+    A value is JSON (number or list) when it parses as JSON, else taken as text (choices, shifts, and `NaN` or
+    `Infinity`, which the validators then refuse by name). Raises `UsageError` for an item without `=`.
     """
     out: dict[str, object] = {}
     for item in items or ():
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
-            raise UsageError(f"{option} {item!r}: expected NAME=VALUE")
+            raise UsageError(f"{option} {item!r}: expected NAME=VALUE (e.g. limits.max_force=150)")
         text = text.strip()
         try:
-            value = json.loads(text)
+            value = json.loads(text, parse_constant=_reject_constant)
         except ValueError:
             value = text
         out[name.strip()] = value
     return out
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(name)
 
 
 def apply_assignments(profile: Profile, items: Sequence[str] | None, option: str = "--set") -> Profile:

@@ -8,16 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from profiles.errors import UserError
-from profiles.files import FileError, check_regular_file, read_regular_file
+from physics.errors import FileError, TraceError
+from profiles.files import check_regular_file, read_regular_file
 
 REQUIRED = ("time_s", "knob_position_m")
 MAX_TRACE_BYTES = 256 * 1024 * 1024
 """Largest trace file read (a minute at 10 kHz is about 25 MB)."""
-
-
-class TraceError(UserError):
-    """A trace file that cannot be used: names the file, the column or the row."""
 
 
 def read_csv_trace(path: str | Path, required: tuple[str, ...] = REQUIRED) -> dict[str, np.ndarray]:

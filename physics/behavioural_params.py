@@ -15,13 +15,13 @@ being left.
 
 from __future__ import annotations
 
+from .gears import GEARS
 from .params import ParamSet, ParamSpec
 
 MM = ("mm", 1e3)
 N_PER_MM = ("N/mm", 1e-3)
 RPM = ("rpm", 60.0 / (2.0 * 3.141592653589793))
 MS = ("ms", 1e3)
-GEARS = ("1", "2", "3", "4", "5", "6", "R")
 CURVE_KNOTS = 16
 _CURVE_X = tuple(round(0.005 * i, 6) for i in range(CURVE_KNOTS))  # 0 .. 75 mm
 _ONES = (1.0,) * len(GEARS)

@@ -35,18 +35,13 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 from .gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES, MAX_PLANES
+from .gears import gear_code
 
-GEAR_NAMES = ("N", "1", "2", "3", "4", "5", "6", "R")
-REVERSE = GEAR_NAMES.index("R")
 # Velocity over which Coulomb friction builds to its full value (linear, no tanh), m/s. Explicit friction
 # is stable while F_c h / (m v) < 2 (reference/physics.md section 5): 5 N at h = 1e-4 s on 0.2 kg needs v > 1.25 mm/s.
 FRICTION_SPEED = 0.005
 # Penetration over which a wall's damping builds up (Hunt-Crossley-like), m.
 CONTACT_DEPTH = 0.0005
-
-
-def _gear_code(name: str) -> int:
-    return GEAR_NAMES.index(name) if name else 0
 
 
 def _layout_tables() -> tuple[np.ndarray, ...]:
@@ -60,7 +55,7 @@ def _layout_tables() -> tuple[np.ndarray, ...]:
         layout = GATE_LAYOUTS[name]
         planes[i] = len(layout)
         for k, pair in enumerate(layout):
-            gears[i, k] = [_gear_code(g) for g in pair]
+            gears[i, k] = [gear_code(g) for g in pair]
             if "R" in pair:
                 r_plane[i], r_side[i] = k, pair.index("R")
                 r_alone[i] = pair[1 - pair.index("R")] == ""

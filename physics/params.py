@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from physics.errors import Problem, suggest_names
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -58,17 +60,6 @@ class ParamSpec:
 
     def display_unit(self) -> tuple[str, float]:
         return self.display if self.display is not None else (self.unit, 1.0)
-
-
-@dataclass(frozen=True)
-class Problem:
-    """One validation finding: which field, what is wrong, what is allowed."""
-
-    field: str
-    message: str
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.message}"
 
 
 def _fmt(value: float) -> str:
@@ -230,18 +221,6 @@ class ParamSet:
 
 MAX_SUGGESTIONS = 3
 """Unknown names of one section that get a did-you-mean search; the rest are only named."""
-MAX_SUGGEST_LENGTH = 80
-"""Longest unknown name that gets a did-you-mean search (difflib's cost grows with the product of lengths)."""
-
-
-def suggest_names(name: str, known: Iterable[str]) -> str:
-    """A hint for a misspelt `name`: `" (did you mean a, b?)"` with the closest of `known`, or ''."""
-    import difflib
-
-    if len(name) > MAX_SUGGEST_LENGTH:
-        return ""
-    close = difflib.get_close_matches(name, list(known), n=3, cutoff=0.6)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
 def deg(x: float) -> float:

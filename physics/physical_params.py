@@ -11,7 +11,6 @@ from .params import ParamSet, ParamSpec, deg
 
 MM = ("mm", 1e3)
 DEG = ("deg", 180.0 / 3.141592653589793)
-GEARS = ("1", "2", "3", "4", "5", "6", "R")
 TIP_SHAPES = ("pointed", "flat", "rounded")
 
 # Knots of the detent tables: sleeve travel (inner) and knob travel (outer), symmetric about neutral.

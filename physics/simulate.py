@@ -116,8 +116,7 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
 
 def _check_gears_in_gate(text: str, field: str, gears: tuple[str, str], layout) -> None:
     """A `ProfileError` naming `field` when a gear of the shift is not in the gate's layout."""
-    from physics.params import Problem
-    from profiles import ProfileError
+    from physics.errors import Problem, ProfileError
 
     present = {g for plane in layout for g in plane if g}
     for gear in gears:

@@ -13,19 +13,7 @@ import os
 import stat
 from pathlib import Path
 
-from .errors import UserError
-
-
-class FileError(UserError):
-    """A named file that cannot be read: missing, not a regular file, too large, unreadable.
-
-    `where` is the file's label, `reason` what is wrong with it; `str()` is `"where: reason"`.
-    """
-
-    def __init__(self, where: str, reason: str):
-        self.where = where
-        self.reason = reason
-        super().__init__(f"{where}: {reason}")
+from physics.errors import FileError
 
 
 def _kind(mode: int) -> str:

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from physics.params import Problem
+from physics.errors import Problem, ProfileError
 
-from .errors import ProfileError
 from .model import Profile, load_profile
 
 LIBRARY_DIR = Path(__file__).with_name("library")

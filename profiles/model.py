@@ -28,19 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
+from physics.errors import FileError, Problem, ProfileError, suggest_names
 from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
+from physics.gears import GEAR_NAMES
 from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
-from physics.params import ParamSet, Problem, suggest_names
+from physics.params import ParamSet
 from physics.registry import MODEL_PARAMS
-
-from .errors import ProfileError
-from .files import FileError, read_regular_file
+from profiles.files import read_regular_file
 
 SCHEMA_VERSION = 1
 MAX_PROFILE_BYTES = 256 * 1024
 TOP_LEVEL = ("schema_version", "id", "name", "description", "kind", "gate", "parameters", "operating", "limits")
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
-GEAR_NAMES = ("N", "1", "2", "3", "4", "5", "6", "R")
 _OPERATING_TEXT = ("shift", "engaged_gear", "operating.shift", "operating.engaged_gear")
 SECTION_SETS: dict[str, ParamSet] = {"gate": GATE_PARAMS, "operating": OPERATING_PARAMS, "limits": LIMITS_PARAMS}
 

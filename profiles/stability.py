@@ -15,9 +15,8 @@ from collections import OrderedDict
 
 import numpy as np
 
-from physics.params import Problem
+from physics.errors import Problem, ProfileError
 
-from .errors import ProfileError
 from .model import Profile
 
 SAMPLE_EVERY = 25  # steps between linearisation points along the shift

@@ -37,9 +37,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from physics.params import Problem
+from physics.errors import Problem, ProfileError, UserError, WireError
+from profiles.rig_state import RIG_STATES
 
-from .errors import ProfileError, UserError
 from .model import MAX_PROFILE_BYTES as MAX_PROFILE_BYTES
 from .model import Profile, parse_profile
 
@@ -63,7 +63,6 @@ MAX_PROBLEMS = 20
 MAX_TEXT = 300
 """Longest text (reason, problem, fault) a reply or status carries; longer is cut."""
 
-RIG_STATES = ("SETUP", "INIT", "RUNNING", "FAULT", "TERMINATION")
 """States of the rig's state machine; telemetry carries the index."""
 
 OPS = ("profile", "params", "reset")
@@ -76,10 +75,6 @@ still gets a reply naming its size); larger ones are dropped by Zenoh before any
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 _ZID_RE = re.compile(r"^[0-9a-f]{1,32}$")
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
-
-
-class WireError(UserError):
-    """A message from the other side that does not follow this contract (corrupt, truncated, other version)."""
 
 
 # ---------------------------------------------------------------------------------------------------- keys

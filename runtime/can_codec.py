@@ -32,6 +32,7 @@ import cantools
 from cantools.database.can.message import Message as DbcMessage
 from cantools.database.can.signal import Signal
 
+from physics.errors import ProtocolError
 from runtime.interfaces import BadFrameCounts
 
 DEFAULT_DBC_PATH = Path(__file__).with_name("actuator.dbc")
@@ -60,16 +61,12 @@ class DriveMode(IntEnum):
     FORCE = 1
 
 
-class FaultCode(IntEnum):
+class DriveFault(IntEnum):
     """Cause of a latched drive fault (`DriveStatus.FaultCode`)."""
 
     NONE = 0
     COMMAND_TIMEOUT = 1
     HEARTBEAT_TIMEOUT = 2
-
-
-class ProtocolError(ValueError):
-    """A value that this protocol cannot carry (non-finite, or outside the DBC range); names the signal."""
 
 
 def _crc8_table() -> tuple[int, ...]:

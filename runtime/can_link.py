@@ -34,15 +34,15 @@ from types import TracebackType
 import can
 import numpy as np
 
-from profiles import UserError
+from physics.errors import BusOpenError, LinkError, RecordingError
 from runtime.can_codec import (
     COMMAND_SET,
     DEFAULT_DBC_PATH,
     HOST,
     ActuatorCodec,
     DecodedFrame,
+    DriveFault,
     DriveMode,
-    FaultCode,
 )
 from runtime.interfaces import AxisCommand, BadFrameCounts, DriveStatus, Feedback
 
@@ -63,21 +63,6 @@ class _PartialReadFilter(logging.Filter):
 
 _SOCKETCAND_LOG = logging.getLogger("can.interfaces.socketcand.socketcand")
 _SOCKETCAND_LOG.addFilter(_PartialReadFilter())
-
-
-class BusOpenError(UserError):
-    """The CAN bus cannot be opened: unknown interface name, missing driver or device, no socketcand server."""
-
-
-class RecordingError(UserError):
-    """The raw CAN recording cannot be started: unknown file suffix or a path that cannot be written."""
-
-
-class LinkError(Exception):
-    """The bus failed while running (connection lost, transmit buffer full); the cause is chained.
-
-    The caller goes to a safe state: it can no longer command the drive.
-    """
 
 
 def open_bus(interface: str, channel: str | None, bitrate: int | None, **kwargs: object) -> can.BusABC:
@@ -286,7 +271,7 @@ class DriveReport:
 
     state: DriveStatus
     mode: DriveMode
-    fault_code: FaultCode
+    fault_code: DriveFault
     rx_errors: int
     time_s: float
 
@@ -370,7 +355,7 @@ class ActuatorLink:
             self.drive_report = DriveReport(
                 DriveStatus(v["DriveState"]),
                 DriveMode(v["Mode"]),
-                FaultCode(v["FaultCode"]),
+                DriveFault(v["FaultCode"]),
                 v["RxErrorCount"],
                 frame.timestamp,
             )

@@ -15,8 +15,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from profiles.errors import UserError
-from profiles.files import FileError, read_regular_file
+from physics.errors import ConfigError, FileError, suggest_names
+from profiles.files import read_regular_file
 
 from .safety import AxisLimits
 
@@ -30,13 +30,6 @@ MAX_CONFIG_BYTES = 64 * 1024
 """Largest rig file read (the example is about 4 KiB)."""
 MAX_SPIN_FRACTION = 0.5
 """Most of the period the loop may busy-wait before a deadline: the rest is for the tick and the sleep."""
-
-
-class ConfigError(UserError):
-    """A rig configuration value that is missing, of the wrong type or out of range: exit status 2, as an
-    invalid profile."""
-
-    exit_code = 2
 
 
 @dataclass(frozen=True)
@@ -209,11 +202,7 @@ def _printable(text: str) -> str:
 
 
 def _suggest(key: str) -> str:
-    import difflib
-
-    known = [*_NUM, *_BOOL, *_TEXT, "can.bitrate", "can.options"]
-    close = difflib.get_close_matches(key, known, n=2, cutoff=0.6) if len(key) <= 80 else []
-    return f" (did you mean {', '.join(close)}?)" if close else ""
+    return suggest_names(key, [*_NUM, *_BOOL, *_TEXT, "can.bitrate", "can.options"], n=2)
 
 
 def _flatten(data: Mapping[str, object], where: str) -> dict[str, object]:

@@ -27,15 +27,12 @@ import random
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from physics.errors import DriverError
 from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
-from profiles import GEAR_NAMES, UserError
+from profiles import GEAR_NAMES
 
 Gate = Mapping[str, tuple[float, float]]
 REST_SPEED_M_S = 0.005
-
-
-class DriverError(UserError):
-    """A driver sequence or driver parameter that cannot be used; names the token or the field."""
 
 
 def gate_positions(gate_values: Mapping[str, object] | None = None) -> dict[str, tuple[float, float]]:

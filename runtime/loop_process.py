@@ -39,11 +39,11 @@ from typing import Any
 
 import numpy as np
 
-from profiles import UserError
+from physics.errors import LinkError, ProtocolError, UserError
+from profiles.rig_state import RigState
+from runtime.can_codec import DriveFault, DriveMode
+from runtime.can_link import ActuatorLink, open_bus
 
-from .can_codec import DriveMode, ProtocolError
-from .can_codec import FaultCode as DriveFault
-from .can_link import ActuatorLink, LinkError, open_bus
 from .config import RigConfig
 from .interfaces import AxisCommand, DriveStatus
 from .rt_loop import (
@@ -78,7 +78,7 @@ from .shm import (
     MailboxMessage,
     RigShm,
 )
-from .states import FaultCode, State, StateMachine
+from .states import FaultCode, StateMachine
 
 HEARTBEAT_PERIOD_S = 0.1  # runtime/actuator.dbc: Heartbeat every 100 ms
 CONTROL_RETRY_S = 0.1  # Control is an event frame: repeated until the drive's state shows it arrived
@@ -335,10 +335,10 @@ class RigLoop:
         sm = self.sm
         state = sm.state
         cfg = self.cfg.safety
-        if state is State.SETUP:
+        if state is RigState.SETUP:
             fresh = self.have_feedback and not self.watchdog.stale(t)
             if fresh and self.drive_status is not DriveStatus.FAULT:
-                self._transition(sm.go(State.INIT, t, "feedback valid, drive configured"), t)
+                self._transition(sm.go(RigState.INIT, t, "feedback valid, drive configured"), t)
                 self._enter_init(t)
             elif sm.time_in_state(t) > cfg.setup_timeout_s:
                 if not fresh:
@@ -351,7 +351,7 @@ class RigLoop:
                 self._control(False, True, t)
                 self.reset_sent_at = t
             return
-        if state in (State.INIT, State.RUNNING):
+        if state in (RigState.INIT, RigState.RUNNING):
             if self.watchdog.stale(t):
                 age, n = self.watchdog.age(t), self.watchdog.ticks_since
                 self.fault(FaultCode.FEEDBACK_STALE, f"no valid feedback for {age * 1e3:.0f} ms and {n} ticks "
@@ -363,7 +363,7 @@ class RigLoop:
             if self.enabled and self.drive_status is DriveStatus.DISABLED:
                 self.fault(FaultCode.DRIVE_FAULT, "drive disabled itself", t)
                 return
-        if state is State.INIT:
+        if state is RigState.INIT:
             if not self.enabled:
                 if self.drive_status is DriveStatus.ENABLED:
                     self.enabled = True
@@ -375,12 +375,12 @@ class RigLoop:
                     self._control(True, False, t)  # a lost event frame must not leave the drive disabled
                     self.enable_sent_at = t
             elif self.output.ramp.done and self.output.ramp.value == 1.0:
-                self._transition(sm.go(State.RUNNING, t, "ramped in"), t)
-        elif state is State.FAULT:
+                self._transition(sm.go(RigState.RUNNING, t, "ramped in"), t)
+        elif state is RigState.FAULT:
             if self.output.ramp.value == 0.0 and not self.disable_sent:
                 self._control(False, False, t)
                 self.disable_sent = True
-        elif state is State.TERMINATION and self.output.ramp.value == 0.0:
+        elif state is RigState.TERMINATION and self.output.ramp.value == 0.0:
             if not self.disable_sent:
                 self._control(False, False, t)
                 self.disable_sent = True
@@ -410,7 +410,7 @@ class RigLoop:
             self._emit(t, EV_REJECTED, msg.request_id, 0, reason)
             self.next_status = t
             return
-        rendering = self.sm.state in (State.INIT, State.RUNNING)
+        rendering = self.sm.state in (RigState.INIT, RigState.RUNNING)
         slot = self._slot(msg, self.active)
         if rendering:
             requested = msg.crossfade_s
@@ -437,7 +437,7 @@ class RigLoop:
         plausible and inside the travel (stale feedback, a dead actuator or a failed bus do not reset; the supervisor
         refuses a reset while a process of the rig is dead)."""
         sm = self.sm
-        if sm.state is not State.FAULT:
+        if sm.state is not RigState.FAULT:
             return f"not in FAULT (state {sm.state.name}): nothing to reset"
         if not self.have_feedback or self.watchdog.stale(t):
             age = self.watchdog.age(t)

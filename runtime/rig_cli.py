@@ -93,7 +93,8 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from profiles import UserError, resolve_profile
+    from physics.errors import UserError
+    from profiles import resolve_profile
 
     from .config import load_config
 

@@ -35,7 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-AXES = 2
+from runtime.interfaces import AXES
+
+AXIS_COUNT = len(AXES)
 FORCE, STIFFNESS, DAMPING, REF_POSITION, REF_VELOCITY = range(5)
 
 
@@ -85,7 +87,7 @@ class SafetyLayer:
     def __init__(self, rig_limits: tuple[AxisLimits, AxisLimits]):
         self.rig_limits = rig_limits
         self.limits = rig_limits
-        self.command = np.zeros((AXES, 5))
+        self.command = np.zeros((AXIS_COUNT, 5))
         self._rows = self.command.tolist()
         self._fmax = [lim.max_force_N for lim in rig_limits]
         self._set_scalars()
@@ -118,7 +120,7 @@ class SafetyLayer:
         scalars for ten numbers)."""
         rows = self._rows
         s = min(1.0, max(0.0, scale))
-        for a in range(AXES):
+        for a in range(AXIS_COUNT):
             x = lever[a]
             v = lever[2 + a]
             fl, kl, bl, xl, vl = law[a]
@@ -325,7 +327,7 @@ class OutputStage:
         self.safety = SafetyLayer(rig_limits)
         self.crossfade = Crossfade()
         self.ramp = Ramp(0.0)
-        self.law = np.zeros((AXES, 5))  # last good law (finite), referenced where it was computed
+        self.law = np.zeros((AXIS_COUNT, 5))  # last good law (finite), referenced where it was computed
         self._law_rows = self.law.tolist()
 
     def reset(self, lever: np.ndarray) -> None:
@@ -348,7 +350,7 @@ class OutputStage:
                 return None
         if old is not None and self.crossfade.active:
             w = self.crossfade.advance(dt_s)
-            for a in range(AXES):
+            for a in range(AXIS_COUNT):
                 o = rereference(orows[a], lv[a], lv[2 + a])
                 n = law[a]
                 law[a] = [(1.0 - w) * o[0] + w * n[0], (1.0 - w) * o[1] + w * n[1], (1.0 - w) * o[2] + w * n[2],

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from profiles.rig_state import RIG_STATES
+
 MAGIC = 0x5346454C52494731  # "SFELRIG1"
 MAX_PARAMS = 4096
 MAX_SIGNALS = 64
@@ -44,12 +46,11 @@ INFO_BYTES = 32 * 1024
 TEXT = 200
 
 KINDS = ("physical", "behavioural")
-STATES = ("SETUP", "INIT", "RUNNING", "FAULT", "TERMINATION")
 
 TELEMETRY_BASE = (
     "t_s",  # tick deadline, s (time.perf_counter, CLOCK_MONOTONIC)
     "tick",
-    "state",  # index in STATES
+    "state",  # index in RIG_STATES
     "kind",  # index in KINDS of the active renderer
     "x_m",
     "y_m",
@@ -389,7 +390,7 @@ def decode_status(rec: np.ndarray) -> dict[str, object]:
     for name in STATUS_TEXTS:
         out[name] = bytes(r[name]).decode("utf-8", errors="replace")
     state = int(out["state"])
-    out["state_name"] = STATES[state] if 0 <= state < len(STATES) else "?"
+    out["state_name"] = RIG_STATES[state] if 0 <= state < len(RIG_STATES) else "?"
     return out
 
 

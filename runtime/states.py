@@ -25,13 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-
-class State(IntEnum):
-    SETUP = 0
-    INIT = 1
-    RUNNING = 2
-    FAULT = 3
-    TERMINATION = 4
+from physics.errors import IllegalTransition
+from profiles.rig_state import RigState
 
 
 class FaultCode(IntEnum):
@@ -50,12 +45,12 @@ class FaultCode(IntEnum):
     IMPLAUSIBLE_FEEDBACK = 10
 
 
-ALLOWED: dict[State, frozenset[State]] = {
-    State.SETUP: frozenset({State.INIT, State.FAULT, State.TERMINATION}),
-    State.INIT: frozenset({State.RUNNING, State.FAULT, State.TERMINATION}),
-    State.RUNNING: frozenset({State.FAULT, State.TERMINATION}),
-    State.FAULT: frozenset({State.SETUP, State.TERMINATION}),
-    State.TERMINATION: frozenset(),
+ALLOWED: dict[RigState, frozenset[RigState]] = {
+    RigState.SETUP: frozenset({RigState.INIT, RigState.FAULT, RigState.TERMINATION}),
+    RigState.INIT: frozenset({RigState.RUNNING, RigState.FAULT, RigState.TERMINATION}),
+    RigState.RUNNING: frozenset({RigState.FAULT, RigState.TERMINATION}),
+    RigState.FAULT: frozenset({RigState.SETUP, RigState.TERMINATION}),
+    RigState.TERMINATION: frozenset(),
 }
 
 
@@ -64,30 +59,26 @@ class Transition:
     """One state change: when (s, the loop's clock), from, to, and why."""
 
     t_s: float
-    source: State
-    target: State
+    source: RigState
+    target: RigState
     reason: str
 
     def as_dict(self) -> dict[str, object]:
         return {"t_s": self.t_s, "from": self.source.name, "to": self.target.name, "reason": self.reason}
 
 
-class IllegalTransition(RuntimeError):
-    """A transition the state machine does not allow (a bug in the caller, not a user error)."""
-
-
 class StateMachine:
     """Current state, time entered, fault code and reason, and the log of every transition."""
 
     def __init__(self, t_s: float = 0.0):
-        self.state = State.SETUP
+        self.state = RigState.SETUP
         self.since_s = t_s
         self.fault_code = FaultCode.NONE
         self.fault_reason = ""
         self.faults = 0
         self.transitions: list[Transition] = []
 
-    def go(self, target: State, t_s: float, reason: str) -> Transition:
+    def go(self, target: RigState, t_s: float, reason: str) -> Transition:
         """Change state; raises `IllegalTransition` for one the diagram does not have."""
         if target not in ALLOWED[self.state]:
             raise IllegalTransition(f"{self.state.name} -> {target.name} is not a transition of the rig")
@@ -102,9 +93,9 @@ class StateMachine:
         TERMINATION, so the first reason stays."""
         if FaultCode(code) is FaultCode.NONE:
             raise ValueError("a fault needs a fault code")
-        if State.FAULT not in ALLOWED[self.state]:
+        if RigState.FAULT not in ALLOWED[self.state]:
             return None
-        tr = self.go(State.FAULT, t_s, reason)
+        tr = self.go(RigState.FAULT, t_s, reason)
         self.fault_code = FaultCode(code)
         self.fault_reason = reason
         self.faults += 1
@@ -112,18 +103,18 @@ class StateMachine:
 
     def reset(self, t_s: float) -> Transition | None:
         """Explicit fault reset: FAULT -> SETUP (the drive is configured again, then INIT); None elsewhere."""
-        if self.state is not State.FAULT:
+        if self.state is not RigState.FAULT:
             return None
-        tr = self.go(State.SETUP, t_s, f"fault reset (was: {self.fault_reason})")
+        tr = self.go(RigState.SETUP, t_s, f"fault reset (was: {self.fault_reason})")
         self.fault_code = FaultCode.NONE
         self.fault_reason = ""
         return tr
 
     def terminate(self, t_s: float, reason: str) -> Transition | None:
         """Enter TERMINATION from any state; None when already there."""
-        if self.state is State.TERMINATION:
+        if self.state is RigState.TERMINATION:
             return None
-        return self.go(State.TERMINATION, t_s, reason)
+        return self.go(RigState.TERMINATION, t_s, reason)
 
     def time_in_state(self, t_s: float) -> float:
         return t_s - self.since_s

@@ -29,7 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from profiles import GEAR_NAMES, Profile, UserError, wire
+from physics.errors import RigError
+from profiles import GEAR_NAMES, Profile, wire
+from profiles.rig_state import RIG_STATES
 
 from .config import CanSettings, RigConfig, with_can
 from .loop_process import LoopOptions, loop_main
@@ -41,7 +43,6 @@ from .shm import (
     CMD_PROCESS_DIED,
     CMD_STOP,
     KINDS,
-    STATES,
     TELEMETRY_BASE,
     TELEMETRY_COLUMNS,
     MailboxMessage,
@@ -57,10 +58,6 @@ ACK_TIMEOUT_S = 1.0
 RESET_TIMEOUT_S = 1.0
 ACTUATOR_START_TIMEOUT_S = 20.0
 VIRTUAL_CHANNEL = "can0"
-
-
-class RigError(UserError):
-    """The rig cannot start or do what was asked (loop process failed, no hub, profile refused)."""
 
 
 @dataclass(frozen=True)
@@ -802,7 +799,7 @@ class Rig:
         for rec in recs:
             ev = event_dict(rec)
             if ev["event"] == "state":
-                ev["from"], ev["to"] = STATES[int(ev["a"])], STATES[int(ev["b"])]
+                ev["from"], ev["to"] = RIG_STATES[int(ev["a"])], RIG_STATES[int(ev["b"])]
                 log.info("rig state %s -> %s: %s", ev["from"], ev["to"], ev["text"])
             elif ev["event"] == "shift":
                 ev["gear"] = _gear_name(int(ev["b"]))

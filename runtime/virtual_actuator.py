@@ -51,9 +51,10 @@ from types import TracebackType
 
 import can
 
-from profiles import GEAR_NAMES, UserError
-from runtime.can_codec import COMMAND_SET, DRIVE, FEEDBACK_SET, ActuatorCodec, DriveMode, FaultCode
-from runtime.can_link import BusOpenError, LinkError, error_line, open_bus
+from physics.errors import BusOpenError, LinkError, UserError, VirtualActuatorError
+from profiles import GEAR_NAMES
+from runtime.can_codec import COMMAND_SET, DRIVE, FEEDBACK_SET, ActuatorCodec, DriveFault, DriveMode
+from runtime.can_link import error_line, open_bus
 from runtime.driver_hand import DriverHand, DriverParams, gate_positions, parse_sequence
 from runtime.interfaces import AxisCommand, DriveStatus
 from runtime.rt_loop import die_with_parent
@@ -198,7 +199,7 @@ class ActuatorSnapshot:
     stalls: int
     lost_time_s: float
     drive_state: DriveStatus
-    fault_code: FaultCode
+    fault_code: DriveFault
     position_m: tuple[float, float]
     velocity_m_s: tuple[float, float]
     hand_force_N: tuple[float, float]
@@ -279,7 +280,7 @@ class SharedStatus:
             stalls=int(v["stalls"]),
             lost_time_s=v["lost_time_s"],
             drive_state=DriveStatus(int(v["drive_state"])),
-            fault_code=FaultCode(int(v["fault_code"])),
+            fault_code=DriveFault(int(v["fault_code"])),
             position_m=(v["x"], v["y"]),
             velocity_m_s=(v["vx"], v["vy"]),
             hand_force_N=(v["hand_x"], v["hand_y"]),
@@ -344,7 +345,7 @@ class VirtualActuator:
         self._driver_from: float | None = None  # sim time the hand takes the knob (set at the first enable)
         self.state = DriveStatus.DISABLED
         self.mode = DriveMode.IMPEDANCE
-        self.fault = FaultCode.NONE
+        self.fault = DriveFault.NONE
         self.sim_time_s = 0.0
         self.cycles = 0
         self.stalls = 0
@@ -386,7 +387,7 @@ class VirtualActuator:
             axis.gain = force_loop_gain(plant, float(values[name]))
         if values["FaultReset"] and self.state == DriveStatus.FAULT:
             self.state = DriveStatus.DISABLED
-            self.fault = FaultCode.NONE
+            self.fault = DriveFault.NONE
         if not values["Enable"]:
             if self.state == DriveStatus.ENABLED:
                 self.state = DriveStatus.DISABLED
@@ -423,11 +424,11 @@ class VirtualActuator:
         if self.state != DriveStatus.ENABLED:
             return
         if now - self._last_command_at > self.config.command_timeout_s:
-            self._trip(FaultCode.COMMAND_TIMEOUT)
+            self._trip(DriveFault.COMMAND_TIMEOUT)
         elif now - self._last_heartbeat_at > self.config.heartbeat_timeout_s:
-            self._trip(FaultCode.HEARTBEAT_TIMEOUT)
+            self._trip(DriveFault.HEARTBEAT_TIMEOUT)
 
-    def _trip(self, code: FaultCode) -> None:
+    def _trip(self, code: DriveFault) -> None:
         self.state = DriveStatus.FAULT
         self.fault = code
         for axis in self.axes:
@@ -675,10 +676,6 @@ def process_main(config: VirtualActuatorConfig, status: SharedStatus, parent_pid
     except (UserError, LinkError) as exc:
         print(f"error: {exc}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
-
-
-class VirtualActuatorError(UserError):
-    """The actuator process did not come up (or ended early); says its exit code."""
 
 
 class VirtualActuatorProcess:

@@ -21,7 +21,8 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
-from profiles import Profile, UserError, wire
+from physics.errors import UserError
+from profiles import Profile, wire
 from profiles.stability import validate
 
 log = logging.getLogger(__name__)

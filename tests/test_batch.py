@@ -14,10 +14,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from physics import batch
+from physics.errors import UserError
 from physics.metrics import METRIC_KEYS
 from physics.simulate import default_maneuver, phase_grid, sim_input, simulate, simulate_phases
 from profiles import resolve_profile
-from profiles.errors import UserError
 
 DURATION_S = 0.4
 N_RUNS = 16  # two chunks of 8 lanes, or one of 16

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from physics.errors import BusOpenError, ProtocolError, RecordingError
 from runtime.can_codec import (
     COMMAND_SET,
     DRIVE,
@@ -20,12 +21,11 @@ from runtime.can_codec import (
     HOST,
     SATURATED_SIGNALS,
     ActuatorCodec,
+    DriveFault,
     DriveMode,
-    FaultCode,
-    ProtocolError,
     crc8_sae_j1850,
 )
-from runtime.can_link import ActuatorLink, BusOpenError, CanRecorder, RecordingError, open_bus
+from runtime.can_link import ActuatorLink, CanRecorder, open_bus
 from runtime.interfaces import AxisCommand, DriveStatus
 
 HOST_CODEC = ActuatorCodec(HOST)
@@ -244,7 +244,7 @@ def test_link_reports_a_drive_fault_from_drive_status_alone() -> None:
         for msg in drive.encode_set(_feedback_values(0.0, 0.0, DriveStatus.ENABLED)):
             drive_bus.send(msg)
         fb = link.poll(timeout_s=1.0)
-        assert fb.status == DriveStatus.FAULT and fb.fault_code == FaultCode.HEARTBEAT_TIMEOUT
+        assert fb.status == DriveStatus.FAULT and fb.fault_code == DriveFault.HEARTBEAT_TIMEOUT
         # cleared by the drive (a fault reset): DriveStatus DISABLED, the feedback frames' state counts again
         drive_bus.send(drive.encode("DriveStatus", {"DriveState": 0, "Mode": 0, "FaultCode": 0, "RxErrorCount": 0}))
         for msg in drive.encode_set(_feedback_values(0.0, 0.0, DriveStatus.ENABLED)):
@@ -309,7 +309,7 @@ def test_link_round_trip_commands_and_feedback() -> None:
         assert fb is not None and fb.position_m == pytest.approx([0.02, -0.01], abs=1e-6)
         assert fb.velocity_m_s == pytest.approx([0.25, -0.5], abs=1e-4)
         assert fb.load_cell_N == pytest.approx([12.5, -3.0], abs=0.01)
-        assert fb.status == DriveStatus.FAULT and fb.fault_code == FaultCode.COMMAND_TIMEOUT
+        assert fb.status == DriveStatus.FAULT and fb.fault_code == DriveFault.COMMAND_TIMEOUT
         assert fb.position_m.dtype == np.float64
         assert link.drive_report.rx_errors == 3
         assert link.poll() is None

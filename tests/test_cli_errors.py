@@ -152,8 +152,9 @@ def test_every_subcommand_is_walked(files):
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.text(max_size=12))
 def test_any_shift_text_is_a_shift_or_one_error_line(text):
+    from physics.errors import ProfileError
     from physics.simulate import sim_input
-    from profiles import ProfileError, resolve_profile
+    from profiles import resolve_profile
 
     profile = resolve_profile("fwd-midsize")
     try:

@@ -16,8 +16,8 @@ import os
 import numpy as np
 import pytest
 
+from physics.errors import UserError
 from profiles import resolve_profile
-from profiles.errors import UserError
 
 RECOVERY_S = 0.46
 # 7 physical parameters, perturbed by 20-50 %, each of which the knob force of this horizon identifies (with 1 %
@@ -363,7 +363,7 @@ def test_mdf_target_channels_units_and_alignment(tmp_path):
     from asammdf import MDF, Signal
 
     from author.fit.targets import parse_channels, read_trace
-    from author.traces import TraceError
+    from physics.errors import TraceError
 
     t_pos = np.linspace(10.0, 10.5, 501)
     t_force = np.linspace(9.9, 10.6, 351)
@@ -595,7 +595,7 @@ def test_rig_recording_csv_is_a_trace_target(tmp_path):
     """A recorder CSV (`seq, time_s, x_m, load_x_N, ...`) reads as knob position and force without renaming;
     a file with neither set of names names what it has."""
     from author.fit.targets import read_trace
-    from author.traces import TraceError
+    from physics.errors import TraceError
 
     t = np.arange(0.0, 0.05, 1e-3)
     rows = "\n".join(f"{i},{ti + 12.5},{0.001 * i},{2.0 * i},0.0" for i, ti in enumerate(t))

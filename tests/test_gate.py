@@ -9,6 +9,7 @@ import pytest
 
 from physics import gate as G
 from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
+from physics.gears import GEAR_NAMES, REVERSE
 
 DT = 1e-4
 MASS = 0.4  # knob mass for the force-driven pushes, kg
@@ -127,7 +128,7 @@ def test_reverse_plane_needs_the_lockout_force():
     below, _ = push(v, start, [0.0, need - 2.0 - hold], hold=[0.0, hold])
     above, _ = push(v, start, [0.0, need + 2.0 - hold], hold=[0.0, hold])
     y_r, half = float(G.plane_y(g, 3)), 0.5 * float(g["gate.slot_width"])
-    assert G.plane_gears(g, 3)[0] == G.REVERSE
+    assert G.plane_gears(g, 3)[0] == REVERSE
     assert below[1] < y_r - 2.0 * half  # held back on the lock-out, short of the reverse plane
     assert above[1] > y_r - half  # at the reverse plane (pressed on to the end of the lane)
     # Without the lock-out the push below the threshold gets into reverse.
@@ -202,7 +203,7 @@ def test_geometry_matches_the_layout(layout):
     assert sorted(geometry) == sorted(["N", *gears])
     assert geometry["N"] == (0.0, 0.0)
     for gear in gears:
-        code = G.GEAR_NAMES.index(gear)
+        code = GEAR_NAMES.index(gear)
         x, y = (float(a) for a in G.gear_position(g, code))
         assert (x, y) == pytest.approx(geometry[gear], abs=1e-12)
         plane = int(G.plane_index(g, y))
@@ -210,7 +211,7 @@ def test_geometry_matches_the_layout(layout):
         assert code == (plus if x > 0 else minus)
         assert abs(x) == pytest.approx(0.055 * values["gate.travel_scale"][plane])
     # A gear the layout lacks sits in neutral.
-    missing = [c for c in range(1, 8) if G.GEAR_NAMES[c] not in gears]
+    missing = [c for c in range(1, 8) if GEAR_NAMES[c] not in gears]
     for code in missing:
         assert tuple(float(a) for a in G.gear_position(g, code)) == (0.0, 0.0)
 

@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from author.cli import main
-from profiles import ProfileError, library_names, parse_profile, resolve_profile
+from physics.errors import ProfileError
+from profiles import library_names, parse_profile, resolve_profile
 
 
 def test_every_library_profile_validates_from_the_cli(capsys):

@@ -10,11 +10,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from profiles import UserError, resolve_profile, wire
+from physics.errors import ConfigError, RigError, UserError
+from profiles import resolve_profile, wire
 from runtime import rig_cli
-from runtime.config import EXAMPLE_CONFIG, ConfigError, load_config
+from runtime.config import EXAMPLE_CONFIG, load_config
 from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS, TELEMETRY_WIDTH
-from runtime.supervisor import Rig, RigError, SignalRecorder, split_logs, to_wire, unit_of
+from runtime.supervisor import Rig, SignalRecorder, split_logs, to_wire, unit_of
 
 
 def test_example_config_loads_and_command_line_wins():

@@ -17,14 +17,16 @@ import numpy as np
 import pytest
 
 from author.demo_compare import replay_ticks
+from physics.errors import RigError
 from profiles import resolve_profile
+from profiles.rig_state import RigState
 from runtime import rig_cli
 from runtime.can_codec import DRIVE, ActuatorCodec
 from runtime.can_link import open_bus
 from runtime.config import load_config
 from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS
-from runtime.states import FaultCode, State
-from runtime.supervisor import Rig, RigError, VirtualOptions
+from runtime.states import FaultCode
+from runtime.supervisor import Rig, VirtualOptions
 
 pytestmark = pytest.mark.slow
 
@@ -93,7 +95,7 @@ def run_driver(rig: Rig, trace: Trace | None, timeout_s: float, what: str) -> No
         time.sleep(POLL_S)
 
 
-def wait_state(rig: Rig, state: State, timeout_s: float = 30.0) -> dict:
+def wait_state(rig: Rig, state: RigState, timeout_s: float = 30.0) -> dict:
     return rig.wait_for(lambda st: st["state_name"] == state.name, timeout_s, f"state {state.name}")
 
 
@@ -117,8 +119,8 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
         trace.pull()
         assert st["faults"] == 0 and st["shifts_completed"] >= 2
     data = trace.data
-    live = data[np.isin(data[:, C["state"]], (State.INIT, State.RUNNING))]
-    init_start = np.nonzero(live[:, C["state"]] == State.INIT)[0][0]
+    live = data[np.isin(data[:, C["state"]], (RigState.INIT, RigState.RUNNING))]
+    init_start = np.nonzero(live[:, C["state"]] == RigState.INIT)[0][0]
     live = live[init_start:]
     assert np.all(np.diff(live[:, C["tick"]]) == 1), "telemetry records were lost"
     # the model's mechanism force at each recorded state, replayed offline as the loop ticked it
@@ -128,7 +130,7 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     # the knob's own inertia, which the drive renders: knob mass times the recorded acceleration
     knob_mass = physical_renderer.knob_mass(packed)
     inertia = knob_mass * np.gradient(live[:, C["vx_m_s"]], live[:, C["t_s"]])
-    running = live[:, C["state"]] == State.RUNNING
+    running = live[:, C["state"]] == RigState.RUNNING
     steady = running & ~after_stalls(live)
     peak = np.max(np.abs(live[running, C["load_x_N"]]))
     assert peak > 10.0, "the shift produced no force to compare"
@@ -169,13 +171,13 @@ def fault_rig():
     virtual = VirtualOptions(driver="N-1-2-1-2-1-2-1-2-1-2-1-2-1-2", driver_force_N=DRIVER_FORCE_N)
     with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, test_hooks=True,
              kinds=("physical",)) as rig:  # fmt: skip
-        wait_state(rig, State.RUNNING, 60.0)
+        wait_state(rig, RigState.RUNNING, 60.0)
         yield rig
 
 
 def _reset_to_running(rig: Rig) -> dict:
     assert "FAULT cleared" in rig.reset_fault(timeout_s=10.0)
-    return wait_state(rig, State.RUNNING, 20.0)
+    return wait_state(rig, RigState.RUNNING, 20.0)
 
 
 def test_reset_only_in_fault_and_a_profile_is_refused_while_in_fault(fault_rig):
@@ -183,7 +185,7 @@ def test_reset_only_in_fault_and_a_profile_is_refused_while_in_fault(fault_rig):
     with pytest.raises(RigError, match=r"reset refused: not in FAULT \(state RUNNING\)"):
         rig.reset_fault(timeout_s=10.0)
     rig.estop("test e-stop")
-    st = wait_state(rig, State.FAULT, 5.0)
+    st = wait_state(rig, RigState.FAULT, 5.0)
     assert st["fault_code"] == FaultCode.ESTOP
     before = rig.active_profile()
     with pytest.raises(RigError, match=r"the rig is in FAULT \(test e-stop\): reset it first"):
@@ -202,7 +204,7 @@ def test_reset_only_in_fault_and_a_profile_is_refused_while_in_fault(fault_rig):
     trace.pull()
     scale = trace.data[:, C["output_scale"]]
     states = trace.data[:, C["state"]]
-    assert scale[states == State.INIT].min() < 0.1 and scale[-1] == 1.0
+    assert scale[states == RigState.INIT].min() < 0.1 and scale[-1] == 1.0
 
 
 def test_live_parameter_change_is_acknowledged_and_crossfades(fault_rig):
@@ -275,11 +277,11 @@ def test_a_renderer_returning_nan_faults_and_does_not_crash(fault_rig):
     trace.cursor = rig.shm.telemetry.head
     faults = rig.read_status()["faults"]
     rig.inject_nan()
-    st = wait_state(rig, State.FAULT, 5.0)
+    st = wait_state(rig, RigState.FAULT, 5.0)
     assert st["fault_code"] == FaultCode.NON_FINITE_OUTPUT and "non-finite" in st["fault_text"]
     assert st["faults"] == faults + 1
     # the force ramps to zero from the last good command; the loop keeps running
-    rows = trace.wait(lambda rows: np.any((rows[:, C["state"]] == State.FAULT)
+    rows = trace.wait(lambda rows: np.any((rows[:, C["state"]] == RigState.FAULT)
                                           & (np.abs(rows[:, C["cmd_shift_force_N"]]) == 0.0)), 5.0,
                       "the commanded force to reach zero")  # fmt: skip
     assert np.all(np.isfinite(trace.data[:, C["cmd_shift_force_N"]]))
@@ -292,11 +294,11 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     trace = Trace(rig)
     trace.cursor = rig.shm.telemetry.head
     # mid-shift: the knob moving along the shift axis in the running state
-    trace.wait(lambda rows: np.any((rows[:, C["state"]] == State.RUNNING) & (np.abs(rows[:, C["vx_m_s"]]) > 0.05)),
+    trace.wait(lambda rows: np.any((rows[:, C["state"]] == RigState.RUNNING) & (np.abs(rows[:, C["vx_m_s"]]) > 0.05)),
                60.0, "the hand to move the knob along the shift axis")  # fmt: skip
     t_kill = time.perf_counter()
     rig.actuator.kill()
-    st = wait_state(rig, State.FAULT, 5.0)
+    st = wait_state(rig, RigState.FAULT, 5.0)
     # whichever comes first: the supervisor sees the process die (its poll), or the feedback goes stale
     assert st["fault_code"] in (FaultCode.FEEDBACK_STALE, FaultCode.PROCESS_DIED), st["fault_text"]
     fault = [e for e in rig.events if e["event"] == "state" and e["to"] == "FAULT"][-1]
@@ -329,7 +331,7 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     assert st["state_name"] == "FAULT"  # fresh feedback over those ticks is checked on the telemetry below
     trace.pull()
     data = trace.data
-    assert np.all(data[data[:, C["t_s"]] >= t_fault, C["state"]] == State.FAULT)
+    assert np.all(data[data[:, C["t_s"]] >= t_fault, C["state"]] == RigState.FAULT)
     back = data[(data[:, C["t_s"]] >= t_restart) & (data[:, C["feedback_age_s"]] < 0.02)]
     assert len(back) > 400
     assert np.all(back[:, C["drive_status"]] == 0), "the drive was enabled again without a fault reset"
@@ -373,14 +375,14 @@ def test_a_dead_hub_faults_within_100_ms_and_the_rig_shuts_down(fault_rig, capsy
     st = rig.wait_for(lambda st: st["feedback_age_s"] < 0.02, 30.0, "fresh feedback")
     if st["state_name"] == "FAULT":
         _reset_to_running(rig)
-    wait_state(rig, State.RUNNING, 20.0)
+    wait_state(rig, RigState.RUNNING, 20.0)
     trace = Trace(rig)
     trace.cursor = rig.shm.telemetry.head
     pids, shm_name = rig.pids, rig.shm.name
     t_kill = time.perf_counter()
     os.kill(pids["socketcand hub"], signal.SIGKILL)
     late = _watch_death(rig, "socketcand hub", 10.0)
-    st = wait_state(rig, State.FAULT, 5.0)
+    st = wait_state(rig, RigState.FAULT, 5.0)
     fault = [e for e in rig.events if e["event"] == "state" and e["to"] == "FAULT"][-1]
     trace.pull()
     data = trace.data
@@ -408,7 +410,7 @@ def test_a_dead_loop_is_the_rigs_fault_and_nothing_outlives_the_rig(capsys):
     virtual = VirtualOptions(driver="N-1-2", driver_force_N=DRIVER_FORCE_N)
     rig = Rig(virtual_rig_config(), resolve_profile("crisp-sport"), virtual=virtual, kinds=("behavioural",))
     with rig:
-        wait_state(rig, State.RUNNING, 60.0)
+        wait_state(rig, RigState.RUNNING, 60.0)
         pids, shm_name = rig.pids, rig.shm.name
         os.kill(pids["rig loop"], signal.SIGKILL)
         _watch_death(rig, "rig loop", 10.0)
@@ -465,7 +467,7 @@ def test_signals_and_raw_can_are_recorded(tmp_path):
     cfg = load_config(None, rig_cli.VIRTUAL_SAFETY)
     with Rig(cfg, resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
              logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
-        st = wait_state(rig, State.RUNNING, 60.0)
+        st = wait_state(rig, RigState.RUNNING, 60.0)
         rig.wait_for(lambda s: s["ticks"] > st["ticks"] + 500, 10.0, "500 running ticks")
     data = np.genfromtxt(signals, delimiter=",", names=True)
     assert len(data) > 500

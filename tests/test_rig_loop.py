@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from profiles import resolve_profile
+from profiles.rig_state import RigState
 from runtime.can_codec import DRIVE, FEEDBACK_SET, ActuatorCodec
 from runtime.can_link import ActuatorLink
 from runtime.config import load_config
 from runtime.interfaces import DriveStatus
 from runtime.loop_process import LoopOptions, RigLoop
 from runtime.shm import MailboxMessage, RigShm
-from runtime.states import FaultCode, State
+from runtime.states import FaultCode
 
 KIND = "physical"
 TICKS_TO_RUN = 5000  # bound of every wait below, in ticks of the loop (not in time: stalls only slow it)
@@ -82,7 +83,7 @@ def run_until(loop: RigLoop, drive: Drive, done, what: str, on_tick=None) -> Non
 
 def test_the_attack_of_full_scale_alternating_feedback_faults_and_is_never_rendered(rig):
     loop, drive = rig
-    run_until(loop, drive, lambda: loop.sm.state is State.RUNNING, "RUNNING")
+    run_until(loop, drive, lambda: loop.sm.state is RigState.RUNNING, "RUNNING")
     forces: list[float] = []
     sign = [1.0]
 
@@ -92,7 +93,7 @@ def test_the_attack_of_full_scale_alternating_feedback_faults_and_is_never_rende
         drive.velocity = [3.2767 * sign[0], -3.2767 * sign[0]]
         forces.append(float(np.abs(loop.output.safety.command[:, 0]).max()))
 
-    run_until(loop, drive, lambda: loop.sm.state is State.FAULT, "FAULT", on_tick=attack)
+    run_until(loop, drive, lambda: loop.sm.state is RigState.FAULT, "FAULT", on_tick=attack)
     assert loop.sm.fault_code is FaultCode.IMPLAUSIBLE_FEEDBACK
     assert loop.sm.fault_reason.startswith("implausible feedback: 5 samples within 100 ms")
     assert len(forces) <= 6 and loop.plausibility.implausible == 5
@@ -107,7 +108,7 @@ def test_the_attack_of_full_scale_alternating_feedback_faults_and_is_never_rende
 
 def test_a_drive_fault_in_drive_status_alone_faults_the_rig(rig):
     loop, drive = rig
-    run_until(loop, drive, lambda: loop.sm.state is State.RUNNING, "RUNNING")
+    run_until(loop, drive, lambda: loop.sm.state is RigState.RUNNING, "RUNNING")
     drive.status(DriveStatus.FAULT, 2)  # heartbeat timeout; the feedback frames still say ENABLED
-    run_until(loop, drive, lambda: loop.sm.state is State.FAULT, "FAULT")
+    run_until(loop, drive, lambda: loop.sm.state is RigState.FAULT, "FAULT")
     assert loop.sm.fault_code is FaultCode.DRIVE_FAULT and "HEARTBEAT_TIMEOUT" in loop.sm.fault_reason

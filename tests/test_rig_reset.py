@@ -10,7 +10,8 @@ from test_zenoh_rig import CONFIG_DIR, MemoryBackend, _author_config, free_endpo
 
 from author import cli
 from author.rig_client import RigClient
-from profiles import UserError, wire
+from physics.errors import UserError
+from profiles import wire
 from runtime.zenoh_rig import RigNode
 
 

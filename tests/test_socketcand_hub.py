@@ -9,7 +9,8 @@ import time
 import can
 import pytest
 
-from runtime.can_link import BusOpenError, open_bus
+from physics.errors import BusOpenError
+from runtime.can_link import open_bus
 from runtime.socketcand_hub import SocketcandHub
 
 RECV_TIMEOUT_S = 2.0

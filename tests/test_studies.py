@@ -15,8 +15,8 @@ import json
 import numpy as np
 import pytest
 
+from physics.errors import UserError
 from profiles import resolve_profile
-from profiles.errors import UserError
 
 SENS_S = 0.5
 SENS_PARAMS = (

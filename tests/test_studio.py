@@ -26,7 +26,8 @@ from author.rig_client import RigClient
 from author.studio.layout import LAYOUTS, all_names, laid_out
 from author.studio.state import EditorState
 from author.studio.worker import LatestWorker
-from profiles import Profile, ProfileError, UserError, wire
+from physics.errors import ProfileError, UserError
+from profiles import Profile, wire
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"

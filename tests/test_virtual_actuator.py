@@ -16,16 +16,16 @@ import can
 import numpy as np
 import pytest
 
-from runtime.can_codec import DriveMode, FaultCode
-from runtime.can_link import ActuatorLink, LinkError, open_bus
-from runtime.driver_hand import DriverError, DriverHand, DriverParams, gate_positions, parse_sequence
+from physics.errors import DriverError, LinkError, VirtualActuatorError
+from runtime.can_codec import DriveFault, DriveMode
+from runtime.can_link import ActuatorLink, open_bus
+from runtime.driver_hand import DriverHand, DriverParams, gate_positions, parse_sequence
 from runtime.interfaces import AxisCommand, DriveStatus, Feedback
 from runtime.virtual_actuator import (
     AxisPlant,
     SharedStatus,
     VirtualActuator,
     VirtualActuatorConfig,
-    VirtualActuatorError,
     VirtualActuatorProcess,
 )
 
@@ -153,7 +153,7 @@ def test_watchdogs_latch_faults(plant) -> None:
     act.check_watchdogs(10.04)
     assert act.state == DriveStatus.ENABLED
     act.check_watchdogs(10.06)
-    assert (act.state, act.fault) == (DriveStatus.FAULT, FaultCode.COMMAND_TIMEOUT)
+    assert (act.state, act.fault) == (DriveStatus.FAULT, DriveFault.COMMAND_TIMEOUT)
     assert act.axes[0].command == AxisCommand()
 
 
@@ -263,8 +263,8 @@ def test_process_command_timeout_faults_and_needs_reset_and_enable(rig) -> None:
     last_command = time.monotonic()
     host.until(lambda fb: fb.status == DriveStatus.FAULT, None)
     assert time.monotonic() - last_command >= 0.3
-    host.until(lambda fb: host.link.drive_report.fault_code == FaultCode.COMMAND_TIMEOUT, None)
-    assert process.snapshot().fault_code == FaultCode.COMMAND_TIMEOUT
+    host.until(lambda fb: host.link.drive_report.fault_code == DriveFault.COMMAND_TIMEOUT, None)
+    assert process.snapshot().fault_code == DriveFault.COMMAND_TIMEOUT
     host.until(lambda fb: abs(process.snapshot().motor_force_N[0]) < 1e-3, None)  # the force is dropped
 
     host.link.send_control(True)  # enable alone does not clear a latched fault
@@ -276,7 +276,7 @@ def test_process_command_timeout_faults_and_needs_reset_and_enable(rig) -> None:
 
     host.heartbeats = False  # commands keep coming, the heartbeat stops
     host.until(lambda fb: fb.status == DriveStatus.FAULT, ZERO)
-    host.until(lambda fb: host.link.drive_report.fault_code == FaultCode.HEARTBEAT_TIMEOUT, None)
+    host.until(lambda fb: host.link.drive_report.fault_code == DriveFault.HEARTBEAT_TIMEOUT, None)
 
 
 def test_process_driver_hand_walks_n_1_2_and_reaches_the_gears(rig) -> None:

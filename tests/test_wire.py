@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import profiles
-from physics.params import Problem
-from profiles import ProfileError, UserError, wire
+from physics.errors import Problem, ProfileError, UserError
+from profiles import wire
 
 FAST = settings(max_examples=200, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 JSON = st.recursive(
@@ -461,7 +461,8 @@ def test_profile_files_are_regular_files_read_with_a_cap(tmp_path):
 
 
 def test_trace_files_are_regular_files_read_with_a_cap(tmp_path):
-    from author.traces import TraceError, read_csv_trace, read_mdf_trace
+    from author.traces import read_csv_trace, read_mdf_trace
+    from physics.errors import TraceError
 
     for path, message in _hostile_files(tmp_path, ".csv"):
         with pytest.raises(TraceError, match=message):

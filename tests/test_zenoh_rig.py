@@ -25,9 +25,11 @@ from hypothesis import strategies as st
 
 import profiles
 from author import cli
-from author.rig_client import RigClient, check_updates, is_zenoh_timeout, parse_assignments
+from author.rig_client import RigClient, check_updates, is_zenoh_timeout
+from author.setargs import parse_assignments
+from physics.errors import ProfileError, UserError
 from physics.registry import MODEL_PARAMS
-from profiles import Profile, ProfileError, UserError, wire
+from profiles import Profile, wire
 from profiles.model import SECTION_SETS
 from runtime.zenoh_rig import RigNode
 

@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 
-from profiles.errors import UserError
+from physics.errors import UserError
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:

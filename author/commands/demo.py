@@ -40,6 +40,8 @@ import threading
 import time
 from pathlib import Path
 
+from physics.errors import DemoError
+
 DEFAULT_PROFILES = ("fwd-midsize", "crisp-sport", "rwd-sports", "soft-comfort")
 WARM_UP_PROFILE = "presentation-demo"  # the rig starts on it; the first demo profile is of the other kind
 DEFAULT_SECONDS = 60.0
@@ -61,10 +63,6 @@ SYNC_CHECK_S = 0.2  # a turn without a synchronization yet is extended in steps 
 STOP_TIMEOUT_S = 15.0
 DRIVER_FORCE_N = 100.0  # a determined hand: every library synchronizer releases below it
 TELEMETRY_PERIOD_S = 1e-3
-
-
-class DemoError(Exception):
-    """Raised inside the demo; turned into a one-line `UserError` naming the fault."""
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
@@ -100,7 +98,8 @@ def _driver_sequence(seconds: float) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from author.setargs import check_output_path, load_profile_arg
-    from profiles import UsageError, UserError, wire
+    from physics.errors import UsageError, UserError
+    from profiles import wire
 
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds {args.seconds:g}: must be a positive number of seconds")

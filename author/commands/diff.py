@@ -40,7 +40,7 @@ def _param_sets(a, b):
 
 def run(args: argparse.Namespace) -> int:
     from author.setargs import load_profile_arg
-    from profiles import UsageError
+    from physics.errors import UsageError
 
     if args.no_metrics and args.shift is not None:
         raise UsageError("--shift picks the shift simulated for the metrics: leave it out with --no-metrics")

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from profiles.errors import UserError
+from physics.errors import UserError
 
 FIT_MANEUVER_HELP = (
     "robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "

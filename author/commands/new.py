@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from profiles.errors import UsageError
+from physics.errors import UsageError
 
 
 def add_parser(sub, name: str) -> None:

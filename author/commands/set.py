@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 
-from author.rig_client import add_client_arguments, check_updates, client_from_args, parse_assignments, report_lines
-from profiles import ProfileError, UserError, wire
+from author.rig_client import add_client_arguments, check_updates, client_from_args, report_lines
+from author.setargs import parse_assignments
+from physics.errors import ProfileError, UserError
+from profiles import wire
 from profiles.stability import validate
 
 
@@ -39,7 +41,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    updates = parse_assignments(args.assignments)
+    updates = parse_assignments(args.assignments, "set")
     check_updates(updates)
     wire.encode_params(updates)
     wire.check_rig_id(args.rig, wildcard=True)

@@ -7,7 +7,7 @@ import json
 import math
 import sys
 
-from profiles.errors import UsageError
+from physics.errors import UsageError
 
 MANEUVER_HELP = (
     "robot (a shift robot pushing the knob through a spring along a velocity profile, default), "

@@ -19,7 +19,7 @@ import json
 import math
 import sys
 
-from profiles.errors import UserError
+from physics.errors import UserError
 
 from .simulate import MANEUVER_HELP, build_maneuver, push_force_arg
 

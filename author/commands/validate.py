@@ -11,7 +11,8 @@ def add_parser(sub, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from profiles import ProfileError, resolve_profile
+    from physics.errors import ProfileError
+    from profiles import resolve_profile
     from profiles.stability import check_stability
 
     status = 0

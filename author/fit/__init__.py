@@ -6,7 +6,7 @@ Imports JAX: command modules import this package inside `run`, never at module l
 from .fitting import FitResult as FitResult
 from .fitting import fitted_profile as fitted_profile
 from .fitting import run_fit as run_fit
-from .loss import Problem as Problem
+from .loss import FitProblem as FitProblem
 from .loss import alignment_problem as alignment_problem
 from .loss import build_problem as build_problem
 from .loss import parse_terms as parse_terms

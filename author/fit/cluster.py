@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from profiles.errors import UserError
+from physics.errors import ClusterError, StudyCancelled
 
 if TYPE_CHECKING:
     from .studies import BatchStudy
@@ -35,10 +35,6 @@ TASK_CHUNKS = 4  # engine chunks per Ray task: ~0.5-2 s of work on a CPU, enough
 TASK_RETRIES = 3  # a task whose worker dies is run again, up to this many times
 IN_FLIGHT_PER_CPU = 2  # tasks submitted ahead per cluster CPU (the driver holds only their inputs)
 CONNECT_TIMEOUT_S = 5.0
-
-
-class ClusterError(UserError):
-    """The cluster cannot be used (not installed, not reachable): one line naming the address."""
 
 
 def _ray():
@@ -129,9 +125,8 @@ def run_study_on_ray(
     from tqdm import tqdm
 
     from physics import batch as engine
+    from physics.errors import StudyError
     from physics.metrics import METRIC_KEYS
-
-    from .studies import StudyError
 
     chunk = engine.chunk_for(study.total)
     bounds = engine.chunk_bounds(study.total, chunk)
@@ -237,15 +232,3 @@ def sensitivity_on_ray(
         finally:
             bar.close()
     return Sensitivity(SMOOTH_METRIC_KEYS, list(names), values, scaled)
-
-
-class StudyCancelled(UserError):
-    """Ctrl-C during a cluster study: the outstanding tasks were cancelled."""
-
-    exit_code = 130
-
-    def __init__(self, finished: int, total: int, cancelled: int):
-        self.finished, self.total, self.cancelled = finished, total, cancelled
-        super().__init__(
-            f"interrupted: {finished} of {total} Ray tasks had finished; cancelled {cancelled} outstanding"
-        )

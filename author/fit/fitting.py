@@ -11,7 +11,7 @@ import numpy as np
 
 from profiles import Profile
 
-from .loss import Problem
+from .loss import FitProblem
 from .optimizer import LMResult, levenberg_marquardt
 
 
@@ -19,7 +19,7 @@ from .optimizer import LMResult, levenberg_marquardt
 class FitResult:
     """A finished (or interrupted) fit. `seconds`: wall time of the optimisation, compilation included."""
 
-    problem: Problem
+    problem: FitProblem
     lm: LMResult
     z0: np.ndarray
     start_values: dict[str, np.ndarray]
@@ -60,7 +60,7 @@ def _merge(stages: list[LMResult], lm: LMResult, initial: float) -> LMResult:
     )
 
 
-def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.ndarray], note: str = "") -> Profile:
+def fitted_profile(start: Profile, problem: FitProblem, values: Mapping[str, np.ndarray], note: str = "") -> Profile:
     """The start profile with the fitted values, validated like a file, id `<start>-fit`."""
     updates: dict[str, object] = {}
     for p in problem.transform.free:
@@ -72,7 +72,7 @@ def fitted_profile(start: Profile, problem: Problem, values: Mapping[str, np.nda
 
 
 def _optimise(
-    problem: Problem,
+    problem: FitProblem,
     z0: np.ndarray,
     max_iterations: int,
     progress: bool,
@@ -130,11 +130,11 @@ def _optimise(
 
 
 def run_fit(
-    problem: Problem,
+    problem: FitProblem,
     *,
     max_iterations: int = 50,
     progress: bool = True,
-    stages: Sequence[Problem] = (),
+    stages: Sequence[FitProblem] = (),
     on_iteration: Callable[[int, float, float], None] | None = None,
     method: str = "exact",
     search: bool = True,
@@ -158,7 +158,7 @@ def run_fit(
       whose features (blocking, end of travel) stand at other times and places give a loss with many local
       minima; the metrics say directly where and how strong each feature is, so matching them first brings the
       features into register;
-    - `Problem.with_terms`: the same residuals with other weights (no new compilation), e.g. time and travel
+    - `FitProblem.with_terms`: the same residuals with other weights (no new compilation), e.g. time and travel
       first (the force over travel does not care when a feature comes, only where), then time alone, which is
       smooth at the optimum and gives the best-founded standard errors.
     """
@@ -171,7 +171,7 @@ def run_fit(
             return None
         return lambda it, loss, lam: on_iteration(before + it, loss, lam)
 
-    def weighted(p: Problem, at: np.ndarray) -> Problem:
+    def weighted(p: FitProblem, at: np.ndarray) -> FitProblem:
         if method != "population" or not any(tl.phase_mean for tl in p.layout.targets):
             return p
         from .population import spread_reference, spread_weighted
@@ -195,14 +195,14 @@ def run_fit(
         if pre.interrupted:
             break
 
-    def residuals(p: Problem, at: np.ndarray) -> np.ndarray:
+    def residuals(p: FitProblem, at: np.ndarray) -> np.ndarray:
         if method == "population":
             from .population import population_residuals
 
             return population_residuals(p, at[None, :])[0]
         return p.residuals(at)
 
-    def residuals_and_jacobian(p: Problem, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def residuals_and_jacobian(p: FitProblem, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if method == "population":
             from .population import smoothed_jacobian
 

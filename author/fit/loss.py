@@ -43,11 +43,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from physics.errors import LossError
 from physics.maneuvers import PositionManeuver
 from physics.simulate import SimInput, _position_arrays, _setup_arrays, sim_input
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS, force_at_travel
 from profiles import Profile
-from profiles.errors import UserError
 
 from .jacobian import grouped_jacobian
 from .simulation import JACOBIAN_COMPILER_OPTIONS, columns_metrics, phase_columns, simulate_phases
@@ -83,10 +83,6 @@ FORCE_TERMS = ("time", "travel", "impulse", "work")
 IMPULSE_TIME_S = 0.1
 WORK_TRAVEL_M = 0.01
 DEFAULT_TERMS = {"time": 1.0, "travel": 1.0}
-
-
-class LossError(UserError):
-    """A loss set-up that cannot work: names the option and the cause."""
 
 
 def parse_terms(text: str | None) -> dict[str, float]:
@@ -253,7 +249,7 @@ class TargetSetup:
 
 
 @dataclass
-class Problem:
+class FitProblem:
     """A fit problem: structure, data, parameter transform, and the targets' set-up."""
 
     layout: Layout
@@ -308,7 +304,7 @@ class Problem:
         """Free parameter values by name at z."""
         return {k: np.asarray(v, np.float64) for k, v in self.transform.values(np.asarray(z)).items()}
 
-    def with_terms(self, terms: dict[str, float]) -> Problem:
+    def with_terms(self, terms: dict[str, float]) -> FitProblem:
         """The same problem (same layout: no new compilation) with other weights of its terms (`parse_terms`).
 
         A term may be set to 0 (its residuals stay in the vector, weighted 0) but not added: the layout fixes
@@ -334,7 +330,7 @@ class Problem:
                 d["metric_w"] = td["metric_w"] * jnp.asarray([factor(k) for k in tl.metrics])
             targets.append(d)
         kept = {k: terms.get(k, 0.0) for k in self.terms}
-        return Problem(
+        return FitProblem(
             self.layout, {**self.data, "targets": tuple(targets)}, self.transform, self.start, self.setups, kept
         )
 
@@ -386,7 +382,7 @@ def build_problem(
     terms: dict[str, float] | None = None,
     huber_N: float | None = None,
     phase_mean: bool = False,
-) -> Problem:
+) -> FitProblem:
     """Simulate the profile targets, resample the traces and lay out the residual data of a fit.
 
     **Arguments:**
@@ -573,10 +569,10 @@ def build_problem(
         "log": jnp.asarray(transform.log),
         "targets": tuple(data_targets),
     }
-    return Problem(layout, data, transform, start, setups, terms)
+    return FitProblem(layout, data, transform, start, setups, terms)
 
 
-def alignment_problem(problem: Problem) -> Problem | None:
+def alignment_problem(problem: FitProblem) -> FitProblem | None:
     """The first stage of a fit: the same free parameters and profile targets with the `ALIGN_TERMS` metric terms
     only (the targets' metrics are already simulated); None when no target is a profile."""
     keys = tuple(k for k in SMOOTH_METRIC_KEYS if k in ALIGN_TERMS)
@@ -597,7 +593,7 @@ def alignment_problem(problem: Problem) -> Problem | None:
     if not setups:
         return None
     layout = Layout(problem.layout.free, tuple(layouts), False)
-    return Problem(
+    return FitProblem(
         layout,
         {**problem.data, "targets": tuple(data_targets)},
         problem.transform,

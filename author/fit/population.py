@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .jacobian import _pool
-from .loss import Problem, TargetLayout, target_residuals
+from .loss import FitProblem, TargetLayout, target_residuals
 from .optimizer import LMResult
 from .simulation import JACOBIAN_COMPILER_OPTIONS
 
@@ -60,7 +60,7 @@ def _target_data(td: dict) -> dict:
     return {k: v for k, v in td.items() if k not in ("params", "gate")}
 
 
-def population_residuals(problem: Problem, zs: np.ndarray) -> np.ndarray:
+def population_residuals(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
     """Residuals (B, m) of the problem at B points `zs` (B, n), in batched calls of `LANES` lanes."""
     zs = np.atleast_2d(np.asarray(zs, np.float64))
     b = zs.shape[0]
@@ -106,7 +106,7 @@ def population_residuals(problem: Problem, zs: np.ndarray) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
-def feasible(problem: Problem, zs: np.ndarray) -> np.ndarray:
+def feasible(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
     """Whether each point of `zs` (B, n) gives a synchronizer that can shift (`profiles.model.
     sync_geometry_problems`): (B,) bool. A fit takes no step outside, so it never returns an impossible design."""
     from profiles.model import sync_geometry_problems
@@ -117,7 +117,7 @@ def feasible(problem: Problem, zs: np.ndarray) -> np.ndarray:
     return np.array([not sync_geometry_problems({**base, **problem.transform.values(z)}) for z in zs])
 
 
-def difference_steps(problem: Problem, z: np.ndarray) -> np.ndarray:
+def difference_steps(problem: FitProblem, z: np.ndarray) -> np.ndarray:
     """Central-difference step (n,) in z: `REL_STEP` of each value (of 1 % of its range where the value is
     near 0), mapped through the transform; at most 0.5 in z."""
     tr = problem.transform
@@ -127,7 +127,7 @@ def difference_steps(problem: Problem, z: np.ndarray) -> np.ndarray:
     return np.minimum(h_theta / tr.dtheta_dz(z), 0.5)
 
 
-def smoothed_jacobian(problem: Problem, z: np.ndarray, r_center: np.ndarray | None = None):
+def smoothed_jacobian(problem: FitProblem, z: np.ndarray, r_center: np.ndarray | None = None):
     """`(r (m,), J (m, n))`: residuals at z and their central differences over `difference_steps`."""
     n = z.size
     h = difference_steps(problem, z)
@@ -144,7 +144,7 @@ def smoothed_jacobian(problem: Problem, z: np.ndarray, r_center: np.ndarray | No
     return r, jac
 
 
-def chaos_floor(problem: Problem, z: np.ndarray, r: np.ndarray) -> float:
+def chaos_floor(problem: FitProblem, z: np.ndarray, r: np.ndarray) -> float:
     """RMS change (in residual units) of the residuals when every free value moves by `CHAOS_PROBE` of itself,
     both ways: the scale below which the loss is the trajectory's chaos, not the parameters'."""
     theta = problem.transform.theta(z)
@@ -169,7 +169,7 @@ def _steps(jac: np.ndarray, r: np.ndarray, lams: np.ndarray, max_step: float) ->
 
 
 def population_lm(
-    problem: Problem,
+    problem: FitProblem,
     z0: np.ndarray,
     *,
     max_iterations: int = 30,
@@ -243,7 +243,7 @@ def population_lm(
 SPREAD_WIDEN_S = 0.01  # a window's phase spread is the largest within this time of it (features move in a fit)
 
 
-def spread_weighted(problem: Problem, z: np.ndarray, reference_N: float) -> Problem:
+def spread_weighted(problem: FitProblem, z: np.ndarray, reference_N: float) -> FitProblem:
     """The problem with each time window weighted `1 / sqrt(1 + (s / reference_N)^2)`, `s` the spread (standard
     deviation, N) of the fitted force's window means over the tooth phases at z, widened by `SPREAD_WIDEN_S`.
 
@@ -271,7 +271,7 @@ def spread_weighted(problem: Problem, z: np.ndarray, reference_N: float) -> Prob
     return dataclasses.replace(problem, data={**problem.data, "targets": tuple(targets)})
 
 
-def spread_reference(problem: Problem) -> float:
+def spread_reference(problem: FitProblem) -> float:
     """The force (N) below which a phase spread does not lower a window's weight: `SPREAD_REFERENCE` of the
     largest target force of the problem."""
     top = max(float(np.max(np.abs(np.asarray(td["time_target"])))) for td in problem.data["targets"])
@@ -289,7 +289,7 @@ POLISH_SEARCH = ((12, 0.08), (12, 0.03))
 POLISH_ROUNDS = 2
 
 
-def global_search(problem: Problem, z0: np.ndarray, rounds=SEARCH_ROUNDS, seed: int = 0) -> tuple[np.ndarray, int]:
+def global_search(problem: FitProblem, z0: np.ndarray, rounds=SEARCH_ROUNDS, seed: int = 0) -> tuple[np.ndarray, int]:
     """`(z, parameter sets)`: the best of seeded populations around the best point so far, each candidate's
     values the best's times `exp(spread * N(0, 1))` (inside the ranges by the transform), round by round.
 

@@ -2,7 +2,7 @@
 
 **Standard errors** come from the Gauss-Newton covariance at the optimum, in the parameters' own units:
 with `J` the Jacobian of the residuals with respect to the values (chain rule through the transform) and
-`c_i` each residual's weight (`Problem.residual_weights`), the residuals are `r_i = c_i e_i` for force errors
+`c_i` each residual's weight (`FitProblem.residual_weights`), the residuals are `r_i = c_i e_i` for force errors
 `e_i` of a common variance `s^2 = sum (r_i / c_i)^2 / (m - n)`, so
 `Cov = s^2 A^-1 (J^T diag(c^2) J) A^-1` with `A = J^T J` (the sandwich form: exact for weighted least
 squares with mixed weights). It assumes independent errors; a measured trace compared against several tooth

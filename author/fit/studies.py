@@ -30,19 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from physics import batch as batch_engine
+from physics.errors import StudyError
 from physics.operating_params import OPERATING_PARAMS
 from physics.simulate import SimInput, _setup_arrays, sim_input
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 from profiles import Profile
-from profiles.errors import UserError
 
 from .simulation import JACOBIAN_COMPILER_OPTIONS, columns_metrics, shift_columns
 
 SENSITIVITY_CHUNK = 8
-
-
-class StudyError(UserError):
-    """A study request that cannot run: names the option and the cause."""
 
 
 def _progress(total: int, desc: str, enabled: bool):

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from physics.errors import TargetError
 from profiles import Profile
-from profiles.errors import UserError
 
 TRACE_COLUMNS = ("time_s", "knob_position_m", "knob_force_N")
 SPEED_COLUMNS = ("input_speed_rad_s", "vehicle_speed_m_s")
@@ -39,10 +39,6 @@ DEFAULT_CHANNELS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
 # Columns of a rig recording (runtime telemetry: knob position and the load cell, the force the hand applies)
 # read as the trace's when the trace's own names are absent.
 RECORDER_COLUMNS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
-
-
-class TargetError(UserError):
-    """A target that cannot be used: names the target and the cause."""
 
 
 @dataclass(frozen=True)
@@ -84,7 +80,8 @@ def parse_channels(text: str | None) -> dict[str, str]:
 
 def read_trace(path: str, channels: dict[str, str] | None = None) -> dict[str, np.ndarray]:
     """A trace target's columns from a CSV or MDF4 file, `time_s` starting at 0. Raises TraceError naming the cause."""
-    from author.traces import TraceError, read_csv_trace, read_mdf_trace
+    from author.traces import read_csv_trace, read_mdf_trace
+    from physics.errors import TraceError
 
     if Path(path).suffix.lower() in MDF_SUFFIXES:
         cols = read_mdf_trace(path, channels or dict(DEFAULT_CHANNELS))

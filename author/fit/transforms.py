@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physics.errors import FreeError
 from physics.gate_params import GATE_PARAMS
 from physics.params import ParamSpec
 from physics.registry import MODEL_PARAMS
-from profiles.errors import UserError
 
 LOG_SPAN = 50.0
 START_MARGIN = 1.0e-3
@@ -61,10 +61,6 @@ DEFAULT_FREE: dict[str, tuple[str, ...]] = {
         "knob.friction",
     ),
 }
-
-
-class FreeError(UserError):
-    """A `--free` name that cannot be fitted: unknown, or a fixed part of the model's structure."""
 
 
 @dataclass(frozen=True)

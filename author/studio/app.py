@@ -18,7 +18,8 @@ from pathlib import Path
 import viser
 import zenoh
 
-from profiles import DEFAULT_PROFILE, UserError, wire
+from physics.errors import UserError
+from profiles import DEFAULT_PROFILE, wire
 
 from . import page
 from .rigs import RigLink

@@ -23,8 +23,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
+from physics.errors import UserError
 from physics.registry import MODEL_PARAMS
-from profiles import Profile, UserError, library_names, resolve_profile
+from profiles import Profile, library_names, resolve_profile
 
 from .layout import control_for
 from .plots import Overlay, loss_plot, message_html, table_html

@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING
 
 import viser
 
-from profiles import Profile, ProfileError, library_names, parse_profile, resolve_profile
+from physics.errors import ProfileError
+from profiles import Profile, library_names, parse_profile, resolve_profile
 from profiles.model import MAX_PROFILE_BYTES
 
 from .plots import table_html
@@ -29,7 +30,7 @@ def parse_upload(upload: viser.UploadedFile) -> Profile:
 
 
 def _problem(where: str, message: str):
-    from physics.params import Problem
+    from physics.errors import Problem
 
     return Problem(where, message)
 

@@ -14,7 +14,8 @@ import numpy as np
 import viser
 
 from author.rig_client import PushResult
-from profiles import Profile, UserError, wire
+from physics.errors import UserError
+from profiles import Profile, wire
 
 from .plots import message_html, table_html
 from .worker import LatestWorker

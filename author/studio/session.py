@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
-from profiles import Profile, ProfileError, UserError, resolve_profile
+from physics.errors import ProfileError, UserError
+from profiles import Profile, resolve_profile
 from profiles.stability import stiff_features
 
 from .params_panel import ParamsPanel

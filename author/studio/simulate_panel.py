@@ -6,7 +6,8 @@ from typing import TYPE_CHECKING
 
 import viser
 
-from profiles import Profile, UserError
+from physics.errors import UserError
+from profiles import Profile
 
 from .params_panel import shift_options
 from .plots import message_html

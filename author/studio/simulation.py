@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from profiles import Profile, UserError
+from physics.errors import UserError
+from profiles import Profile
 
 MANEUVERS = ("robot", "force")
 """Manoeuvres the studio offers (seed 001's shift robot, and a knob force ramp)."""
