@@ -111,7 +111,7 @@ def broadcast_lanes(params: Mapping, operating: Mapping, setup: np.ndarray, n: i
 def lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
     """`physics.metrics` of a chunk: params and operating dicts and setups with a leading lane axis; each
     metric (n,)."""
-    from .simulate import _run
+    from .simulate import run_shift_loop
 
     model = model_kind(kind)
 
@@ -119,7 +119,7 @@ def lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
         man = maneuver
         if isinstance(man, RobotManeuver):  # the robot starts where this lane's knob rests
             man = dataclasses.replace(man, start_m=model.knob_start(p, gate, setup))
-        m, _, _ = _run(kind, p, gate, op, setup, man, n_steps, dt, False, False, 1)
+        m, _, _ = run_shift_loop(kind, p, gate, op, setup, man, n_steps, dt, False, False, 1)
         return m
 
     return jax.vmap(one)(params, operating, setups)

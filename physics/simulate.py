@@ -125,7 +125,7 @@ def _check_gears_in_gate(text: str, field: str, gears: tuple[str, str], layout) 
             raise ProfileError([Problem(field, f"{text!r}: the gate has no gear {gear} (it has {have})")])
 
 
-def _setup_arrays(setup: ShiftSetup):
+def setup_arrays(setup: ShiftSetup):
     return jnp.array(
         [
             setup.gear_a,
@@ -149,7 +149,7 @@ UNROLL = 1
 
 
 @partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position", "unroll"))
-def _run(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position, unroll=UNROLL):
+def run_shift_loop(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position, unroll=UNROLL):
     model: ModelKind = model_kind(kind)
     state0 = model.initial_state(params, gate, operating, setup_arr)
     prepared = model.prepare(params)
@@ -205,7 +205,7 @@ class Trace:
 def default_maneuver(sim: SimInput, kind: str = "robot", push_force_N: float = 80.0):
     """The manoeuvre of a kind with defaults matched to the profile's travel."""
     model = model_kind(sim.kind)
-    start = float(model.knob_start(sim.params, sim.gate, _setup_arrays(sim.setup)))
+    start = float(model.knob_start(sim.params, sim.gate, setup_arrays(sim.setup)))
     end = float(model.knob_end(sim.params, sim.gate))
     if kind == "robot":
         return RobotManeuver(start_m=start, target_m=end + 0.02)
@@ -218,11 +218,11 @@ def simulate(sim: SimInput, maneuver, duration_s: float = 1.0, record: bool = Tr
     """Run one shift. `maneuver`: a Force/Robot/PositionManeuver. Returns the trace (if recorded) and metrics."""
     n_steps = int(round(duration_s / sim.dt))
     position = isinstance(maneuver, PositionManeuver)
-    man = _position_arrays(maneuver, sim.dt, n_steps) if position else maneuver
+    man = position_arrays(maneuver, sim.dt, n_steps) if position else maneuver
     if position:
         n_steps = int(man[0].shape[0])
-    m, rows, _ = _run(
-        sim.kind, sim.params, sim.gate, sim.operating, _setup_arrays(sim.setup), man, n_steps, sim.dt, record, position
+    m, rows, _ = run_shift_loop(
+        sim.kind, sim.params, sim.gate, sim.operating, setup_arrays(sim.setup), man, n_steps, sim.dt, record, position
     )
     metrics = {k: float(v) for k, v in m.items()}
     columns: dict[str, np.ndarray] = {}
@@ -237,7 +237,7 @@ def simulate(sim: SimInput, maneuver, duration_s: float = 1.0, record: bool = Tr
     return Trace(columns, metrics, sim.setup, states)
 
 
-def _position_arrays(maneuver: PositionManeuver, dt: float, n_max: int):
+def position_arrays(maneuver: PositionManeuver, dt: float, n_max: int):
     x = np.asarray(maneuver.positions_m, np.float64)
     v = np.asarray(maneuver.velocities_m_s, np.float64)
     a = np.gradient(v, dt) if v.size > 1 else np.zeros_like(v)
@@ -249,7 +249,7 @@ def phase_lanes(sim: SimInput, phases: np.ndarray):
     from .batch import Lanes
 
     phases = np.asarray(phases, np.float64)
-    setup = np.asarray(_setup_arrays(sim.setup))
+    setup = np.asarray(setup_arrays(sim.setup))
     params = {k: np.asarray(v) for k, v in sim.params.items()}
     operating = {k: np.asarray(v) for k, v in sim.operating.items()}
 

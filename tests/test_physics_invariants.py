@@ -185,16 +185,18 @@ def test_derivative_matches_central_differences(ideal):
     x = -0.054 + 0.05 * u**2 * (3 - 2 * u)
     man = PositionManeuver.from_samples(t, x, sim.dt)
     names = ["linkage.stiffness", "linkage.outer_damping", "linkage.damping", "inner.damping", "linkage.efficiency"]
-    from physics.simulate import _position_arrays, _run, _setup_arrays
+    from physics.simulate import position_arrays, run_shift_loop, setup_arrays
 
-    arrays = _position_arrays(man, sim.dt, len(t))
-    setup = _setup_arrays(sim.setup)
+    arrays = position_arrays(man, sim.dt, len(t))
+    setup = setup_arrays(sim.setup)
 
     def loss(scales):
         params = dict(sim.params)
         for i, n in enumerate(names):
             params[n] = sim.params[n] * scales[i]
-        _, rows, _ = _run("physical", params, sim.gate, sim.operating, setup, arrays, len(t), sim.dt, True, True, 1)
+        _, rows, _ = run_shift_loop(
+            "physical", params, sim.gate, sim.operating, setup, arrays, len(t), sim.dt, True, True, 1
+        )
         force = rows[0][:, 3]
         return jnp.mean(force**2) * 1e-3
 

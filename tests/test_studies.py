@@ -60,7 +60,7 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
     import jax.numpy as jnp
 
     from author.fit.simulation import simulate_phases
-    from physics.simulate import _setup_arrays, default_maneuver, sim_input
+    from physics.simulate import default_maneuver, setup_arrays, sim_input
 
     code = _cli(
         [
@@ -86,7 +86,7 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
         p = dict(sim.params)
         p[name] = sim.params[name] * scale
         _, m = simulate_phases(
-            sim.kind, p, sim.gate, sim.operating, _setup_arrays(sim.setup), man, phase, n, sim.dt, False
+            sim.kind, p, sim.gate, sim.operating, setup_arrays(sim.setup), man, phase, n, sim.dt, False
         )
         return {k: float(v[0]) for k, v in m.items()}
 

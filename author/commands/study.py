@@ -189,13 +189,13 @@ def _run_batch_study(study, ray_address: str | None, progress: bool):
 def _sensitivity(args, profile, sim, progress: bool) -> int:
     from author.fit import studies
     from physics.maneuvers import PositionManeuver
-    from physics.simulate import _position_arrays
+    from physics.simulate import position_arrays
 
     maneuver = build_maneuver(sim, args.maneuver, args.push_force)
     position = isinstance(maneuver, PositionManeuver)
     n_steps = int(round(args.duration / sim.dt))
     if position:
-        maneuver = _position_arrays(maneuver, sim.dt, 0)
+        maneuver = position_arrays(maneuver, sim.dt, 0)
         n_steps = min(n_steps, int(maneuver[0].shape[0]))
     names = None
     if args.params:

@@ -192,7 +192,7 @@ def sensitivity_on_ray(
     import numpy as np
     from tqdm import tqdm
 
-    from physics.simulate import _setup_arrays
+    from physics.simulate import setup_arrays
     from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 
     from .studies import SENSITIVITY_CHUNK, Sensitivity, sensitivity_names
@@ -201,7 +201,7 @@ def sensitivity_on_ray(
     n = len(names)
     chunks = [list(range(i, min(i + SENSITIVITY_CHUNK, n))) for i in range(0, n, SENSITIVITY_CHUNK)]
     host = lambda tree: {k: np.asarray(v) for k, v in tree.items()}  # noqa: E731
-    setup = np.asarray(_setup_arrays(sim.setup))
+    setup = np.asarray(setup_arrays(sim.setup))
     scaled = np.zeros((len(SMOOTH_METRIC_KEYS), n))
     values = None
     with Cluster(address):

@@ -45,7 +45,7 @@ import numpy as np
 
 from physics.errors import LossError
 from physics.maneuvers import PositionManeuver
-from physics.simulate import SimInput, _position_arrays, _setup_arrays, sim_input
+from physics.simulate import SimInput, position_arrays, setup_arrays, sim_input
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS, force_at_travel
 from profiles import Profile
 
@@ -426,7 +426,7 @@ def build_problem(
         replay_profile = maneuver == "replay" and target.is_profile
         man, position = _maneuver("robot" if replay_profile else maneuver, target, tsim, sim, push_force)
         if position:
-            n_steps = int(_position_arrays(man, sim.dt, 0)[0].shape[0])
+            n_steps = int(position_arrays(man, sim.dt, 0)[0].shape[0])
             if duration_s is not None:
                 n_steps = min(n_steps, int(round(duration_s / sim.dt)))
         else:
@@ -445,13 +445,13 @@ def build_problem(
                 phases if phases is not None else [float(target.profile.operating["operating.tooth_phase"])]
             )
             t_steps = int(round(n_steps * sim.dt / tsim.dt))
-            t_man = _position_arrays(man, tsim.dt, 0) if position else man
+            t_man = position_arrays(man, tsim.dt, 0) if position else man
             cols, tm = simulate_phases(
                 tsim.kind,
                 tsim.params,
                 tsim.gate,
                 tsim.operating,
-                _setup_arrays(tsim.setup),
+                setup_arrays(tsim.setup),
                 t_man,
                 jnp.asarray(t_phases),
                 t_steps,
@@ -476,7 +476,7 @@ def build_problem(
                 "force": tr["knob_force_N"][None, :n_steps],
             }
             metrics = None
-        man_data = _position_arrays(man, sim.dt, 0) if position else man
+        man_data = position_arrays(man, sim.dt, 0) if position else man
         t_sample = sim.dt * np.arange(0, n_steps - stride + 1, stride)
         t_model = sim.dt * np.arange(n_steps)
         time_target = window_mean(
@@ -490,7 +490,7 @@ def build_problem(
             "params": sim.params,
             "gate": sim.gate,
             "operating": sim.operating,
-            "setup": _setup_arrays(sim.setup),
+            "setup": setup_arrays(sim.setup),
             "maneuver": man_data,
             "phases": jnp.asarray(cand_phases, jnp.float64),
             "dt": jnp.asarray(sim.dt),

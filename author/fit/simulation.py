@@ -1,6 +1,6 @@
 """The simulation a fit and a study differentiate: one shift (or a batch over tooth phases) as trace columns.
 
-A thin layer over `physics.simulate._run` (the same jitted driver `shiftfeel simulate` uses), with scan
+A thin layer over `physics.simulate.run_shift_loop` (the same jitted driver `shiftfeel simulate` uses), with scan
 unrolling 1 (measured here: a forward-mode Jacobian of 5500 steps for 8 parameters compiled in 12 s instead of
 31 s with unrolling 8, and ran in 0.17 s instead of 1.7 s) and one rule for the robot driver: the robot starts where the
 simulated knob rests, so a parameter that moves the knob's rest position (lever ratio, sleeve travel) does
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from physics.maneuvers import RobotManeuver
 from physics.models import model_kind
-from physics.simulate import _run
+from physics.simulate import run_shift_loop
 from physics.smooth_metrics import smooth_metrics
 
 COLUMNS = ("x", "force", "slip", "ring", "dog", "phase")
@@ -37,7 +37,7 @@ def shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, p
     model = model_kind(kind)
     if isinstance(maneuver, RobotManeuver):
         maneuver = dataclasses.replace(maneuver, start_m=model.knob_start(params, gate, setup))
-    _, (rows, _), _ = _run(kind, params, gate, operating, setup, maneuver, n_steps, dt, True, position, 1)
+    _, (rows, _), _ = run_shift_loop(kind, params, gate, operating, setup, maneuver, n_steps, dt, True, position, 1)
     names = model.signal_names
     out = {"x": rows[:, 0], "force": rows[:, 2]}
     for key, signal in _SIGNALS.items():

@@ -32,7 +32,7 @@ import numpy as np
 from physics import batch as batch_engine
 from physics.errors import StudyError
 from physics.operating_params import OPERATING_PARAMS
-from physics.simulate import SimInput, _setup_arrays, sim_input
+from physics.simulate import SimInput, setup_arrays, sim_input
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 from profiles import Profile
 
@@ -142,7 +142,7 @@ def sensitivity(
     names = tuple(names or sensitivity_names(profile))
     n = len(names)
     chunks = [list(range(i, min(i + SENSITIVITY_CHUNK, n))) for i in range(0, n, SENSITIVITY_CHUNK)]
-    setup = _setup_arrays(sim.setup)
+    setup = setup_arrays(sim.setup)
     scaled = np.zeros((len(SMOOTH_METRIC_KEYS), n))
     values = None
     bar = _progress(len(chunks), "sensitivity", progress)
@@ -225,7 +225,7 @@ def sims_lanes(sims: Sequence[SimInput]) -> Callable[[int, int], batch_engine.La
         stack = lambda *v: np.stack([np.asarray(x, np.float64) for x in v])  # noqa: E731
         params = jax.tree.map(stack, *[s.params for s in chunk])
         operating = jax.tree.map(stack, *[s.operating for s in chunk])
-        setups = np.stack([np.asarray(_setup_arrays(s.setup)) for s in chunk])
+        setups = np.stack([np.asarray(setup_arrays(s.setup)) for s in chunk])
         return batch_engine.Lanes(params, operating, setups)
 
     return lanes_of
@@ -312,7 +312,7 @@ def monte_carlo_study(
         samples[name] = np.clip(nominal * factor, spec.lower, spec.upper)
     params = {k: np.asarray(v, np.float64) for k, v in base.params.items()}
     operating = {k: np.asarray(v, np.float64) for k, v in base.operating.items()}
-    setup = np.asarray(_setup_arrays(base.setup))
+    setup = np.asarray(setup_arrays(base.setup))
 
     def lanes_of(start: int, stop: int) -> batch_engine.Lanes:
         lanes = batch_engine.broadcast_lanes(params, operating, setup, stop - start)

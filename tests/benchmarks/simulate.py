@@ -52,17 +52,17 @@ def main() -> None:
 
     from physics import batch as engine
     from physics import physical as ph
-    from physics.simulate import _run, _setup_arrays, default_maneuver, phase_grid, sim_input, simulate_phases
+    from physics.simulate import default_maneuver, phase_grid, run_shift_loop, setup_arrays, sim_input, simulate_phases
     from profiles import resolve_profile
 
     profile = resolve_profile(args.profile)
     sim = sim_input(profile, args.shift)
     man = default_maneuver(sim, "robot")
-    setup = _setup_arrays(sim.setup)
+    setup = setup_arrays(sim.setup)
     n_steps = int(round(1.0 / sim.dt))
 
     def one():
-        out = _run("physical", sim.params, sim.gate, sim.operating, setup, man, n_steps, sim.dt, False, False)
+        out = run_shift_loop("physical", sim.params, sim.gate, sim.operating, setup, man, n_steps, sim.dt, False, False)
         return jax.block_until_ready(out)
 
     one()
@@ -80,7 +80,7 @@ def main() -> None:
         def lane(phase):
             op = dict(operating)
             op["operating.tooth_phase"] = phase
-            return _run("physical", params, gate, op, setup_arr, maneuver, n_steps, dt, False, False)[0]
+            return run_shift_loop("physical", params, gate, op, setup_arr, maneuver, n_steps, dt, False, False)[0]
 
         return jax.vmap(lane)(phases)
 
