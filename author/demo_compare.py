@@ -26,7 +26,7 @@ the comparison uses the force metrics of the blocking phase (phase 4 of both kin
 
 **The drive's force bandwidth.** The load cell measures the hand, and the drive's force loop sees it through
 the load cell, read once per feedback period (1 ms) and held, and acts through the motor's first-order
-bandwidth (`runtime.virtual_actuator.AxisPlant.bandwidth_Hz`). The model's knob force, sampled at the ticks,
+bandwidth (`runtime.AxisPlant.bandwidth_Hz`). The model's knob force, sampled at the ticks,
 has at the chamfer impact a spike of one or two ticks (the mechanism's force at a tick against an inertia
 term estimated from 1 ms velocity samples) that the lever never transmits to the hand. The offline force is
 therefore passed through the same loop before any metric is taken (`drive_force_filter`: first order, the
@@ -94,7 +94,7 @@ def replay(renderer, profile: Profile, records: np.ndarray, bandwidth_Hz: float 
 
 def virtual_drive_bandwidth_Hz() -> float:
     """The force bandwidth of the virtual drive the demo runs (`AxisPlant.bandwidth_Hz`, Hz)."""
-    from runtime.virtual_actuator import AxisPlant  # the demo's drive model; a data class, no process started
+    from runtime import AxisPlant  # the demo's drive model; a data class, no process started
 
     return float(AxisPlant().bandwidth_Hz)
 

@@ -466,7 +466,8 @@ class Rig:
 
     def _start_actuator(self) -> None:
         from .driver_hand import DriverParams, gate_positions
-        from .virtual_actuator import VirtualActuatorConfig, VirtualActuatorProcess
+        from .virtual_actuator import VirtualActuatorProcess
+        from .virtual_drive import VirtualActuatorConfig
 
         v = self.virtual
         assert v is not None

@@ -17,17 +17,14 @@ import numpy as np
 import pytest
 
 from physics.errors import DriverError, LinkError, VirtualActuatorError
+from runtime.actuator_status import SharedStatus
 from runtime.can_codec import DriveFault, DriveMode
 from runtime.can_link import ActuatorLink, open_bus
+from runtime.drive_plant import AxisPlant
 from runtime.driver_hand import DriverHand, DriverParams, gate_positions, parse_sequence
 from runtime.interfaces import AxisCommand, DriveStatus, Feedback
-from runtime.virtual_actuator import (
-    AxisPlant,
-    SharedStatus,
-    VirtualActuator,
-    VirtualActuatorConfig,
-    VirtualActuatorProcess,
-)
+from runtime.virtual_actuator import VirtualActuatorProcess
+from runtime.virtual_drive import VirtualActuator, VirtualActuatorConfig
 
 # Planes at y = -0.022, 0, +0.022 m for (1,2), (3,4), (5,R); gears at x = -0.055 (1,3,5) and +0.055 (2,4,R).
 TEST_GATE = {

@@ -87,7 +87,8 @@ def end_stop_trace(stiffness: float, mode: DriveMode, latency_s: float, damping:
     was computed from."""
     import can
 
-    from runtime.virtual_actuator import SELECT_PLANT, SHIFT_PLANT, VirtualActuator, VirtualActuatorConfig
+    from runtime.drive_plant import SELECT_PLANT, SHIFT_PLANT
+    from runtime.virtual_drive import VirtualActuator, VirtualActuatorConfig
 
     with can.Bus(interface="virtual", channel="end-stop-benchmark") as bus:
         shift_plant = dataclasses.replace(SHIFT_PLANT, force_loop_gain=0.0, bandwidth_Hz=bandwidth_Hz)
