@@ -23,6 +23,8 @@ _EXPORTS = {
     "open_bus": "runtime.can_link",
     "RigConfig": "runtime.config",
     "load_config": "runtime.config",
+    "ProtocolLimits": "runtime.dbc",
+    "protocol_limits": "runtime.dbc",
     "AxisPlant": "runtime.drive_plant",
     "DriverParams": "runtime.driver_hand",
     "AxisCommand": "runtime.interfaces",

@@ -33,9 +33,8 @@ from cantools.database.can.message import Message as DbcMessage
 from cantools.database.can.signal import Signal
 
 from physics.errors import ProtocolError
+from runtime.dbc import DEFAULT_DBC_PATH, load_dbc
 from runtime.interfaces import BadFrameCounts
-
-DEFAULT_DBC_PATH = Path(__file__).with_name("actuator.dbc")
 
 HOST = "Host"
 DRIVE = "Drive"
@@ -46,8 +45,9 @@ FEEDBACK_SET = ("Feedback_Shift", "Feedback_Select")
 SATURATED_SIGNALS = frozenset({"RefPosition", "RefVelocity_Shift", "RefVelocity_Select"})
 """Command signals that follow the lever (the impedance law's reference is the measured state): a finite value
 outside the DBC range is saturated to it, never refused, because the lever can reach values the command cannot
-carry (`Feedback_*.Velocity` reaches 3.2767 m/s, `RefVelocity_*` stops at 3.2766 m/s). Force, stiffness and
-damping are bounded by the rig's limits (`runtime/config.py`), which fit the DBC: out of range there is refused."""
+carry (`Feedback_*.Velocity` reaches a little further than `RefVelocity_*` carries). Force, stiffness and damping
+are bounded by the rig's limits (`runtime/config.py`), which the DBC bounds (`runtime.dbc.protocol_limits`):
+out of range there is refused."""
 
 CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "AliveCounter"
@@ -163,7 +163,7 @@ class ActuatorCodec:
     """
 
     def __init__(self, node: str, dbc_path: str | Path = DEFAULT_DBC_PATH):
-        db = cantools.database.load_file(str(dbc_path), strict=True)
+        db = load_dbc(dbc_path)
         if node not in {n.name for n in db.nodes}:
             raise ValueError(f"node {node!r} is not in {dbc_path}")
         self.node = node

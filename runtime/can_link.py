@@ -37,13 +37,13 @@ import numpy as np
 from physics.errors import BusOpenError, LinkError, RecordingError
 from runtime.can_codec import (
     COMMAND_SET,
-    DEFAULT_DBC_PATH,
     HOST,
     ActuatorCodec,
     DecodedFrame,
     DriveFault,
     DriveMode,
 )
+from runtime.dbc import DEFAULT_DBC_PATH
 from runtime.interfaces import AxisCommand, BadFrameCounts, DriveStatus, Feedback
 
 log = logging.getLogger(__name__)
@@ -316,8 +316,9 @@ class ActuatorLink:
 
         A sample is complete when `Feedback_Shift` and `Feedback_Select` with one alive counter value have
         arrived; it is returned once. `status` is the drive state those frames carry (FAULT if either says
-        so, or the latest `DriveStatus` frame does: the drive's own report of a fault); `fault_code` comes from the latest `DriveStatus` frame (0 before the first one);
-        `time_s` is the bus timestamp of the later frame (the interface's clock).
+        so, or the latest `DriveStatus` frame does: the drive's own report of a fault); `fault_code` comes from
+        the latest `DriveStatus` frame (0 before the first one); `time_s` is the bus timestamp of the later
+        frame (the interface's clock).
 
         With `timeout_s` > 0 it waits up to that long for a new sample; with 0 (the loop's case) it
         never blocks. Raises `LinkError` when the bus fails.

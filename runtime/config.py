@@ -18,14 +18,10 @@ from pathlib import Path
 from physics.errors import ConfigError, FileError, suggest_names
 from profiles.files import read_regular_file
 
+from .dbc import protocol_limits
 from .safety import AxisLimits
 
 EXAMPLE_CONFIG = Path(__file__).with_name("config") / "rig.example.toml"
-
-# Ranges the actuator protocol can carry (runtime/actuator.dbc: Force, Stiffness, Damping_*).
-PROTOCOL_MAX_FORCE_N = 327.0
-PROTOCOL_MAX_STIFFNESS_N_PER_M = 327_675.0
-PROTOCOL_MAX_DAMPING_NS_PER_M = 204.7
 MAX_CONFIG_BYTES = 64 * 1024
 """Largest rig file read (the example is about 4 KiB)."""
 MAX_SPIN_FRACTION = 0.5
@@ -55,7 +51,7 @@ class AxisConfig:
     max_damping_Ns_per_m: float = 150.0
     slew_N_per_s: float = 1.0e5  # 100 N per 1 ms tick: a synchronizer's release comes through
     travel_m: float = 0.1
-    max_velocity_m_s: float = 3.0  # feedback faster than this is implausible (the protocol carries 3.2767)
+    max_velocity_m_s: float = 3.0  # feedback faster than this is implausible (at most what the protocol carries)
 
     def limits(self) -> AxisLimits:
         return AxisLimits(self.max_force_N, self.max_stiffness_N_per_m, self.max_damping_Ns_per_m, self.slew_N_per_s)
@@ -137,15 +133,16 @@ _NUM = {
     "safety.implausible_window_s": (float, 0.001, 10.0),
     "safety.position_step_tolerance_m": (float, 1e-5, 0.1),
 }
+_PROTOCOL = protocol_limits()  # the axis limits stay within what a frame of runtime/actuator.dbc carries
 for _axis in ("shift", "select"):
     _NUM.update(
         {
-            f"{_axis}.max_force_N": (float, 0.0, PROTOCOL_MAX_FORCE_N),
-            f"{_axis}.max_stiffness_N_per_m": (float, 0.0, PROTOCOL_MAX_STIFFNESS_N_PER_M),
-            f"{_axis}.max_damping_Ns_per_m": (float, 0.0, PROTOCOL_MAX_DAMPING_NS_PER_M),
+            f"{_axis}.max_force_N": (float, 0.0, _PROTOCOL.max_force_N),
+            f"{_axis}.max_stiffness_N_per_m": (float, 0.0, _PROTOCOL.max_stiffness_N_per_m),
+            f"{_axis}.max_damping_Ns_per_m": (float, 0.0, _PROTOCOL.max_damping_Ns_per_m),
             f"{_axis}.slew_N_per_s": (float, 1.0, 1.0e6),
-            f"{_axis}.travel_m": (float, 0.001, 0.13),
-            f"{_axis}.max_velocity_m_s": (float, 0.01, 3.2767),
+            f"{_axis}.travel_m": (float, 0.001, 0.13),  # inside Feedback_*.Position: beyond the travel reads beyond
+            f"{_axis}.max_velocity_m_s": (float, 0.01, _PROTOCOL.max_velocity_m_s),
         }
     )
 _BOOL = {"loop.lock_memory", "loop.warm_renderer"}

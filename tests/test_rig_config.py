@@ -38,7 +38,7 @@ def test_defaults_have_no_can_bus():
     [
         ("[loop]\nrate_hz = 0\n", "rig.toml: loop.rate_hz: value 0 is outside [50, 10000]"),
         ("[loop]\nrate = 1000\n", "rig.toml: loop.rate: unknown setting (did you mean loop.rate_hz?)"),
-        ("[shift]\nmax_force_N = 400\n", "rig.toml: shift.max_force_N: value 400 is outside [0, 327]"),
+        ("[shift]\nmax_force_N = 400\n", "rig.toml: shift.max_force_N: value 400 is outside [0, 327.66]"),
         ("[can]\nbitrate = 'fast'\n", "rig.toml: can.bitrate: expected a bit rate"),
         ("[loop]\nlock_memory = 1\n", "rig.toml: loop.lock_memory: expected true or false"),
         ("drive_mode = 'torque'\n", "rig.toml: drive_mode: 'torque' is not one of impedance, force"),

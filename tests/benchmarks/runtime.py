@@ -63,7 +63,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from runtime.can_codec import DriveMode  # noqa: E402
-from runtime.config import PROTOCOL_MAX_STIFFNESS_N_PER_M, load_config  # noqa: E402
+from runtime.config import load_config  # noqa: E402
+from runtime.dbc import protocol_limits  # noqa: E402
 from runtime.interfaces import AxisCommand, DriveStatus  # noqa: E402
 from runtime.rt_loop import LatencyHistogram, Scheduler, apply_realtime, auto_cpu, pin_process  # noqa: E402
 from runtime.safety import AxisLimits, OutputStage  # noqa: E402
@@ -97,7 +98,8 @@ def end_stop_trace(stiffness: float, mode: DriveMode, latency_s: float, damping:
         va.state = DriveStatus.ENABLED
         va.mode = mode
         va.hand_force = (PUSH_N, 0.0)
-        limits = AxisLimits(327.0, PROTOCOL_MAX_STIFFNESS_N_PER_M, 204.7, 1e6)
+        protocol = protocol_limits()
+        limits = AxisLimits(protocol.max_force_N, protocol.max_stiffness_N_per_m, protocol.max_damping_Ns_per_m, 1e6)
         stage = OutputStage((limits, limits))
         stage.reset(np.zeros(4))
         stage.ramp.to(1.0, 0.0)
@@ -132,7 +134,7 @@ def oscillates(xs: np.ndarray) -> bool:
 def max_stable_stiffness(mode: DriveMode, latency_s: float, damping: float = 0.0,
                          bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> float:  # fmt: skip
     """Highest end-stop stiffness without sustained oscillation, N/m (grid, then bisection in log)."""
-    grid = np.geomspace(1e3, PROTOCOL_MAX_STIFFNESS_N_PER_M, 13)
+    grid = np.geomspace(1e3, protocol_limits().max_stiffness_N_per_m, 13)
     stable = None
     for k in grid:
         if oscillates(end_stop_trace(k, mode, latency_s, damping, bandwidth_Hz)):
