@@ -65,7 +65,7 @@ class SharedStatus:
 
     SNAPSHOT_TIMEOUT_S = 2.0
     """How long `snapshot()` waits for a write in progress (a writer preempted mid-write on a loaded machine
-    holds the record for a scheduler slice or a stall of the machine, 100 ms and more here)."""
+    holds the record for a scheduler slice or a stall of the machine, which can last 100 ms and more)."""
 
     def __init__(self, ctx: multiprocessing.context.BaseContext):
         self._array = ctx.RawArray("d", len(_FIELDS))

@@ -67,8 +67,8 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 
 
 # The virtual drive runs on the same (possibly shared) machine as the loop: its feedback can pause for as long as
-# the machine stalls (50-120 ms measured on a shared 2-core VM), so without a rig file it gets a longer watchdog
-# than a real drive's default.
+# the machine stalls (tens of ms and more on a shared machine: docs/performance.md, "Runtime"), so without a rig
+# file it gets a longer watchdog than a real drive's default.
 VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
 VIRTUAL_SETUP_TIMEOUT_S = 120.0
 VIRTUAL_SAFETY = {
@@ -76,8 +76,8 @@ VIRTUAL_SAFETY = {
     "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S,
 }
 """What `--virtual` without `--config` runs with on a shared machine: a watchdog that rides out its stalls, and
-time for the virtual actuator's process (started once the loop is up) to import and connect (20-30 s measured on
-two cores with two busy loops and other test runs beside it)."""
+time for the virtual actuator's process (started once the loop is up) to import and connect on a loaded machine
+(tens of seconds: docs/performance.md, "Runtime")."""
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:

@@ -16,12 +16,11 @@ allocation per sample); percentiles come from its cumulative sum.
 **Real-time settings.** `apply_realtime()` tries SCHED_FIFO, `mlockall`, CPU pinning, a 1 ns timer slack and a
 CPU wake-up latency request (PM QoS, `/dev/cpu_dma_latency`, as `cyclictest` holds it) for the calling thread,
 and reports what it applied and what the system refused, and why. The latency request keeps the CPUs out of
-idle states that take longer to leave than it allows (0: none, the idle CPUs poll): on this VM a tick after a
-sleep in the guest's halt state cost twice a tick after a busy wait (its caches gone), 58 against 35 us for the
-physical renderer, and the request brought it to 35-38 us. `pin_process()`
-pins the process to the loop's CPU before JAX starts: XLA sizes its CPU thread pool by the CPUs a process may
-run on when it creates its runtime, and a renderer tick handed between threads on different CPUs costs several
-times the tick itself (tests/benchmarks/render.py).
+idle states that take longer to leave than it allows (0: none, the idle CPUs poll): a tick after a sleep in a
+deep idle state starts with cold caches and costs up to twice a tick after a busy wait (docs/performance.md,
+"Runtime"). `pin_process()` pins the process to the loop's CPU before JAX starts: XLA sizes its CPU thread
+pool by the CPUs a process may run on when it creates its runtime, and a renderer tick handed between threads
+on different CPUs costs several times the tick itself (tests/benchmarks/render.py).
 
 **Garbage collection.** `GcControl` freezes everything allocated at start-up (`gc.freeze()`), disables the
 automatic collector, and runs a generation-0 collection only in the slack of a tick (when enough time is left
@@ -212,13 +211,12 @@ class WarmUpLead:
     each one that ends late makes its tick late, and the p99 of the loop's lateness stays the machine's only
     if far fewer than 1 % do. Costs come from the warm-ups (`add`) and, when a warm-up was skipped because
     its lead did not fit, from the tick's own call, then the cold one (`observe`). The quantile is taken over
-    the last one or two `window` costs, so a lead that grew in a bad spell (in one here, 15 stalls of 1 ms
-    or more a second put the p99.9 at 10 ms and the warm-ups stopped) comes down again after it. Until
-    `min_samples` costs are known the lead is `margin` times their mean (`prior_s` before the first).
-    Measured in 10 s runs of the rig loop on this VM: a lead of 1.5 times the mean let 2-10 % of the
-    warm-ups end late, the p99 of the cost 1.0-1.3 % (loop lateness p99 14-21 us against 1-8 without
-    warm-ups), the p99.9 0-0.2 % (1 us). `refresh()` recomputes the quantile (a cumulative sum over the
-    histogram, tens of us): call it in the slack, not in the spin.
+    the last one or two `window` costs, so a lead that grew in a bad spell of stalls (which puts the p99.9 at
+    many ms and stops the warm-ups) comes down again after it. Until `min_samples` costs are known the lead is
+    `margin` times their mean (`prior_s` before the first). The p99.9 lets few warm-ups end late, where a
+    lead of 1.5 times the mean or the p99 lets 1-10 % do (docs/performance.md, "Runtime"). `refresh()`
+    recomputes the quantile (a cumulative sum over the histogram, tens of us): call it in the slack, not in
+    the spin.
     """
 
     def __init__(self, quantile: float = 99.9, min_samples: int = 1000, margin: float = 2.0,

@@ -84,7 +84,7 @@ def measure_runtime(cfg: RigConfig, seconds: float, profile: Profile | None = No
     """The rig loop on the virtual actuator for `seconds` (physical, then behavioural for the second half).
 
     The virtual actuator's process starts once the loop is up; it gets the virtual rig's setup time whatever
-    drive `cfg` is for (a loaded 2-core machine took more than a real drive's default 5 s to start it)."""
+    drive `cfg` is for (on a loaded machine it takes longer to start than a real drive's default 5 s)."""
     from .rig_cli import VIRTUAL_SETUP_TIMEOUT_S
     from .shm import KINDS
     from .supervisor import Rig, VirtualOptions

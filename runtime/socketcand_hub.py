@@ -1,7 +1,8 @@
 """A loopback CAN bus for cross-process runs: a socketcand rawmode server on 127.0.0.1.
 
-This machine has no vcan kernel module and python-can's `virtual` interface only works inside one process,
-so processes meet on a socketcand server instead, reached with python-can's `socketcand` interface
+A development machine or a container often has no vcan kernel module, and python-can's `virtual` interface only
+works inside one process, so processes meet on a socketcand server instead, reached with python-can's `socketcand`
+interface
 (`can.Bus(interface="socketcand", channel=CH, host="127.0.0.1", port=P)`). Like a bus, the hub relays every
 frame a client sends to all *other* clients that opened the same channel; a sender does not get its own frames.
 

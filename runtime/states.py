@@ -1,4 +1,4 @@
-"""The rig's state machine (seed 000): SETUP, INIT, RUNNING, FAULT, TERMINATION.
+"""The rig's state machine (`docs/references.md [1] section 2.2`): SETUP, INIT, RUNNING, FAULT, TERMINATION.
 
 ```
 SETUP --feedback, drive configured--> INIT --enabled, ramped in--> RUNNING
