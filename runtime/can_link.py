@@ -187,13 +187,15 @@ class CanRecorder:
             pack(
                 m.timestamp,
                 m.arbitration_id,
-                (m.is_extended_id and _EXTENDED) | (m.is_rx and _RX) | (m.is_error_frame and _ERROR_FRAME)
+                (m.is_extended_id and _EXTENDED)
+                | (m.is_rx and _RX)
+                | (m.is_error_frame and _ERROR_FRAME)
                 | (m.is_remote_frame and _REMOTE),
                 m.dlc,
                 bytes(m.data),
             )
             for m in messages
-        )  # fmt: skip
+        )
         fd = self._writer.fileno()
         for start in range(0, len(payload), _ATOMIC_BYTES):
             chunk = payload[start : start + _ATOMIC_BYTES]
@@ -430,8 +432,13 @@ class ActuatorLink:
     ) -> None:
         """Send a `Control` frame: enable or disable the drive, optionally clear a latched fault; the knob mass
         (kg, shift and select) the drive renders (0: its lightest)."""
-        values = {"Enable": int(enable), "FaultReset": int(fault_reset), "Mode": int(mode),
-                  "RenderedMass_Shift": rendered_mass_kg[0], "RenderedMass_Select": rendered_mass_kg[1]}  # fmt: skip
+        values = {
+            "Enable": int(enable),
+            "FaultReset": int(fault_reset),
+            "Mode": int(mode),
+            "RenderedMass_Shift": rendered_mass_kg[0],
+            "RenderedMass_Select": rendered_mass_kg[1],
+        }
         self._send([self.codec.encode("Control", values)])
 
     def send_heartbeat(self) -> None:

@@ -38,8 +38,12 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
         description=__doc__.replace("`", ""),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--profile", default=DEFAULT_PROFILE, metavar="P",
-                   help=f"profile file or library name (default {DEFAULT_PROFILE})")  # fmt: skip
+    p.add_argument(
+        "--profile",
+        default=DEFAULT_PROFILE,
+        metavar="P",
+        help=f"profile file or library name (default {DEFAULT_PROFILE})",
+    )
     p.add_argument("--rate-hz", type=float, metavar="HZ", help="loop rate (default 1000, or the config's)")
     p.add_argument("--config", metavar="FILE", help="rig configuration (TOML)")
     can = p.add_argument_group("CAN bus (any python-can interface)")
@@ -54,15 +58,29 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     virt.add_argument("--seed", type=int, default=0, help="seed of the hand and the load-cell noise")
     run_g = p.add_argument_group("run")
     run_g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    run_g.add_argument("--log", action="append", default=[], metavar="FILE",
-                       help="record signals (.mf4, .csv) or raw CAN (.blf, .asc, .trc, .log); repeatable")  # fmt: skip
+    run_g.add_argument(
+        "--log",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="record signals (.mf4, .csv) or raw CAN (.blf, .asc, .trc, .log); repeatable",
+    )
     run_g.add_argument("--json", action="store_true", help="print a JSON summary at exit")
-    run_g.add_argument("--self-test", action="store_true",
-                       help="measure whether this machine holds the rate (bare loop, runtime loop, renderer ticks)")  # fmt: skip
-    run_g.add_argument("--seconds", type=float, default=None, metavar="S",
-                       help="--self-test: seconds of each measurement (default 3 and 6)")  # fmt: skip
-    p.add_argument("--rig-id", metavar="ID", help="join Zenoh as this rig (default endpoint: listen on "
-                   f"{wire.DEFAULT_ENDPOINT})")  # fmt: skip
+    run_g.add_argument(
+        "--self-test",
+        action="store_true",
+        help="measure whether this machine holds the rate (bare loop, runtime loop, renderer ticks)",
+    )
+    run_g.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        metavar="S",
+        help="--self-test: seconds of each measurement (default 3 and 6)",
+    )
+    p.add_argument(
+        "--rig-id", metavar="ID", help=f"join Zenoh as this rig (default endpoint: listen on {wire.DEFAULT_ENDPOINT})"
+    )
     wire.add_zenoh_arguments(p)
 
 
@@ -102,8 +120,10 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
     if args.virtual and any(getattr(args, k) is not None for k in ("can_interface", "can_channel", "can_bitrate")):
-        raise UserError("--virtual runs the simulated actuator on its own bus; leave out --can-interface, "
-                        "--can-channel and --can-bitrate")  # fmt: skip
+        raise UserError(
+            "--virtual runs the simulated actuator on its own bus; leave out --can-interface, "
+            "--can-channel and --can-bitrate"
+        )
     if not args.virtual and (args.driver or args.driver_force is not None or args.human):
         raise UserError("--driver, --driver-force and --human drive the virtual actuator: add --virtual")
     if not args.driver and (args.driver_force is not None or args.human):
@@ -127,8 +147,7 @@ def _run_rig(args: argparse.Namespace, cfg, profile) -> int:
 
     virtual = None
     if args.virtual:
-        virtual = VirtualOptions(driver=args.driver, driver_force_N=args.driver_force, human=args.human,
-                                 seed=args.seed)  # fmt: skip
+        virtual = VirtualOptions(driver=args.driver, driver_force_N=args.driver_force, human=args.human, seed=args.seed)
         if args.driver:
             from .driver_hand import gate_positions, parse_sequence
 
@@ -205,8 +224,12 @@ def _supervise(args: argparse.Namespace, rig, stop: threading.Event, reason: lis
         if now - last_warn >= OVERRUN_WARNING_PERIOD_S:
             st = rig.read_status()
             if st["overruns"] > last_overruns:
-                log.warning("%d missed deadlines in the last %.0f s (lateness p99 %.0f us)",
-                            st["overruns"] - last_overruns, now - last_warn, st["lateness_p99_us"])  # fmt: skip
+                log.warning(
+                    "%d missed deadlines in the last %.0f s (lateness p99 %.0f us)",
+                    st["overruns"] - last_overruns,
+                    now - last_warn,
+                    st["lateness_p99_us"],
+                )
             last_warn, last_overruns = now, int(st["overruns"])
     log.info("stopping: %s", reason[0])
 

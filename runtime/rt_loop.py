@@ -219,8 +219,15 @@ class WarmUpLead:
     the spin.
     """
 
-    def __init__(self, quantile: float = 99.9, min_samples: int = 1000, margin: float = 2.0,
-                 guard_s: float = 2e-5, prior_s: float = 1e-4, window: int = 10_000):  # fmt: skip
+    def __init__(
+        self,
+        quantile: float = 99.9,
+        min_samples: int = 1000,
+        margin: float = 2.0,
+        guard_s: float = 2e-5,
+        prior_s: float = 1e-4,
+        window: int = 10_000,
+    ):
         self.quantile = quantile
         self.min_samples = min_samples
         self.margin = margin

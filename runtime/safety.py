@@ -276,8 +276,10 @@ class FeedbackPlausibility:
         x, y = float(position[0]), float(position[1])
         vx, vy = float(velocity[0]), float(velocity[1])
         reason = ""
-        for name, p, v, travel, vmax in (("shift", x, vx, lim.travel_m[0], lim.max_velocity_m_s[0]),
-                                         ("select", y, vy, lim.travel_m[1], lim.max_velocity_m_s[1])):  # fmt: skip
+        for name, p, v, travel, vmax in (
+            ("shift", x, vx, lim.travel_m[0], lim.max_velocity_m_s[0]),
+            ("select", y, vy, lim.travel_m[1], lim.max_velocity_m_s[1]),
+        ):
             if not (math.isfinite(p) and abs(p) <= travel):
                 reason = f"{name} position {p * 1e3:.1f} mm outside the travel of +-{travel * 1e3:.1f} mm"
                 break
@@ -291,8 +293,10 @@ class FeedbackPlausibility:
                 for name, p0, p1, v0, v1 in (("shift", prev[1], x, prev[3], vx), ("select", prev[2], y, prev[4], vy)):
                     step, predicted = p1 - p0, 0.5 * (v0 + v1) * dt
                     if abs(step - predicted) > lim.step_tolerance_m:
-                        reason = (f"{name} position step {step * 1e3:.1f} mm in {dt * 1e3:.1f} ms where the reported "
-                                  f"velocity gives {predicted * 1e3:.1f} mm")  # fmt: skip
+                        reason = (
+                            f"{name} position step {step * 1e3:.1f} mm in {dt * 1e3:.1f} ms where the reported "
+                            f"velocity gives {predicted * 1e3:.1f} mm"
+                        )
                         break
         if not reason:
             self._prev = (sample_time_s, x, y, vx, vy)
@@ -353,8 +357,13 @@ class OutputStage:
             for a in range(AXIS_COUNT):
                 o = rereference(orows[a], lv[a], lv[2 + a])
                 n = law[a]
-                law[a] = [(1.0 - w) * o[0] + w * n[0], (1.0 - w) * o[1] + w * n[1], (1.0 - w) * o[2] + w * n[2],
-                          n[3], n[4]]  # fmt: skip
+                law[a] = [
+                    (1.0 - w) * o[0] + w * n[0],
+                    (1.0 - w) * o[1] + w * n[1],
+                    (1.0 - w) * o[2] + w * n[2],
+                    n[3],
+                    n[4],
+                ]
         self._law_rows = law
         self.law[:] = law
         return self.safety.apply_rows(law, lv, self.ramp.advance(dt_s), dt_s)

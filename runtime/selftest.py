@@ -39,8 +39,16 @@ MAX_MISSED_FRACTION = 1e-3
 MAX_COMPUTE_FRACTION = 0.8
 
 
-def _bare_loop(conn: Any, period_s: float, spin_s: float, seconds: float, priority: int, lock: bool,
-               cpu: int | None, wakeup_latency_us: int) -> None:  # fmt: skip
+def _bare_loop(
+    conn: Any,
+    period_s: float,
+    spin_s: float,
+    seconds: float,
+    priority: int,
+    lock: bool,
+    cpu: int | None,
+    wakeup_latency_us: int,
+) -> None:
     """Child process: the scheduler with no work; sends back its statistics."""
     report = apply_realtime(priority, lock, cpu, wakeup_latency_us=wakeup_latency_us)
     sched = Scheduler(period_s, spin_s)
@@ -50,8 +58,14 @@ def _bare_loop(conn: Any, period_s: float, spin_s: float, seconds: float, priori
     while sched.deadline_s < end:
         sched.wait()
         hist.add(sched.lateness_s)
-    conn.send({"lateness_us": hist.summary(), "ticks": sched.ticks, "missed_deadlines": sched.overruns,
-               "realtime": report.as_dict()})  # fmt: skip
+    conn.send(
+        {
+            "lateness_us": hist.summary(),
+            "ticks": sched.ticks,
+            "missed_deadlines": sched.overruns,
+            "realtime": report.as_dict(),
+        }
+    )
 
 
 def measure_bare_loop(cfg: RigConfig, seconds: float) -> dict[str, Any]:
@@ -59,9 +73,21 @@ def measure_bare_loop(cfg: RigConfig, seconds: float) -> dict[str, Any]:
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     lp = cfg.loop
-    p = ctx.Process(target=_bare_loop, name="bare-loop", daemon=True,
-                    args=(child, lp.period_s, lp.spin_s, seconds, lp.realtime_priority, lp.lock_memory,
-                          lp.cpu_index(auto_cpu()), lp.wakeup_latency_us))  # fmt: skip
+    p = ctx.Process(
+        target=_bare_loop,
+        name="bare-loop",
+        daemon=True,
+        args=(
+            child,
+            lp.period_s,
+            lp.spin_s,
+            seconds,
+            lp.realtime_priority,
+            lp.lock_memory,
+            lp.cpu_index(auto_cpu()),
+            lp.wakeup_latency_us,
+        ),
+    )
     p.start()
     try:
         if not parent.poll(seconds + 60.0):
@@ -75,12 +101,14 @@ def measure_bare_loop(cfg: RigConfig, seconds: float) -> dict[str, Any]:
 
 def behavioural_profile() -> Profile:
     """A behavioural profile with the default feel (the self-test's second renderer)."""
-    return parse_profile({"schema_version": 1, "id": "selftest-behavioural", "name": "self-test behavioural",
-                          "kind": "behavioural"})  # fmt: skip
+    return parse_profile(
+        {"schema_version": 1, "id": "selftest-behavioural", "name": "self-test behavioural", "kind": "behavioural"}
+    )
 
 
-def measure_runtime(cfg: RigConfig, seconds: float, profile: Profile | None = None,
-                    kinds: tuple[str, ...] | None = None) -> dict[str, Any]:  # fmt: skip
+def measure_runtime(
+    cfg: RigConfig, seconds: float, profile: Profile | None = None, kinds: tuple[str, ...] | None = None
+) -> dict[str, Any]:
     """The rig loop on the virtual actuator for `seconds` (physical, then behavioural for the second half).
 
     The virtual actuator's process starts once the loop is up; it gets the virtual rig's setup time whatever
@@ -134,7 +162,7 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
             "missed_deadlines": bare["missed_deadlines"],
             "ticks": bare["ticks"],
             "seconds": bare_s,
-        },  # fmt: skip
+        },
         "runtime": {
             "lateness_us": runtime["lateness_us"],
             "tick_compute_us": runtime["tick_compute_us"],
@@ -144,7 +172,7 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
             "fault": runtime["fault"],
             "clamped_ticks": runtime["clamped_ticks"],
             "seconds": runtime_s,
-        },  # fmt: skip
+        },
         "machine": {
             **census.summary(),
             "tick_p99_floor_us": tick_p99_floor_us(census, runtime["tick_compute_us"]["p50"]),
@@ -156,8 +184,9 @@ def run_self_test(cfg: RigConfig, seconds: float | None = None) -> dict[str, Any
     return report
 
 
-def verdict(rt_missed: float, bare_missed: float, compute_p99_us: float, period_us: float, clamped_ticks: int,
-            fault: str = "") -> tuple[bool, str, dict[str, Any]]:  # fmt: skip
+def verdict(
+    rt_missed: float, bare_missed: float, compute_p99_us: float, period_us: float, clamped_ticks: int, fault: str = ""
+) -> tuple[bool, str, dict[str, Any]]:
     """(holds, reason, the figure decided on) from one run's figures (fractions, us); `fault`: the runtime
     loop's fault reason, '' when it did not fault."""
     figures = verdict_figures(rt_missed, bare_missed, compute_p99_us, period_us, clamped_ticks)
@@ -167,30 +196,56 @@ def verdict(rt_missed: float, bare_missed: float, compute_p99_us: float, period_
         why = f"the runtime loop faulted: {fault}"
         decided = {"name": "runtime loop faults", "value": 1, "limit": 0}
     elif holds:
-        why = (f"every figure is within its limit; the closest: {_figure_text(decided)} (the runtime loop "
-               f"missed {rt_missed:.2%} of its deadlines, the bare loop {bare_missed:.2%})")  # fmt: skip
+        why = (
+            f"every figure is within its limit; the closest: {_figure_text(decided)} (the runtime loop "
+            f"missed {rt_missed:.2%} of its deadlines, the bare loop {bare_missed:.2%})"
+        )
     else:
         why = f"{_figure_text(decided)}: {decided['meaning']}"
     return holds, why, {k: decided[k] for k in ("name", "value", "limit")}
 
 
-def verdict_figures(rt_missed: float, bare_missed: float, compute_p99_us: float, period_us: float,
-                    clamped_ticks: int) -> list[dict[str, Any]]:  # fmt: skip
+def verdict_figures(
+    rt_missed: float, bare_missed: float, compute_p99_us: float, period_us: float, clamped_ticks: int
+) -> list[dict[str, Any]]:
     """The figures the verdict weighs, each with its limit and what exceeding it means."""
     return [
-        {"name": "runtime loop missed deadlines", "value": rt_missed, "limit": MAX_MISSED_FRACTION, "unit": "%",
-         "meaning": f"the bare loop {bare_missed:.2%}, so "
-                    + ("the rig's own work (its tick, and the virtual actuator and CAN hub beside it) does not fit "
-                       "this machine's CPUs" if rt_missed > 2 * bare_missed else
-                       "the machine stalls the runtime loop as it stalls the bare loop")},
-        {"name": "bare loop missed deadlines", "value": bare_missed, "limit": MAX_MISSED_FRACTION, "unit": "%",
-         "meaning": "the scheduler alone misses deadlines: this machine stalls (a virtual machine or CPU "
-                    "contention), so any rig run here will; a dedicated core or an RT kernel is needed"},
-        {"name": "runtime tick compute p99", "value": compute_p99_us, "limit": MAX_COMPUTE_FRACTION * period_us,
-         "unit": "us", "meaning": f"the runtime tick takes over 80 % of the {period_us:.0f} us period at p99"},
-        {"name": "clamped catch-up ticks", "value": clamped_ticks, "limit": 0, "unit": "",
-         "meaning": "the loop fell so far behind that it dropped model time (stalls longer than its catch-up)"},
-    ]  # fmt: skip
+        {
+            "name": "runtime loop missed deadlines",
+            "value": rt_missed,
+            "limit": MAX_MISSED_FRACTION,
+            "unit": "%",
+            "meaning": f"the bare loop {bare_missed:.2%}, so "
+            + (
+                "the rig's own work (its tick, and the virtual actuator and CAN hub beside it) does not fit "
+                "this machine's CPUs"
+                if rt_missed > 2 * bare_missed
+                else "the machine stalls the runtime loop as it stalls the bare loop"
+            ),
+        },
+        {
+            "name": "bare loop missed deadlines",
+            "value": bare_missed,
+            "limit": MAX_MISSED_FRACTION,
+            "unit": "%",
+            "meaning": "the scheduler alone misses deadlines: this machine stalls (a virtual machine or CPU "
+            "contention), so any rig run here will; a dedicated core or an RT kernel is needed",
+        },
+        {
+            "name": "runtime tick compute p99",
+            "value": compute_p99_us,
+            "limit": MAX_COMPUTE_FRACTION * period_us,
+            "unit": "us",
+            "meaning": f"the runtime tick takes over 80 % of the {period_us:.0f} us period at p99",
+        },
+        {
+            "name": "clamped catch-up ticks",
+            "value": clamped_ticks,
+            "limit": 0,
+            "unit": "",
+            "meaning": "the loop fell so far behind that it dropped model time (stalls longer than its catch-up)",
+        },
+    ]
 
 
 def _figure_text(f: dict[str, Any]) -> str:
@@ -215,9 +270,7 @@ def _text(r: dict[str, Any]) -> str:
         f"{m['lost_fraction']:.1%} of the time lost; from the gaps alone the tick's p99 is "
         f"{m['tick_p99_floor_us']:.0f} us",
         "  renderer tick: "
-        + "; ".join(
-            f"{k} p50 {v['p50']:.0f} us, p99 {v['p99']:.0f} us" for k, v in r["render_us"].items()
-        ),  # fmt: skip
+        + "; ".join(f"{k} p50 {v['p50']:.0f} us, p99 {v['p99']:.0f} us" for k, v in r["render_us"].items()),
         "  real-time: applied "
         + (", ".join(r["realtime"].get("applied", [])) or "nothing")
         + ("; refused " + "; ".join(r["realtime"]["refused"]) if r["realtime"].get("refused") else ""),

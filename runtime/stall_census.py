@@ -57,8 +57,17 @@ class StallCensus:
         }
 
 
-def _spin(conn: Any, seconds: float, width_s: float, window_s: float, threshold_ns: int, priority: int,
-          lock: bool, cpu: int | None, wakeup_latency_us: int) -> None:  # fmt: skip
+def _spin(
+    conn: Any,
+    seconds: float,
+    width_s: float,
+    window_s: float,
+    threshold_ns: int,
+    priority: int,
+    lock: bool,
+    cpu: int | None,
+    wakeup_latency_us: int,
+) -> None:
     """Child process: spin `width_s` of each `window_s` for `seconds`, recording gaps; sends the arrays back."""
     report = apply_realtime(priority, lock, cpu, wakeup_latency_us=wakeup_latency_us)
     clock = time.perf_counter_ns
@@ -85,22 +94,40 @@ def _spin(conn: Any, seconds: float, width_s: float, window_s: float, threshold_
 
 def merged(censuses: list[StallCensus]) -> StallCensus:
     """One census of several taken in the same process's clock (windows and gaps side by side)."""
-    return StallCensus(np.concatenate([c.windows_ns for c in censuses]),
-                       np.concatenate([c.gap_start_ns for c in censuses]), np.concatenate([c.gap_ns for c in censuses]),
-                       censuses[0].threshold_us, censuses[-1].realtime)  # fmt: skip
+    return StallCensus(
+        np.concatenate([c.windows_ns for c in censuses]),
+        np.concatenate([c.gap_start_ns for c in censuses]),
+        np.concatenate([c.gap_ns for c in censuses]),
+        censuses[0].threshold_us,
+        censuses[-1].realtime,
+    )
 
 
-def measure_stalls(cfg: RigConfig, seconds: float, width_s: float = 0.5, window_s: float = 1.0,
-                   threshold_us: float = 5.0) -> StallCensus:  # fmt: skip
+def measure_stalls(
+    cfg: RigConfig, seconds: float, width_s: float = 0.5, window_s: float = 1.0, threshold_us: float = 5.0
+) -> StallCensus:
     """A census over `seconds` (spinning `width_s` of each `window_s`) on the loop's CPU, in its own process."""
     if not 0.0 < width_s <= 0.95 * window_s:
         raise ValueError(f"census width {width_s} s must be within (0, 0.95 x the {window_s} s window]")
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     lp = cfg.loop
-    p = ctx.Process(target=_spin, name="stall-census", daemon=True,
-                    args=(child, seconds, width_s, window_s, round(threshold_us * 1e3), lp.realtime_priority,
-                          lp.lock_memory, lp.cpu_index(auto_cpu()), lp.wakeup_latency_us))  # fmt: skip
+    p = ctx.Process(
+        target=_spin,
+        name="stall-census",
+        daemon=True,
+        args=(
+            child,
+            seconds,
+            width_s,
+            window_s,
+            round(threshold_us * 1e3),
+            lp.realtime_priority,
+            lp.lock_memory,
+            lp.cpu_index(auto_cpu()),
+            lp.wakeup_latency_us,
+        ),
+    )
     p.start()
     try:
         if not parent.poll(seconds + 60.0):
@@ -113,8 +140,9 @@ def measure_stalls(cfg: RigConfig, seconds: float, width_s: float = 0.5, window_
     return StallCensus(windows, starts, lengths, threshold_us, realtime)
 
 
-def tick_p99_floor_us(census: StallCensus, work_us: float, q: float = 99.0, samples: int = 20_000,
-                      seed: int = 0) -> float:  # fmt: skip
+def tick_p99_floor_us(
+    census: StallCensus, work_us: float, q: float = 99.0, samples: int = 20_000, seed: int = 0
+) -> float:
     """The q-th percentile duration, us, of `work_us` of computation started at random running instants of the
     census and stretched by every recorded gap that begins before it ends."""
     windows = census.windows_ns

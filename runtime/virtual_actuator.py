@@ -201,12 +201,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", type=int, metavar="PORT", help="join the socketcand hub at 127.0.0.1:PORT")
     parser.add_argument("--channel", default="can0", help="socketcand channel name (default can0)")
     parser.add_argument("--driver", metavar="SEQUENCE", help="gear sequence of the scripted hand, like N-1-2-3")
-    parser.add_argument("--driver-force", type=float, default=DriverParams.force_limit_N, metavar="N",
-                        help="force limit of the hand, N (default %(default)s)")  # fmt: skip
-    parser.add_argument("--driver-speed", type=float, default=DriverParams.speed_m_s, metavar="M_S",
-                        help="hand speed along the gate, m/s (default %(default)s)")  # fmt: skip
-    parser.add_argument("--dwell", type=float, default=DriverParams.dwell_s, metavar="S",
-                        help="time in each gear, s (default %(default)s)")  # fmt: skip
+    parser.add_argument(
+        "--driver-force",
+        type=float,
+        default=DriverParams.force_limit_N,
+        metavar="N",
+        help="force limit of the hand, N (default %(default)s)",
+    )
+    parser.add_argument(
+        "--driver-speed",
+        type=float,
+        default=DriverParams.speed_m_s,
+        metavar="M_S",
+        help="hand speed along the gate, m/s (default %(default)s)",
+    )
+    parser.add_argument(
+        "--dwell",
+        type=float,
+        default=DriverParams.dwell_s,
+        metavar="S",
+        help="time in each gear, s (default %(default)s)",
+    )
     parser.add_argument("--human", action="store_true", help="vary force, timing and overshoot (seeded)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the hand and the load-cell noise")
     parser.add_argument(
@@ -218,13 +233,22 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         driver = DriverParams(
-            force_limit_N=args.driver_force, speed_m_s=args.driver_speed, dwell_s=args.dwell, human=args.human,
+            force_limit_N=args.driver_force,
+            speed_m_s=args.driver_speed,
+            dwell_s=args.dwell,
+            human=args.human,
             seed=args.seed,
-        )  # fmt: skip
+        )
         config = VirtualActuatorConfig(
-            port=args.port, connect_port=args.connect, channel=args.channel, driver_sequence=args.driver,
-            driver=driver, seed=args.seed, command_timeout_s=args.command_timeout_ms * 1e-3, duration_s=args.duration,
-        )  # fmt: skip
+            port=args.port,
+            connect_port=args.connect,
+            channel=args.channel,
+            driver_sequence=args.driver,
+            driver=driver,
+            seed=args.seed,
+            command_timeout_s=args.command_timeout_ms * 1e-3,
+            duration_s=args.duration,
+        )
         final = run(
             config,
             on_ready=lambda port: print(
