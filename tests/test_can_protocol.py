@@ -124,7 +124,7 @@ def test_a_value_is_encoded_exactly_or_refused_never_wrapped(data: st.DataObject
 
 def test_the_lever_references_are_saturated_never_refused() -> None:
     # Feedback velocity reaches 3.2767 m/s, RefVelocity stops at 3.2766 m/s: the command at that lever speed
-    # must still be encodable (it faulted the rig as "command not encodable").
+    # must still be encodable (else the rig faults with "command not encodable").
     host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
     fast = {name: _values_for(DB.get_message_by_name(name), 0.5) for name in COMMAND_SET}
     fast["Command_Damping"].update(RefVelocity_Shift=3.2767, RefVelocity_Select=-3.2768 - 1e-3)
@@ -297,8 +297,15 @@ def test_link_round_trip_commands_and_feedback() -> None:
         assert damping["Damping_Shift"] == pytest.approx(25.5, abs=0.05)
         assert damping["RefVelocity_Select"] == pytest.approx(1.5, abs=1e-4)
         control = frames[3].values
-        assert control == {"CRC": control["CRC"], "AliveCounter": 0, "Enable": 1, "FaultReset": 1, "Mode": 1,
-                           "RenderedMass_Shift": pytest.approx(0.4), "RenderedMass_Select": pytest.approx(5.0)}  # fmt: skip
+        assert control == {
+            "CRC": control["CRC"],
+            "AliveCounter": 0,
+            "Enable": 1,
+            "FaultReset": 1,
+            "Mode": 1,
+            "RenderedMass_Shift": pytest.approx(0.4),
+            "RenderedMass_Select": pytest.approx(5.0),
+        }
 
         # Two samples queued: poll returns the newest complete one, once.
         drive_bus.send(drive.encode("DriveStatus", {"DriveState": 2, "Mode": 0, "FaultCode": 1, "RxErrorCount": 3}))

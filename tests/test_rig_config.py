@@ -91,8 +91,8 @@ def test_split_logs_and_units():
     assert [p.name for p in logs.signals] == ["a.mf4", "b.CSV"] and logs.raw_can == "c.blf"
     with pytest.raises(RigError, match="only one raw CAN recording"):
         split_logs(["a.blf", "b.asc"])
-    assert [unit_of(n) for n in ("x_m", "vx_m_s", "cmd_shift_stiffness_N_per_m", "slip_speed_rad_s", "gear")] == [
-        "m", "m/s", "N/m", "rad/s", ""]  # fmt: skip
+    names = ("x_m", "vx_m_s", "cmd_shift_stiffness_N_per_m", "slip_speed_rad_s", "gear")
+    assert [unit_of(n) for n in names] == ["m", "m/s", "N/m", "rad/s", ""]
 
 
 def _rows(n: int) -> np.ndarray:

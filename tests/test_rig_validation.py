@@ -15,11 +15,12 @@ from profiles.model import SECTION_SETS
 from profiles.stability import validate
 from runtime.can_codec import COMMAND_SET, DRIVE, HOST, ActuatorCodec
 from runtime.config import load_config
+from runtime.dbc import protocol_limits
 from runtime.safety import OutputStage
 
 TICKS = 150
 TRAVEL_M = 0.1
-MAX_SPEED_M_S = 3.2767  # the largest feedback velocity the DBC carries
+MAX_SPEED_M_S = protocol_limits().max_velocity_m_s  # the largest feedback velocity the DBC carries
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +64,9 @@ def _render_and_encode(renderer, profile, levers) -> None:
     between the given states and moves with its velocity in between. Fails on a non-finite or unencodable command."""
     cfg = load_config()
     stage = OutputStage(cfg.axis_limits())
-    stage.safety.set_profile_limits(float(profile.limits["limits.max_force"]),
-                                    float(profile.limits["limits.max_stiffness"]))  # fmt: skip
+    stage.safety.set_profile_limits(
+        float(profile.limits["limits.max_force"]), float(profile.limits["limits.max_stiffness"])
+    )
     stage.ramp.to(1.0, 0.0)
     host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
     packed = renderer.pack(profile)
@@ -121,6 +123,9 @@ def test_accepted_physical_profiles_render_finite_encodable_commands(physical_re
 
 
 def test_the_lever_at_the_largest_feedback_speed_is_encodable(physical_renderer):
-    # 3.2767 m/s is a feedback the DBC carries and the command's reference could not: it faulted the rig.
-    _render_and_encode(physical_renderer, resolve_profile("fwd-midsize"),
-                       [(0.0, 0.0, MAX_SPEED_M_S, -MAX_SPEED_M_S), (0.05, 0.0, -MAX_SPEED_M_S, 0.0)])  # fmt: skip
+    # The largest feedback speed is one the command's reference cannot carry: it is saturated, not a fault.
+    _render_and_encode(
+        physical_renderer,
+        resolve_profile("fwd-midsize"),
+        [(0.0, 0.0, MAX_SPEED_M_S, -MAX_SPEED_M_S), (0.05, 0.0, -MAX_SPEED_M_S, 0.0)],
+    )

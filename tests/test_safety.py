@@ -201,8 +201,9 @@ def test_ramp_crossfade_and_watchdog():
 
 # --- feedback plausibility ------------------------------------------------------------------------------------
 
-PLAUSIBLE = PlausibilityLimits(travel_m=(0.1, 0.1), max_velocity_m_s=(3.0, 3.0), step_tolerance_m=0.005,
-                               step_gap_s=0.005, count=5, window_s=0.1)  # fmt: skip
+PLAUSIBLE = PlausibilityLimits(
+    travel_m=(0.1, 0.1), max_velocity_m_s=(3.0, 3.0), step_tolerance_m=0.005, step_gap_s=0.005, count=5, window_s=0.1
+)
 
 
 def _sample(check: FeedbackPlausibility, t: float, x: float, vx: float, y: float = 0.0, vy: float = 0.0) -> str:

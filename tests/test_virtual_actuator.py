@@ -35,11 +35,20 @@ TEST_GATE = {
 # Open-loop force control (no load-cell force loop): the lever is a bare mass.
 FRICTIONLESS = (
     AxisPlant(mass_kg=0.5, viscous_Ns_per_m=0.0, coulomb_N=0.0, load_cell_noise_N=0.0, force_loop_gain=0.0),
-    AxisPlant(mass_kg=0.4, viscous_Ns_per_m=0.0, coulomb_N=0.0, load_cell_noise_N=0.0, stop_low_m=-0.05,
-              stop_high_m=0.05, force_loop_gain=0.0),
-)  # fmt: skip
-OPEN_LOOP = (AxisPlant(force_loop_gain=0.0), AxisPlant(mass_kg=0.4, stop_low_m=-0.05, stop_high_m=0.05,
-                                                       force_loop_gain=0.0))  # fmt: skip
+    AxisPlant(
+        mass_kg=0.4,
+        viscous_Ns_per_m=0.0,
+        coulomb_N=0.0,
+        load_cell_noise_N=0.0,
+        stop_low_m=-0.05,
+        stop_high_m=0.05,
+        force_loop_gain=0.0,
+    ),
+)
+OPEN_LOOP = (
+    AxisPlant(force_loop_gain=0.0),
+    AxisPlant(mass_kg=0.4, stop_low_m=-0.05, stop_high_m=0.05, force_loop_gain=0.0),
+)
 ZERO = (AxisCommand(), AxisCommand())
 WAIT_S = 10.0  # bound of every wait on the actuator process
 

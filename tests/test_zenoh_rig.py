@@ -746,7 +746,7 @@ def test_tls_with_client_certificates_and_access_control(tmp_path):
     assert backend.loaded == [make_profile().content_hash]
 
 
-# ---------------------------------------------------------------------------------------------------- issue 14
+# ---------------------------------------------------------------------------------------------------- stability
 
 
 def unstable_profile() -> dict:
@@ -793,7 +793,7 @@ def test_push_and_set_validate_stability_locally(run_cli, rig, tmp_path):
             + b"}}",
             "limits.max_force",
             "expected a number",
-        ),  # fmt: skip
+        ),
     ],
 )
 def test_payloads_that_raised_get_a_reply_naming_the_field(client, rig, payload, field, message):
@@ -984,8 +984,13 @@ def test_2000_hostile_payloads_each_get_an_answer_and_cost_no_memory(client, bac
     rss: list[float] = []
 
     @settings(HOSTILE, max_examples=2000)
-    @given(st.one_of(ALL_PROFILE_PAYLOADS.map(lambda c: ("profile", c)), PARAMS_PAYLOADS.map(lambda c: ("params", c)),
-                     ESTOP_PAYLOADS.map(lambda p: ("estop", (p, None)))))  # fmt: skip
+    @given(
+        st.one_of(
+            ALL_PROFILE_PAYLOADS.map(lambda c: ("profile", c)),
+            PARAMS_PAYLOADS.map(lambda c: ("params", c)),
+            ESTOP_PAYLOADS.map(lambda p: ("estop", (p, None))),
+        )
+    )
     def hostile(case):
         op, (payload, field) = case
         if op == "estop":
