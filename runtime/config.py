@@ -114,6 +114,20 @@ class RigConfig:
         return asdict(self)
 
 
+# The virtual drive runs on the same (possibly shared) machine as the loop: its feedback can pause for as long as
+# the machine stalls (tens of ms and more on a shared machine: docs/performance.md, "Runtime"), so without a rig
+# file it gets a longer watchdog than a real drive's default.
+VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
+VIRTUAL_SETUP_TIMEOUT_S = 120.0
+VIRTUAL_SAFETY = {
+    "safety.feedback_timeout_s": VIRTUAL_FEEDBACK_TIMEOUT_S,
+    "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S,
+}
+"""What `shiftfeel rig --virtual` without `--config` runs with (overrides for `load_config`) on a shared machine: a watchdog that rides out its stalls, and
+time for the virtual actuator's process (started once the loop is up) to import and connect on a loaded machine
+(tens of seconds: docs/performance.md, "Runtime")."""
+
+
 # name: (type, lower, upper); bounds inclusive; None = unbounded
 _NUM = {
     "loop.rate_hz": (float, 50.0, 10_000.0),

@@ -84,21 +84,9 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     wire.add_zenoh_arguments(p)
 
 
-# The virtual drive runs on the same (possibly shared) machine as the loop: its feedback can pause for as long as
-# the machine stalls (tens of ms and more on a shared machine: docs/performance.md, "Runtime"), so without a rig
-# file it gets a longer watchdog than a real drive's default.
-VIRTUAL_FEEDBACK_TIMEOUT_S = 0.25
-VIRTUAL_SETUP_TIMEOUT_S = 120.0
-VIRTUAL_SAFETY = {
-    "safety.feedback_timeout_s": VIRTUAL_FEEDBACK_TIMEOUT_S,
-    "safety.setup_timeout_s": VIRTUAL_SETUP_TIMEOUT_S,
-}
-"""What `--virtual` without `--config` runs with on a shared machine: a watchdog that rides out its stalls, and
-time for the virtual actuator's process (started once the loop is up) to import and connect on a loaded machine
-(tens of seconds: docs/performance.md, "Runtime")."""
-
-
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    from .config import VIRTUAL_SAFETY
+
     out: dict[str, object] = {
         "loop.rate_hz": args.rate_hz,
         "can.interface": args.can_interface,

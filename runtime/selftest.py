@@ -31,7 +31,7 @@ from typing import Any
 
 from profiles import DEFAULT_PROFILE, Profile, parse_profile, resolve_profile
 
-from .config import RigConfig
+from .config import VIRTUAL_SETUP_TIMEOUT_S, RigConfig
 from .rt_loop import LatencyHistogram, Scheduler, apply_realtime, auto_cpu
 from .stall_census import measure_stalls, tick_p99_floor_us
 
@@ -113,7 +113,6 @@ def measure_runtime(
 
     The virtual actuator's process starts once the loop is up; it gets the virtual rig's setup time whatever
     drive `cfg` is for (on a loaded machine it takes longer to start than a real drive's default 5 s)."""
-    from .rig_cli import VIRTUAL_SETUP_TIMEOUT_S
     from .shm import KINDS
     from .supervisor import Rig, VirtualOptions
 

@@ -23,7 +23,7 @@ from profiles.rig_state import RigState
 from runtime import rig_cli
 from runtime.can_codec import DRIVE, ActuatorCodec
 from runtime.can_link import open_bus
-from runtime.config import load_config
+from runtime.config import VIRTUAL_SAFETY, load_config
 from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS
 from runtime.states import FaultCode
 from runtime.supervisor import Rig, VirtualOptions
@@ -41,13 +41,13 @@ POLL_S = 0.02  # poll interval of the waits below (each bounded by its own timeo
 
 def rig_config():
     # the virtual rig's settings, with the feedback timeout and fault ramp these tests check against
-    return load_config(None, {**rig_cli.VIRTUAL_SAFETY, "safety.feedback_timeout_s": TIMEOUT_S,
+    return load_config(None, {**VIRTUAL_SAFETY, "safety.feedback_timeout_s": TIMEOUT_S,
                               "safety.fault_ramp_s": FAULT_RAMP_S})  # fmt: skip
 
 
 def virtual_rig_config():
     # what `shiftfeel rig --virtual` runs with: a watchdog that rides out this shared machine's stalls
-    return load_config(None, rig_cli.VIRTUAL_SAFETY)
+    return load_config(None, VIRTUAL_SAFETY)
 
 
 class Trace:
@@ -464,7 +464,7 @@ def test_self_test_measures_bare_loop_machine_and_runtime_and_gives_a_verdict(ca
 def test_signals_and_raw_can_are_recorded(tmp_path):
     signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
     # The virtual rig's feedback timeout of `shiftfeel rig --virtual`: this test is about recording, not the watchdog.
-    cfg = load_config(None, rig_cli.VIRTUAL_SAFETY)
+    cfg = load_config(None, VIRTUAL_SAFETY)
     with Rig(cfg, resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
              logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
         st = wait_state(rig, RigState.RUNNING, 60.0)
