@@ -5,8 +5,8 @@ its own node name: a codec encodes only the messages its node sends and accepts 
 receives. Encoding and decoding are cantools' (messages looked up once); the codec checks every value against
 its signal's DBC range itself, once, before `encode(..., strict=False)` (cantools' own strict check costs more
 than the encoding), saturates the reference signals that follow the lever (`SATURATED_SIGNALS`), and refuses a
-DBC whose ranges do not fit their signals' bits. This module adds what a DBC
-cannot express:
+DBC whose ranges do not fit their signals' bits or whose value tables disagree with the enumerations that
+name them (`VALUE_TABLES`: `DriveMode`, `DriveStatus`, `DriveFault`). This module adds what a DBC cannot express:
 
 - **CRC**: CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF) over the message's 16-bit
   `E2E_DataID` attribute (low byte, high byte) and bytes 1..7 of the encoded frame, carried in the `CRC` signal.
@@ -34,7 +34,7 @@ from cantools.database.can.signal import Signal
 
 from physics.errors import ProtocolError
 from runtime.dbc import DEFAULT_DBC_PATH, load_dbc
-from runtime.interfaces import BadFrameCounts
+from runtime.interfaces import BadFrameCounts, DriveStatus
 
 HOST = "Host"
 DRIVE = "Drive"
@@ -67,6 +67,24 @@ class DriveFault(IntEnum):
     NONE = 0
     COMMAND_TIMEOUT = 1
     HEARTBEAT_TIMEOUT = 2
+
+
+VALUE_TABLES: dict[str, type[IntEnum]] = {"Mode": DriveMode, "DriveState": DriveStatus, "FaultCode": DriveFault}
+"""The enumeration that names each signal's DBC value table (`VAL_`), by signal name; the codec refuses a DBC
+whose tables say otherwise."""
+
+
+def _check_value_table(message: str, signal: Signal) -> None:
+    """Raise ValueError unless `signal`'s DBC value table (if any) is its enumeration's values and names."""
+    if not signal.choices:
+        return
+    enum = VALUE_TABLES.get(signal.name)
+    table = {int(value): str(name) for value, name in signal.choices.items()}
+    if enum is None or table != {member.value: member.name for member in enum}:
+        expected = "no value table" if enum is None else f"the values of {enum.__name__}"
+        raise ValueError(
+            f"signal {message}.{signal.name} in the actuator DBC: value table {table}, expected {expected}"
+        )
 
 
 def _crc8_table() -> tuple[int, ...]:
@@ -143,6 +161,8 @@ class _Spec:
         if message.length != 8 or (crc.start, crc.length) != (0, 8) or (counter.start, counter.length) != (8, 4):
             raise ValueError(f"message {message.name}: expected 8 bytes, CRC in byte 0 and AliveCounter in bits 8..11")
         signals = [s for s in message.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        for signal in signals:
+            _check_value_table(message.name, signal)
         self.names = frozenset(s.name for s in signals)
         self.ranges = tuple((s.name, *_accepted_range(message.name, s)) for s in signals)
         self.saturate = {s.name: (float(s.minimum), float(s.maximum)) for s in signals if s.name in SATURATED_SIGNALS}

@@ -26,6 +26,7 @@ from runtime.can_codec import (
     crc8_sae_j1850,
 )
 from runtime.can_link import ActuatorLink, CanRecorder, open_bus
+from runtime.dbc import DEFAULT_DBC_PATH
 from runtime.interfaces import AxisCommand, DriveStatus
 
 HOST_CODEC = ActuatorCodec(HOST)
@@ -430,3 +431,13 @@ def test_recorder_never_blocks_and_counts_what_it_drops(tmp_path) -> None:
     assert recorder.dropped > 0
     recorder.close()
     assert len(list(can.LogReader(str(path)))) == len(flood) - recorder.dropped
+
+
+def test_a_dbc_whose_value_table_disagrees_with_its_enumeration_is_refused(tmp_path) -> None:
+    text = DEFAULT_DBC_PATH.read_text()
+    changed = text.replace('2 "HEARTBEAT_TIMEOUT"', '2 "HEARTBEAT_LOST"')
+    assert changed != text
+    path = tmp_path / "actuator.dbc"
+    path.write_text(changed)
+    with pytest.raises(ValueError, match=r"DriveStatus\.FaultCode .* expected the values of DriveFault"):
+        ActuatorCodec(HOST, path)
