@@ -26,7 +26,7 @@ from runtime.can_codec import (
     crc8_sae_j1850,
 )
 from runtime.can_link import ActuatorLink, CanRecorder, open_bus
-from runtime.dbc import DEFAULT_DBC_PATH
+from runtime.dbc import DEFAULT_DBC_PATH, protocol_limits
 from runtime.interfaces import AxisCommand, DriveStatus
 
 HOST_CODEC = ActuatorCodec(HOST)
@@ -441,3 +441,19 @@ def test_a_dbc_whose_value_table_disagrees_with_its_enumeration_is_refused(tmp_p
     path.write_text(changed)
     with pytest.raises(ValueError, match=r"DriveStatus\.FaultCode .* expected the values of DriveFault"):
         ActuatorCodec(HOST, path)
+
+
+def test_the_protocol_limits_are_what_a_command_set_carries_at_both_signs() -> None:
+    limits = protocol_limits()
+    host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
+    for sign in (1.0, -1.0):
+        values = {name: _values_for(DB.get_message_by_name(name), 0.5) for name in COMMAND_SET}
+        for name in COMMAND_SET[:2]:
+            values[name].update(Force=sign * limits.max_force_N, Stiffness=limits.max_stiffness_N_per_m)
+        values[COMMAND_SET[2]].update(
+            Damping_Shift=limits.max_damping_Ns_per_m, Damping_Select=limits.max_damping_Ns_per_m
+        )
+        frames = [drive.decode(frame) for frame in host.encode_set(values)]
+        assert all(frame is not None for frame in frames), drive.bad_frames
+        assert frames[0].values["Force"] == pytest.approx(sign * limits.max_force_N)
+    assert limits.max_velocity_m_s == DB.get_message_by_name(FEEDBACK_SET[0]).get_signal_by_name("Velocity").maximum
