@@ -52,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physics.registry import REGISTRY
 from profiles import Profile
 
 COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N", "peak_sync_force_N")
@@ -67,7 +68,7 @@ PEAK_WINDOW_SAMPLES = 5  # the peak sync force of the comparison: the largest 5 
 def activation_index(records: np.ndarray, kind: str) -> int | None:
     """Index of the first record rendered by a model of `kind` (NaN `sleeve_m` = behavioural), or None."""
     physical = np.isfinite(records["sleeve_m"])
-    hit = np.flatnonzero(physical if kind == "physical" else ~physical)
+    hit = np.flatnonzero(physical if REGISTRY[kind].physical_design else ~physical)
     return int(hit[0]) if len(hit) else None
 
 

@@ -42,7 +42,7 @@ import numpy as np
 from . import jaxconfig  # noqa: F401  (float64)
 from . import metrics as metrics_mod
 from .maneuvers import RobotManeuver
-from .models import model_kind
+from .registry import model_kind
 
 LANE_MULTIPLE = 8  # AVX-512 holds 8 float64: a chunk of whole vectors runs every lane on the vector path
 CPU_CHUNK = 64  # lanes per chunk on a CPU core (least cost per lane-step measured at 64-128)

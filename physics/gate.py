@@ -38,7 +38,7 @@ from .gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES, MAX_PLANES
 from .gears import gear_code
 
 # Velocity over which Coulomb friction builds to its full value (linear, no tanh), m/s. Explicit friction
-# is stable while F_c h / (m v) < 2 (reference/physics.md section 5): 5 N at h = 1e-4 s on 0.2 kg needs v > 1.25 mm/s.
+# is stable while F_c h / (m v) < 2 (docs/physics.md section 5): 5 N at h = 1e-4 s on 0.2 kg needs v > 1.25 mm/s.
 FRICTION_SPEED = 0.005
 # Penetration over which a wall's damping builds up (Hunt-Crossley-like), m.
 CONTACT_DEPTH = 0.0005

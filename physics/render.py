@@ -13,8 +13,6 @@ a compiled kind is only new data: no compilation in the loop, ever.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,34 +21,9 @@ from . import jaxconfig  # noqa: F401  (float64)
 from .gate_params import GATE_PARAMS
 from .operating_params import LIMITS_PARAMS, OPERATING_PARAMS
 from .params import ParamSet
-from .registry import MODEL_PARAMS
+from .registry import REGISTRY
 
 COMMAND_COLUMNS = ("force_N", "stiffness_N_per_m", "damping_Ns_per_m", "ref_position_m", "ref_velocity_m_s")
-
-
-@dataclass(frozen=True)
-class RigModel:
-    """What a kind must offer to be rendered: a two-axis step on the whole gate and its initial state."""
-
-    kind: str
-    signal_names: tuple[str, ...]
-    state_size: int
-    prepare: object  # (p) -> what step reads (params plus derived constants)
-    step: object  # (prepared p, gate, operating, state, lever (4,), dt) -> (state, hand (2,), signals dict)
-    initial_state: object  # (p, gate, operating) -> state
-    knob_mass_param: str  # the parameter whose mass (kg) the drive renders at the knob, on both axes
-
-
-def rig_model(kind: str) -> RigModel:
-    if kind == "physical":
-        from .hgate import PHYSICAL_RIG
-
-        return PHYSICAL_RIG
-    if kind == "behavioural":
-        from .behavioural_rig import BEHAVIOURAL_RIG
-
-        return BEHAVIOURAL_RIG
-    raise KeyError(kind)
 
 
 class Renderer:
@@ -59,11 +32,12 @@ class Renderer:
     def __init__(self, kind: str, tick_s: float = 1.0e-3):
         self.kind = kind
         self.tick_s = float(tick_s)
-        self.model = rig_model(kind)
-        self.sets: tuple[ParamSet, ...] = (MODEL_PARAMS[kind], GATE_PARAMS, OPERATING_PARAMS, LIMITS_PARAMS)
+        entry = REGISTRY[kind]
+        self.model = entry.load()
+        self.sets: tuple[ParamSet, ...] = (entry.params, GATE_PARAMS, OPERATING_PARAMS, LIMITS_PARAMS)
         self.param_size = sum(s.packed_size for s in self.sets)
-        self.state_size = self.model.state_size
-        self.signal_names = tuple(self.model.signal_names)
+        self.state_size = self.model.rig_state_size
+        self.signal_names = tuple(self.model.rig_signal_names)
         self._tick = jax.jit(self._tick_impl)
         self._init = jax.jit(self._init_impl)
 
@@ -89,14 +63,15 @@ class Renderer:
     # --- compiled functions --------------------------------------------------------------------------
     def _init_impl(self, packed):
         p, gate, operating, _ = self._unpack(packed)
-        return self.model.initial_state(p, gate, operating)
+        return self.model.rig_initial_state(p, gate, operating)
 
     def _tick_impl(self, packed, state, lever):
         # The whole tick runs as the body of a loop whose one iteration the compiler cannot see through. XLA's
         # CPU runtime compiles such a loop into a single function (physics/jaxconfig.py); the same operations at
-        # the top level would be ~150 separate kernels, which its executor hands to its thread pool: 3-4 times
-        # the cost of the tick itself. The inputs travel through the loop's carry behind an optimization barrier,
-        # so that nothing is hoisted out of the loop again; inside, the tick is the same computation as written.
+        # the top level are many separate kernels, each handed to its executor's thread pool, which costs more
+        # than the tick itself (docs/performance.md, Physics). The inputs travel through the loop's carry behind
+        # an optimization barrier, so that nothing is hoisted out of the loop again; inside, the tick is the same
+        # computation as written.
         once = (packed[0] == packed[0]).astype(jnp.int32)  # 1; 0 for a NaN parameter: then NaN out, a fault
 
         def whole_tick(_, carry):
@@ -116,7 +91,7 @@ class Renderer:
         dt = self.tick_s / n_sub
 
         def hand_at(lv):
-            _, hand, _ = self.model.step(p, gate, operating, state, lv, dt)
+            _, hand, _ = self.model.rig_step(p, gate, operating, state, lv, dt)
             return hand
 
         hand0 = hand_at(lever)
@@ -130,7 +105,7 @@ class Renderer:
         def sub(i, carry):
             s, _ = carry
             lv = lever.at[:2].add(lever[2:] * (i * dt))
-            s, _, sig = self.model.step(p, gate, operating, s, lv, dt)
+            s, _, sig = self.model.rig_step(p, gate, operating, s, lv, dt)
             return s, jnp.stack([sig[name] for name in self.signal_names])
 
         zero_sig = jnp.zeros(len(self.signal_names))
@@ -152,27 +127,19 @@ class Renderer:
         out = np.asarray(out)
         return np.asarray(state), out[:10].reshape(2, 5), out[10:]
 
-    def warm_up(self, profile) -> None:
-        packed = self.pack(profile)
+    def default_packed(self) -> np.ndarray:
+        """The kind's default parameters, gate, operating point and limits as a packed vector (param_size,)."""
+        return np.concatenate([s.pack(s.defaults()) for s in self.sets])
+
+    def warm_up(self, profile=None) -> None:
+        """Compile (or load from the cache) and run the tick once, on `profile` or on the kind's defaults."""
+        packed = self.default_packed() if profile is None else self.pack(profile)
         state = self.initial_state(packed)
         self.tick(packed, state, np.zeros(4))
 
 
 def compile_renderer(kind: str, tick_s: float = 1.0e-3, profile=None) -> Renderer:
-    """A renderer of `kind`, compiled and warmed up once (seconds); `profile` defaults to a library profile."""
+    """A renderer of `kind`, compiled and warmed up once (seconds), on `profile` or on the kind's defaults."""
     renderer = Renderer(kind, tick_s)
-    if profile is None:
-        from profiles import library_names, resolve_profile
-
-        name = next(n for n in ["fwd-midsize", "presentation-demo", *library_names()] if _kind_of(n) == kind)
-        profile = resolve_profile(name)
     renderer.warm_up(profile)
     return renderer
-
-
-def _kind_of(name: str) -> str | None:
-    from profiles import library_names, resolve_profile
-
-    if name not in library_names():
-        return None
-    return resolve_profile(name).kind

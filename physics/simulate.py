@@ -16,8 +16,9 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 from . import metrics as metrics_mod
+from .kind import ModelKind
 from .maneuvers import ForceManeuver, PositionManeuver, RobotManeuver
-from .models import ModelKind, model_kind
+from .registry import model_kind
 
 GEAR_CODES = {"N": 0, "1": 1, "2": 2, "3": 3, "4": 4, "5": 5, "6": 6, "R": 7}
 KNOB_COLUMNS = ("time_s", "knob_position_m", "knob_velocity_m_s", "knob_force_N", "mechanism_force_N")

@@ -33,7 +33,7 @@ from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
 from physics.gears import GEAR_NAMES
 from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
 from physics.params import ParamSet
-from physics.registry import MODEL_PARAMS
+from physics.registry import MODEL_PARAMS, REGISTRY
 from profiles.files import read_regular_file
 
 SCHEMA_VERSION = 1
@@ -203,7 +203,7 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
         problems.append(Problem("operating.engaged_gear", f"{_short(engaged)} is not one of {' '.join(GEAR_NAMES)}"))
     if not problems:
         problems.extend(_check_gate(sections["gate"], shift, engaged))
-    if not problems and kind == "physical":
+    if not problems and REGISTRY[kind].physical_design:
         problems.extend(
             Problem(f"parameters.{name}", why) for name, why in sync_geometry_problems(sections["parameters"])
         )

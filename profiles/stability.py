@@ -16,6 +16,7 @@ from collections import OrderedDict
 import numpy as np
 
 from physics.errors import Problem, ProfileError
+from physics.registry import REGISTRY
 
 from .model import Profile
 
@@ -60,11 +61,12 @@ def stiff_features(profile: Profile) -> dict[str, float]:
     """Stiffness each stiff feature puts at the knob, N/m, by the field that sets it."""
     v = profile.all_values()
     out = {"gate.wall_stiffness": float(v["gate.wall_stiffness"])}
-    if profile.kind == "physical":
+    physical_design = REGISTRY[profile.kind].physical_design
+    if physical_design:
         ratio, eff = float(v["linkage.ratio"]), float(v["linkage.efficiency"])
         out["linkage.stiffness"] = float(v["linkage.stiffness"]) / (ratio * ratio * eff)
     for name, spec_value in v.items():
-        if profile.kind == "behavioural" and name.endswith("stiffness") and name in profile.parameters:
+        if not physical_design and name.endswith("stiffness") and name in profile.parameters:
             out[name] = float(np.max(spec_value))
     return out
 
@@ -81,7 +83,7 @@ def check_stability(profile: Profile) -> list[Problem]:
                     f"puts {k:.4g} N/m at the knob, above limits.max_stiffness {limit:.4g} N/m",
                 )
             )
-    if profile.kind == "physical":
+    if REGISTRY[profile.kind].physical_design:
         problems.extend(_check_physical_step(profile))
     return problems
 

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from physics.registry import KINDS
 from profiles.rig_state import RIG_STATES
 
 MAGIC = 0x5346454C52494731  # "SFELRIG1"
@@ -44,8 +45,6 @@ MAX_PARAMS = 4096
 MAX_SIGNALS = 64
 INFO_BYTES = 32 * 1024
 TEXT = 200
-
-KINDS = ("physical", "behavioural")
 
 TELEMETRY_BASE = (
     "t_s",  # tick deadline, s (time.perf_counter, CLOCK_MONOTONIC)

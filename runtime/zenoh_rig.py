@@ -22,6 +22,7 @@ import zenoh
 from zenoh import ext
 
 from physics.errors import UserError
+from physics.registry import REGISTRY
 from profiles import Profile, wire
 from profiles.stability import validate
 
@@ -218,7 +219,8 @@ class RigNode:
         from profiles import DEFAULT_PROFILE, resolve_profile
 
         active = self._backend.active_profile()
-        profile = active if active is not None and active.kind == "physical" else resolve_profile(DEFAULT_PROFILE)
+        checks_step = active is not None and REGISTRY[active.kind].physical_design
+        profile = active if checks_step else resolve_profile(DEFAULT_PROFILE)
         t0 = time.monotonic()
         try:
             validate(profile)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from physics import hgate
+from physics import physical_kind
 from physics.render import Renderer, compile_renderer
 from physics.simulate import default_maneuver, sim_input, simulate
 from profiles import library_names, resolve_profile
@@ -45,10 +45,10 @@ def test_rendering_recorded_positions_reproduces_simulated_force(default_profile
     expected = np.clip(c["mechanism_force_N"], -250.0, 250.0)
     stepwise = np.empty(len(expected))
     free = np.empty(len(expected))
-    state = np.asarray(hgate.from_plane_state(trace.states[0], plane))
+    state = np.asarray(physical_kind.from_plane_state(trace.states[0], plane))
     for i in range(len(expected)):
         _, command, _ = step_renderer.tick(
-            packed, np.asarray(hgate.from_plane_state(trace.states[i], plane)), levers[i]
+            packed, np.asarray(physical_kind.from_plane_state(trace.states[i], plane)), levers[i]
         )
         stepwise[i] = -command[0, 0]
         state, command, _ = step_renderer.tick(packed, state, levers[i])

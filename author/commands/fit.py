@@ -13,6 +13,7 @@ import json
 import sys
 
 from physics.errors import UserError
+from physics.registry import REGISTRY
 
 FIT_MANEUVER_HELP = (
     "robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "
@@ -142,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
 
     method = args.method
     if method is None:
-        method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
+        physical_design = REGISTRY[start.kind].physical_design
+        method = "population" if physical_design and not any(t.is_profile for t in targets) else "exact"
     if method == "population":
         from author.fit.recovery import PHASES, POPULATION_TERMS
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 
 from physics.errors import UsageError
+from physics.registry import KINDS
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(name, help="start a new profile from a library entry", description=__doc__)
-    p.add_argument("kind", choices=("behavioural", "physical"), help="kind of the new profile")
+    p.add_argument("kind", choices=sorted(KINDS), help="kind of the new profile")
     p.add_argument("--from", dest="source", required=True, metavar="NAME", help="library name or profile file")
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="where to write the new profile (.json)")
     p.add_argument("--id", help="id of the new profile (default: the file name)")

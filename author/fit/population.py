@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from physics.registry import REGISTRY
+
 from .jacobian import _pool
 from .loss import FitProblem, TargetLayout, target_residuals
 from .optimizer import LMResult
@@ -111,7 +113,7 @@ def feasible(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
     sync_geometry_problems`): (B,) bool. A fit takes no step outside, so it never returns an impossible design."""
     from profiles.model import sync_geometry_problems
 
-    if problem.start.kind != "physical":
+    if not REGISTRY[problem.start.kind].physical_design:
         return np.ones(len(zs), bool)
     base = {k: np.asarray(v) for k, v in problem.data["targets"][0]["params"].items()}
     return np.array([not sync_geometry_problems({**base, **problem.transform.values(z)}) for z in zs])

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from physics.registry import REGISTRY
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 
 from .fitting import FitResult
@@ -263,7 +264,11 @@ def _reach(result: FitResult, analysis: Analysis, fit_sims, start_sims) -> None:
                         )
         analysis.metrics.append(entry)
         target_profile = setup.target.profile
-        if target_profile is not None and target_profile.kind == "behavioural" and problem.start.kind == "physical":
+        if (
+            target_profile is not None
+            and not REGISTRY[target_profile.kind].physical_design
+            and REGISTRY[problem.start.kind].physical_design
+        ):
             for name, what, shown in BEHAVIOURAL_ONLY:
                 amplitude = float(target_profile.parameters[name])
                 if amplitude > 0 and shown(target_profile.parameters):

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from physics.maneuvers import RobotManeuver
-from physics.models import model_kind
+from physics.registry import model_kind
 from physics.simulate import run_shift_loop
 from physics.smooth_metrics import smooth_metrics
 

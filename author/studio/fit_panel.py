@@ -24,7 +24,7 @@ import numpy as np
 import viser
 
 from physics.errors import UserError
-from physics.registry import MODEL_PARAMS
+from physics.registry import MODEL_PARAMS, REGISTRY
 from profiles import Profile, library_names, resolve_profile
 
 from .layout import control_for
@@ -277,7 +277,7 @@ class FitPanel:
             # as `shiftfeel fit` chooses: the population fit for a physical start fitted to a trace
             from author.fit.recovery import PHASES, POPULATION_TERMS
 
-            population = job.start.kind == "physical" and not job.target.is_profile
+            population = REGISTRY[job.start.kind].physical_design and not job.target.is_profile
             problem = build_problem(
                 job.start,
                 [job.target],

@@ -22,6 +22,7 @@ import numpy as np
 import viser
 
 from author.commands.simulate import DISPLAY
+from physics.registry import REGISTRY
 
 from .simulation import PLOT_POINTS, SimResult, decimate
 
@@ -157,7 +158,7 @@ class ShiftPlots:
         if kind == self._speed_kind:
             return
         self._speed_kind = kind
-        chosen = SPEEDS if kind == "physical" else BEHAVIOURAL_SPEEDS
+        chosen = SPEEDS if REGISTRY[kind].physical_design else BEHAVIOURAL_SPEEDS
         self.speeds.series = ({"label": "time [ms]"}, *(_series(label, color, "rpm") for _, label, color in chosen))
         self.speeds.data = (np.zeros(2), *(np.full(2, np.nan) for _ in chosen))
 
@@ -185,7 +186,7 @@ class ShiftPlots:
             "mm": {"auto": False, "range": value_range(x_mm, floor=5.0)},
         }
         self._set_speed_series(kind)
-        chosen = SPEEDS if kind == "physical" else BEHAVIOURAL_SPEEDS
+        chosen = SPEEDS if REGISTRY[kind].physical_design else BEHAVIOURAL_SPEEDS
         speeds = [c[name] * RPM if name in c else np.full(t.shape, np.nan) for name, _, _ in chosen]
         self.speeds.data = (t_ms, *speeds)
         self.speeds.scales = {

@@ -1,14 +1,15 @@
-"""The physical model on the whole H-gate: what the rig renders for a `physical` profile.
+"""The physical kind: the shift model of `physics.physical`, offline on one plane, on the rig on the whole H-gate.
 
-One sleeve model (`physics.physical`) serves the plane the knob is in: while the knob is in the neutral
-lane and the sleeve is in neutral, the active plane follows the select position and its synchronizer pair
-(gears, cones, ratios) is taken from the gate layout as data; the interlock walls of `physics.gate` keep
-the knob in the lane between planes. The countershaft and the output side are shared by all planes, so
-their speeds are continuous across plane changes: in gear the primary side turns with the output at that
-gear's ratio, out of gear it spins down by drag. The dog-tooth phase of each gear is part of the state
-(seeded from `operating.tooth_phase`), so every engagement meets the teeth where the shafts put them.
+Offline, a shift A-B runs the plane model with the shift's synchronizer pair as it is. On the rig, one
+sleeve model serves the plane the knob is in: while the knob is in the neutral lane and the sleeve is in
+neutral, the active plane follows the select position and its synchronizer pair (gears, cones, ratios)
+is taken from the gate layout as data; the interlock walls of `physics.gate` keep the knob in the lane
+between planes. The countershaft and the output side are shared by all planes, so their speeds are
+continuous across plane changes: in gear the primary side turns with the output at that gear's ratio,
+out of gear it spins down by drag. The dog-tooth phase of each gear is part of the state (seeded from
+`operating.tooth_phase`), so every engagement meets the teeth where the shafts put them.
 
-State: the plane model's state followed by `PLANE` (active plane index, as a float).
+Rig state: the plane model's state followed by `PLANE` (active plane index, as a float).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 from . import gate as gate_mod
 from . import jaxconfig  # noqa: F401  (float64)
 from . import physical as ph
-from .render import RigModel
+from .kind import ModelKind
 
 PLANE = ph.STATE_SIZE
 STATE_SIZE = ph.STATE_SIZE + 1
@@ -37,7 +38,7 @@ def _plane_params(p, gate, plane):
     return q
 
 
-def step(p, gate, operating, state, lever, dt):
+def hgate_step(p, gate, operating, state, lever, dt):
     """One step on the H-gate; `p` = `physical.prepare(params)`. Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals)."""
     x, y, vx, vy = lever[0], lever[1], lever[2], lever[3]
     presync_start = p["sync.presync_position"][1]
@@ -62,7 +63,7 @@ def step(p, gate, operating, state, lever, dt):
     return jnp.concatenate([s, plane[None]]), hand, signals
 
 
-def initial_state(p, gate, operating):
+def hgate_initial_state(p, gate, operating):
     """Rig start: knob and sleeve in neutral in the home plane, the vehicle at its preset speed, the input at idle."""
     home = gate["gate.home_plane"]
     gear_a, gear_b = gate_mod.plane_gears(gate, home.astype(jnp.int32))
@@ -84,12 +85,47 @@ def from_plane_state(plane_state, plane):
     return jnp.concatenate([jnp.asarray(plane_state), jnp.asarray([float(plane)])])
 
 
-PHYSICAL_RIG = RigModel(
-    kind="physical",
-    signal_names=SIGNAL_NAMES,
-    state_size=STATE_SIZE,
-    prepare=ph.prepare,
-    step=step,
-    initial_state=initial_state,
-    knob_mass_param="linkage.outer_mass",
-)
+class PhysicalKind(ModelKind):
+    """The physical shift model: offline on the shift's plane, on the rig on the whole H-gate."""
+
+    name = "physical"
+    signal_names = ph.SIGNAL_NAMES
+    rig_signal_names = SIGNAL_NAMES
+    rig_state_size = STATE_SIZE
+    knob_mass_param = "linkage.outer_mass"
+
+    def prepare(self, p):
+        return ph.prepare(p)
+
+    def step(self, p, gate, operating, state, lever, dt):
+        return ph.step(p, gate, operating, state, lever, dt)
+
+    def initial_state(self, p, gate, operating, setup):
+        del gate
+        return ph.initial_state(
+            p, operating, setup[0], setup[1], setup[2], setup[3], setup[4], operating["operating.tooth_phase"]
+        )
+
+    def knob_start(self, p, gate, setup):
+        del gate
+        return setup[2] * p["sync.engaged_travel"] * p["linkage.ratio"]
+
+    def knob_end(self, p, gate):
+        del gate
+        return p["sync.engaged_travel"] * p["linkage.ratio"]
+
+    def outer_mass(self, p):
+        return p["linkage.outer_mass"] + jnp.zeros(())
+
+    def vehicle_speed_in_gear(self, p, gear_code, input_speed):
+        ratio = float(p["gearbox.ratios"][int(gear_code) - 1])
+        return float(input_speed / (ratio * p["driveline.final_drive"]) * p["driveline.wheel_radius"])
+
+    def rig_step(self, p, gate, operating, state, lever, dt):
+        return hgate_step(p, gate, operating, state, lever, dt)
+
+    def rig_initial_state(self, p, gate, operating):
+        return hgate_initial_state(p, gate, operating)
+
+
+KIND = PhysicalKind()
