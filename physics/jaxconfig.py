@@ -1,11 +1,11 @@
 """JAX set-up of the physics layer: float64 everywhere, and small loops compiled whole. Imported by every module that
 uses JAX.
 
-XLA's CPU runtime runs a compiled program as a sequence of kernels ("thunks"), at a fixed cost of some 50-100 ns
-each. A model step is about 80 small kernels, so the simulation and the rig's sub-steps would spend most of their
-time between kernels. XLA compiles a `while` loop into one function, with no per-kernel cost, when the loop body
-touches fewer bytes than `xla_cpu_small_while_loop_byte_threshold` (1 kB by default). Our loop bodies touch tens of
-kB (a vmapped batch: tens of MB), so the threshold is raised here. XLA reads its flags when the first computation
+XLA's CPU runtime runs a compiled program as a sequence of kernels ("thunks"), each at a fixed cost. A model step is
+many small kernels, so the simulation and the rig's sub-steps would spend most of their time between kernels
+(docs/performance.md, Physics). XLA compiles a `while` loop into one function, with no per-kernel cost, when the
+loop body touches fewer bytes than `xla_cpu_small_while_loop_byte_threshold` (1 kB by default). The loop bodies of
+this package touch tens of kB (a vmapped batch: tens of MB), so the threshold is raised here. XLA reads its flags when the first computation
 creates the CPU backend: import the physics layer before running any JAX computation (every entry point does).
 An `xla_backend_extra_options` already given in `XLA_FLAGS` is left as it is.
 
