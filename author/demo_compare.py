@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physics.registry import REGISTRY
+from physics import REGISTRY
 from profiles import Profile
 
 COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N", "peak_sync_force_N")

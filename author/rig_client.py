@@ -23,9 +23,8 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
+from physics import MODEL_PARAMS, check_value
 from physics.errors import NoRigError, Problem, ProfileError, UserError
-from physics.params import check_value
-from physics.registry import MODEL_PARAMS
 from profiles import GEAR_NAMES, Profile, parse_shift, section_of, wire
 from profiles.model import SECTION_SETS
 

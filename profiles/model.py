@@ -28,12 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
+from physics import (
+    GATE_LAYOUTS,
+    GATE_PARAMS,
+    GEAR_NAMES,
+    LAYOUT_NAMES,
+    LIMITS_PARAMS,
+    MODEL_PARAMS,
+    OPERATING_PARAMS,
+    REGISTRY,
+    ParamSet,
+)
 from physics.errors import FileError, Problem, ProfileError, suggest_names
-from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
-from physics.gears import GEAR_NAMES
-from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
-from physics.params import ParamSet
-from physics.registry import MODEL_PARAMS, REGISTRY
 from profiles.files import read_regular_file
 
 SCHEMA_VERSION = 1

@@ -15,8 +15,8 @@ from collections import OrderedDict
 
 import numpy as np
 
+from physics import REGISTRY
 from physics.errors import Problem, ProfileError
-from physics.registry import REGISTRY
 
 from .model import Profile
 

@@ -27,8 +27,8 @@ import random
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from physics import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
 from physics.errors import DriverError
-from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
 from profiles import GEAR_NAMES
 
 Gate = Mapping[str, tuple[float, float]]

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from physics.registry import KINDS
+from physics import KINDS
 from profiles.rig_state import RIG_STATES
 
 MAGIC = 0x5346454C52494731  # "SFELRIG1"

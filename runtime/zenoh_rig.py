@@ -21,8 +21,8 @@ import numpy as np
 import zenoh
 from zenoh import ext
 
+from physics import REGISTRY
 from physics.errors import UserError
-from physics.registry import REGISTRY
 from profiles import Profile, wire
 from profiles.stability import validate
 

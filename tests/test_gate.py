@@ -7,9 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from physics import GATE_LAYOUTS, GATE_PARAMS, GEAR_NAMES, LAYOUT_NAMES, REVERSE
 from physics import gate as G
-from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
-from physics.gears import GEAR_NAMES, REVERSE
 
 DT = 1e-4
 MASS = 0.4  # knob mass for the force-driven pushes, kg

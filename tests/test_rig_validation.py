@@ -8,8 +8,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from physics import MODEL_PARAMS
 from physics.errors import ProfileError
-from physics.registry import MODEL_PARAMS
 from profiles import resolve_profile
 from profiles.model import SECTION_SETS
 from profiles.stability import validate

@@ -27,8 +27,8 @@ import profiles
 from author import cli
 from author.rig_client import RigClient, check_updates, is_zenoh_timeout
 from author.setargs import parse_assignments
+from physics import MODEL_PARAMS
 from physics.errors import ProfileError, UserError
-from physics.registry import MODEL_PARAMS
 from profiles import Profile, wire
 from profiles.model import SECTION_SETS
 from runtime.zenoh_rig import RigNode

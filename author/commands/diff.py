@@ -32,8 +32,7 @@ def parameter_differences(a, b) -> list[dict[str, object]]:
 
 def _param_sets(a, b):
     """The parameter sets of both profiles' sections: their models', the gate's, operating's and limits'."""
-    from physics.gate_params import GATE_PARAMS
-    from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
+    from physics import GATE_PARAMS, LIMITS_PARAMS, OPERATING_PARAMS
 
     return (a.param_set, b.param_set, GATE_PARAMS, OPERATING_PARAMS, LIMITS_PARAMS)
 

@@ -12,8 +12,8 @@ import argparse
 import json
 import sys
 
+from physics import REGISTRY
 from physics.errors import UserError
-from physics.registry import REGISTRY
 
 FIT_MANEUVER_HELP = (
     "robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from physics import KINDS
 from physics.errors import UsageError
-from physics.registry import KINDS
 
 
 def add_parser(sub, name: str) -> None:

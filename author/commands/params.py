@@ -17,8 +17,7 @@ def add_parser(sub, name: str) -> None:
 def parameter_rows(profile) -> list[dict[str, object]]:
     """One row per parameter of every section: name, value, unit, min and max (None for a choice), choices
     (None for a number), doc, fittable."""
-    from physics.gate_params import GATE_PARAMS
-    from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
+    from physics import GATE_PARAMS, LIMITS_PARAMS, OPERATING_PARAMS
 
     rows = []
     for pset, values in (

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physics.registry import REGISTRY
+from physics import REGISTRY
 
 from .jacobian import _pool
 from .loss import FitProblem, TargetLayout, target_residuals

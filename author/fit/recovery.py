@@ -87,7 +87,7 @@ def _valid_geometry(values: dict[str, float]) -> bool:
 def draw_cases(profile: str, count: int, seed: int = 0, noise_rel: float = 0.0) -> list[Case]:
     """`count` cases of `profile`, seeded by (seed, profile): 2-5 free parameters, factors 1 +- U(0.1, 0.4),
     inside each range and the synchronizer's order of travels (a draw outside is drawn again)."""
-    from physics.registry import MODEL_PARAMS
+    from physics import MODEL_PARAMS
     from profiles import resolve_profile
 
     specs = MODEL_PARAMS["physical"]

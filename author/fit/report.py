@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from physics.registry import REGISTRY
+from physics import REGISTRY
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 
 from .fitting import FitResult

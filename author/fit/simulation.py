@@ -15,8 +15,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from physics import model_kind
 from physics.maneuvers import RobotManeuver
-from physics.registry import model_kind
 from physics.simulate import run_shift_loop
 from physics.smooth_metrics import smooth_metrics
 

@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from physics import OPERATING_PARAMS
 from physics import batch as batch_engine
 from physics.errors import StudyError
-from physics.operating_params import OPERATING_PARAMS
 from physics.simulate import SimInput, setup_arrays, sim_input
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 from profiles import Profile

@@ -14,10 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physics import GATE_PARAMS, MODEL_PARAMS, ParamSpec
 from physics.errors import FreeError
-from physics.gate_params import GATE_PARAMS
-from physics.params import ParamSpec
-from physics.registry import MODEL_PARAMS
 
 LOG_SPAN = 50.0
 START_MARGIN = 1.0e-3

@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
+from physics import MODEL_PARAMS, REGISTRY
 from physics.errors import UserError
-from physics.registry import MODEL_PARAMS, REGISTRY
 from profiles import Profile, library_names, resolve_profile
 
 from .layout import control_for

@@ -16,10 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physics.gate_params import GATE_PARAMS
-from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
-from physics.params import ParamSet, ParamSpec
-from physics.registry import MODEL_PARAMS
+from physics import GATE_PARAMS, LIMITS_PARAMS, MODEL_PARAMS, OPERATING_PARAMS, ParamSet, ParamSpec
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
-from physics.gate_params import GATE_LAYOUTS, LAYOUT_NAMES
+from physics import GATE_LAYOUTS, LAYOUT_NAMES
 from profiles import GEAR_NAMES, Profile
 
 from .layout import LAYOUTS, TABLE_LABELS, Control, control_for, format_table, parse_table, spec_of

@@ -22,7 +22,7 @@ import numpy as np
 import viser
 
 from author.commands.simulate import DISPLAY
-from physics.registry import REGISTRY
+from physics import REGISTRY
 
 from .simulation import PLOT_POINTS, SimResult, decimate
 

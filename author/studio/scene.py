@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import viser
 
+from physics import LAYOUT_NAMES
 from physics.gate import gate_geometry
-from physics.gate_params import LAYOUT_NAMES
 from profiles import Profile
 
 LEVER_LENGTH_M = 0.18
