@@ -115,9 +115,12 @@ class Renderer:
 
     # --- public API ----------------------------------------------------------------------------------
     def initial_state(self, packed: np.ndarray) -> np.ndarray:
+        """The rig's state at start for a packed vector: (state_size,) float64."""
         return np.asarray(self._init(jnp.asarray(packed)))
 
-    def tick(self, packed, state, lever):
+    def tick(
+        self, packed: np.ndarray, state: np.ndarray, lever: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Advance one tick. lever (4,) = [x, y, vx, vy]; returns (state, command (2, 5), signals), numpy views.
 
         Numpy arguments go straight to the compiled function (its fast path); the command and the signals come
