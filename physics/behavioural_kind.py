@@ -93,7 +93,6 @@ def _travel(p, gate, gear_code):
 class BehaviouralKind(ModelKind):
     """The behavioural feel model: on the rig as it is, offline along the path of a shift."""
 
-    name = "behavioural"
     signal_names = SIM_SIGNAL_NAMES
     needs_setup = True
     rig_signal_names = RIG_SIGNAL_NAMES

@@ -23,10 +23,9 @@ Array = Any  # a JAX array
 
 
 class ModelKind(ABC):
-    """A model kind: its offline shift and its rig tick. Subclasses set the class attributes below."""
+    """A model kind: its offline shift and its rig tick. Subclasses set the class attributes below; the kind's name
+    and parameter set are its entry in `physics.registry`."""
 
-    name: str
-    """The kind's name, as in a profile's `kind` and the registry."""
     signal_names: tuple[str, ...]
     """The named signals of an offline trace, in the order of the trace's columns."""
     needs_setup: bool = False

@@ -88,7 +88,6 @@ def from_plane_state(plane_state, plane):
 class PhysicalKind(ModelKind):
     """The physical shift model: offline on the shift's plane, on the rig on the whole H-gate."""
 
-    name = "physical"
     signal_names = ph.SIGNAL_NAMES
     rig_signal_names = SIGNAL_NAMES
     rig_state_size = STATE_SIZE

@@ -1,4 +1,4 @@
-"""The registry of model kinds: each entry loads an implementation of the one interface that matches it."""
+"""The registry of model kinds: each entry loads an implementation of the one interface that fits it."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from physics import KINDS, REGISTRY, ModelKind, model_kind
 def test_each_entry_loads_its_kind(name):
     entry = REGISTRY[name]
     kind = entry.load()
-    assert isinstance(kind, ModelKind) and kind.name == entry.name == name
+    assert isinstance(kind, ModelKind) and entry.name == name and model_kind(name) is kind
     assert kind.knob_mass_param in entry.params.names
     assert len(set(kind.signal_names)) == len(kind.signal_names)
     assert len(set(kind.rig_signal_names)) == len(kind.rig_signal_names)
