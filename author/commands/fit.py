@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 
+from physics import REGISTRY
 from physics.errors import UserError
 
 FIT_MANEUVER_HELP = (
@@ -142,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
 
     method = args.method
     if method is None:
-        method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
+        physical_design = REGISTRY[start.kind].physical_design
+        method = "population" if physical_design and not any(t.is_profile for t in targets) else "exact"
     if method == "population":
         from author.fit.recovery import PHASES, POPULATION_TERMS
 
