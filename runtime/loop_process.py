@@ -75,9 +75,9 @@ from .shm import (
     STATUS_INTS,
     TELEMETRY_COLUMNS,
     TELEMETRY_WIDTH,
-    MailboxMessage,
-    RigShm,
 )
+from .shm_blocks import MailboxMessage
+from .shm_segment import RigShm
 from .states import FaultCode, StateMachine
 
 HEARTBEAT_PERIOD_S = 0.1  # runtime/actuator.dbc: Heartbeat every 100 ms

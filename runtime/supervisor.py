@@ -1,6 +1,6 @@
 """The rig supervisor: the main process's `Rig`, which starts and watches the 1 kHz loop process.
 
-`Rig` owns the shared-memory segment (`runtime.shm`), spawns the loop process (`runtime.loop_process`) and,
+`Rig` owns the shared-memory segment (`runtime.shm_segment`), spawns the loop process (`runtime.loop_process`) and,
 for a virtual rig, a socketcand hub process and the virtual actuator process (`runtime.virtual_actuator`,
 with its scripted driver hand) joined to it. It implements the `RigBackend` protocol of the Zenoh node
 (`runtime.zenoh_rig`): a profile becomes a packed parameter vector in the mailbox, and the loop's
@@ -45,10 +45,9 @@ from .shm import (
     KINDS,
     TELEMETRY_BASE,
     TELEMETRY_COLUMNS,
-    MailboxMessage,
-    RigShm,
-    event_dict,
 )
+from .shm_blocks import MailboxMessage, event_dict
+from .shm_segment import RigShm
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,8 @@ from runtime.can_link import ActuatorLink
 from runtime.config import load_config
 from runtime.interfaces import DriveStatus
 from runtime.loop_process import LoopOptions, RigLoop
-from runtime.shm import MailboxMessage, RigShm
+from runtime.shm_blocks import MailboxMessage
+from runtime.shm_segment import RigShm
 from runtime.states import FaultCode
 
 KIND = "physical"

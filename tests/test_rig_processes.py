@@ -10,7 +10,7 @@ import textwrap
 import time
 from pathlib import Path
 
-from runtime.shm import NAME_PREFIX, RigShm, remove_orphans
+from runtime.shm_segment import NAME_PREFIX, RigShm, remove_orphans
 from runtime.supervisor import exit_reason
 
 WAIT_S = 30.0

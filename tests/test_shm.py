@@ -14,10 +14,9 @@ from runtime.shm import (
     MAX_PARAMS,
     STATUS_INTS,
     TELEMETRY_WIDTH,
-    MailboxMessage,
-    RigShm,
-    event_dict,
 )
+from runtime.shm_blocks import MailboxMessage, event_dict
+from runtime.shm_segment import RigShm
 
 
 @pytest.fixture
