@@ -16,7 +16,7 @@ import pytest
 from asammdf import MDF
 
 from runtime.can_link import BLF_CONTAINER_BYTES, CanRecorder
-from runtime.supervisor import SignalRecorder
+from runtime.signal_recording import SignalRecorder
 
 NAMES = ("t_s", "tick", "x_m", "cmd_shift_force_N", "sleeve_position_m")
 WAIT_S = 60.0
@@ -59,7 +59,7 @@ WRITER = textwrap.dedent(
 
     import numpy as np
 
-    from runtime.supervisor import SignalRecorder
+    from runtime.signal_recording import SignalRecorder
 
     def _rows(start, n):
         i = np.arange(start, start + n, dtype=float)

@@ -14,8 +14,10 @@ from physics.errors import ConfigError, RigError, UserError
 from profiles import resolve_profile, wire
 from runtime import rig_cli
 from runtime.config import EXAMPLE_CONFIG, load_config
+from runtime.rig_report import to_wire
 from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS, TELEMETRY_WIDTH
-from runtime.supervisor import Rig, SignalRecorder, split_logs, to_wire, unit_of
+from runtime.signal_recording import SignalRecorder, split_logs, unit_of
+from runtime.supervisor import Rig
 
 
 def test_example_config_loads_and_command_line_wins():

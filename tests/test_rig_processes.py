@@ -10,8 +10,8 @@ import textwrap
 import time
 from pathlib import Path
 
+from runtime.rig_processes import exit_reason
 from runtime.shm_segment import NAME_PREFIX, RigShm, remove_orphans
-from runtime.supervisor import exit_reason
 
 WAIT_S = 30.0
 ROOT = Path(__file__).resolve().parents[1]
