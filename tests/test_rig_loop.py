@@ -1,4 +1,4 @@
-"""The loop (`runtime.loop_process.RigLoop`) in this process, on its real scheduler and a real renderer, with a
+"""The loop (`runtime.rig_loop.RigLoop`) in this process, on its real scheduler and a real renderer, with a
 drive played by this test over python-can's in-process virtual bus: what the loop does with feedback it should
 not believe, and with a drive that reports a fault in `DriveStatus` only."""
 
@@ -16,7 +16,7 @@ from runtime.can_codec import DRIVE, FEEDBACK_SET, ActuatorCodec
 from runtime.can_link import ActuatorLink
 from runtime.config import load_config
 from runtime.interfaces import DriveStatus
-from runtime.loop_process import LoopOptions, RigLoop
+from runtime.rig_loop import LoopOptions, RigLoop
 from runtime.shm_blocks import MailboxMessage
 from runtime.shm_segment import RigShm
 from runtime.states import FaultCode
