@@ -113,6 +113,8 @@ STATUS_FLOATS = (
     *(f"warm_lead_{kind}_us" for kind in KINDS),  # how long before a deadline a warm-up starts (WarmUpLead)
 )
 STATUS_TEXTS = ("fault_text", "active_hash", "active_id", "reject_text", "exit_text")
+STATUS_INT_INDEX = {name: i for i, name in enumerate(STATUS_INTS)}
+STATUS_FLOAT_INDEX = {name: i for i, name in enumerate(STATUS_FLOATS)}
 
 STATUS_DTYPE = np.dtype(
     [("seq", np.int64), ("ints", np.int64, (len(STATUS_INTS),)), ("floats", np.float64, (len(STATUS_FLOATS),))]
@@ -153,8 +155,13 @@ CMD_ESTOP = 2
 CMD_STOP = 3
 CMD_INJECT_NAN = 4  # honoured only by a loop started with test hooks
 CMD_PROCESS_DIED = 5  # the supervisor saw a process of the rig die; text = which and how
-COMMAND_NAMES = {CMD_FAULT_RESET: "fault_reset", CMD_ESTOP: "estop", CMD_STOP: "stop", CMD_INJECT_NAN: "inject_nan",
-                 CMD_PROCESS_DIED: "process_died"}  # fmt: skip
+COMMAND_NAMES = {
+    CMD_FAULT_RESET: "fault_reset",
+    CMD_ESTOP: "estop",
+    CMD_STOP: "stop",
+    CMD_INJECT_NAN: "inject_nan",
+    CMD_PROCESS_DIED: "process_died",
+}
 
 # event codes (loop -> supervisor)
 EV_STATE = 1  # a = from state, b = to state, text = reason

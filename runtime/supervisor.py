@@ -1,6 +1,6 @@
 """The rig supervisor: the main process's `Rig`, which starts, watches and stops the 1 kHz loop process.
 
-`Rig` owns the shared-memory segment (`runtime.shm_segment`), spawns the loop process (`runtime.rig_loop`)
+`Rig` owns the shared-memory segment (`runtime.shm_segment`), spawns the loop process (`runtime.loop_process`)
 and, for a virtual rig, a socketcand hub and the virtual actuator (`runtime.virtual_actuator`, with its
 scripted driver hand) joined to it (`runtime.rig_processes`). It implements the `RigBackend` protocol of the
 Zenoh node (`runtime.zenoh_rig`): profiles go to the loop through `runtime.profile_mailbox`, the status and
@@ -26,8 +26,9 @@ from profiles import Profile, wire
 from profiles.rig_state import RIG_STATES
 
 from .config import CanSettings, RigConfig, with_can
+from .loop_process import loop_main
 from .profile_mailbox import ProfileMailbox
-from .rig_loop import LoopOptions, loop_main
+from .rig_loop import LoopOptions
 from .rig_processes import ProcessWatch, companion_cpus, end_process, realtime_process, start_hub
 from .rig_report import gear_name, status_body, summary, to_wire, with_process_exits
 from .shm import (
