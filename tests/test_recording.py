@@ -106,8 +106,10 @@ def test_signals_survive_a_kill_9_of_the_writer(tmp_path, suffix):
 def test_raw_can_survives_a_kill_9_of_the_recorder_up_to_one_container(tmp_path):
     path = tmp_path / "killed.blf"
     recorder = CanRecorder(str(path))
-    frames = [can.Message(timestamp=1000.0 + i * 2e-4, arbitration_id=0x181, is_extended_id=False,
-                          data=bytes([i % 256] * 8)) for i in range(10_000)]  # fmt: skip
+    frames = [
+        can.Message(timestamp=1000.0 + i * 2e-4, arbitration_id=0x181, is_extended_id=False, data=bytes([i % 256] * 8))
+        for i in range(10_000)
+    ]
     for i in range(0, len(frames), 64):  # batches as the link hands them over, at the rig's pace (5 per ms)
         recorder.write(frames[i : i + 64])
         time.sleep(64 / 5000)

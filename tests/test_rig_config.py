@@ -94,7 +94,12 @@ def test_split_logs_and_units():
     with pytest.raises(RigError, match="only one raw CAN recording"):
         split_logs(["a.blf", "b.asc"])
     assert [unit_of(n) for n in ("x_m", "vx_m_s", "cmd_shift_stiffness_N_per_m", "slip_speed_rad_s", "gear")] == [
-        "m", "m/s", "N/m", "rad/s", ""]  # fmt: skip
+        "m",
+        "m/s",
+        "N/m",
+        "rad/s",
+        "",
+    ]
 
 
 def _rows(n: int) -> np.ndarray:

@@ -41,8 +41,9 @@ POLL_S = 0.02  # poll interval of the waits below (each bounded by its own timeo
 
 def rig_config():
     # the virtual rig's settings, with the feedback timeout and fault ramp these tests check against
-    return load_config(None, {**rig_cli.VIRTUAL_SAFETY, "safety.feedback_timeout_s": TIMEOUT_S,
-                              "safety.fault_ramp_s": FAULT_RAMP_S})  # fmt: skip
+    return load_config(
+        None, {**rig_cli.VIRTUAL_SAFETY, "safety.feedback_timeout_s": TIMEOUT_S, "safety.fault_ramp_s": FAULT_RAMP_S}
+    )
 
 
 def virtual_rig_config():
@@ -145,10 +146,12 @@ def test_one_two_on_fwd_midsize_ends_in_gear_2_and_the_load_cell_matches_the_mod
     measured, rendered = live[1:, C["load_x_N"]], -live[:-1, C["cmd_shift_force_N"]] + inertia[1:]
     model, steady, running = mechanism[:-1] + inertia[1:], steady[1:], running[1:]
     steady_rms, all_rms = rms(measured, model, steady), rms(measured, model, running)
-    print(f"load cell vs offline model: RMS {steady_rms:.2f} N = {100 * steady_rms / peak:.1f} % of the peak "
-          f"{peak:.1f} N over {steady.sum()} of {running.sum()} running ticks (the rest within 20 ms of a stall of "
-          f"this machine; over all: {100 * all_rms / peak:.1f} %); load cell vs command "
-          f"{rms(measured, rendered, steady):.2f} N")  # fmt: skip
+    print(
+        f"load cell vs offline model: RMS {steady_rms:.2f} N = {100 * steady_rms / peak:.1f} % of the peak "
+        f"{peak:.1f} N over {steady.sum()} of {running.sum()} running ticks (the rest within 20 ms of a stall of "
+        f"this machine; over all: {100 * all_rms / peak:.1f} %); load cell vs command "
+        f"{rms(measured, rendered, steady):.2f} N"
+    )
     # Within a stall the drive holds a command the model has moved on from (the loop did not run): the error of
     # those ticks measures the machine, not the runtime (a stall across a synchronizer release gave 15 % over
     # all ticks with 3.0 % on the rest), so the acceptance is taken on the rest, which must be most of the run.
@@ -169,8 +172,9 @@ def fault_rig():
     """One rig for the fault tests, with the test hook that lets a renderer return NaN; each test leaves it
     RUNNING again (the fault reset is part of what they check)."""
     virtual = VirtualOptions(driver="N-1-2-1-2-1-2-1-2-1-2-1-2-1-2", driver_force_N=DRIVER_FORCE_N)
-    with Rig(rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, test_hooks=True,
-             kinds=("physical",)) as rig:  # fmt: skip
+    with Rig(
+        rig_config(), resolve_profile("fwd-midsize"), virtual=virtual, test_hooks=True, kinds=("physical",)
+    ) as rig:
         wait_state(rig, RigState.RUNNING, 60.0)
         yield rig
 
@@ -245,12 +249,14 @@ def test_corrupted_frames_are_counted_and_ignored(fault_rig):
     rig = fault_rig
     before = rig.read_status()
     codec = ActuatorCodec(DRIVE)
-    good = codec.encode("Feedback_Shift", {"Position": 0.0, "Velocity": 0.0, "LoadCellForce": 0.0,
-                                           "DriveState": 1})  # fmt: skip
+    good = codec.encode("Feedback_Shift", {"Position": 0.0, "Velocity": 0.0, "LoadCellForce": 0.0, "DriveState": 1})
     import can
 
-    bad_crc = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False,
-                          data=bytes([good.data[0] ^ 0x5A]) + bytes(good.data[1:]))  # fmt: skip
+    bad_crc = can.Message(
+        arbitration_id=good.arbitration_id,
+        is_extended_id=False,
+        data=bytes([good.data[0] ^ 0x5A]) + bytes(good.data[1:]),
+    )
     unknown = can.Message(arbitration_id=0x555, is_extended_id=False, data=bytes(8))
     short = can.Message(arbitration_id=0x182, is_extended_id=False, data=bytes(4))
     with open_bus("socketcand", "can0", None, host="127.0.0.1", port=rig.hub_port) as bus:
@@ -281,9 +287,11 @@ def test_a_renderer_returning_nan_faults_and_does_not_crash(fault_rig):
     assert st["fault_code"] == FaultCode.NON_FINITE_OUTPUT and "non-finite" in st["fault_text"]
     assert st["faults"] == faults + 1
     # the force ramps to zero from the last good command; the loop keeps running
-    rows = trace.wait(lambda rows: np.any((rows[:, C["state"]] == RigState.FAULT)
-                                          & (np.abs(rows[:, C["cmd_shift_force_N"]]) == 0.0)), 5.0,
-                      "the commanded force to reach zero")  # fmt: skip
+    rows = trace.wait(
+        lambda rows: np.any((rows[:, C["state"]] == RigState.FAULT) & (np.abs(rows[:, C["cmd_shift_force_N"]]) == 0.0)),
+        5.0,
+        "the commanded force to reach zero",
+    )
     assert np.all(np.isfinite(trace.data[:, C["cmd_shift_force_N"]]))
     assert rig.loop_alive and len(rows)
     _reset_to_running(rig)
@@ -294,8 +302,11 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     trace = Trace(rig)
     trace.cursor = rig.shm.telemetry.head
     # mid-shift: the knob moving along the shift axis in the running state
-    trace.wait(lambda rows: np.any((rows[:, C["state"]] == RigState.RUNNING) & (np.abs(rows[:, C["vx_m_s"]]) > 0.05)),
-               60.0, "the hand to move the knob along the shift axis")  # fmt: skip
+    trace.wait(
+        lambda rows: np.any((rows[:, C["state"]] == RigState.RUNNING) & (np.abs(rows[:, C["vx_m_s"]]) > 0.05)),
+        60.0,
+        "the hand to move the knob along the shift axis",
+    )
     t_kill = time.perf_counter()
     rig.actuator.kill()
     st = wait_state(rig, RigState.FAULT, 5.0)
@@ -313,8 +324,11 @@ def test_actuator_killed_mid_shift_faults_within_the_timeout_and_feedback_does_n
     # the loop's own stalls (a virtual machine that does not run) count neither as feedback nor as ticks; frames
     # sent before the kill may reach the loop that much later, and up to IN_FLIGHT_S through the hub's process
     stalled_s = float(np.sum(window[:, C["elapsed_ticks"]] - 1)) * PERIOD_S
-    assert t_last <= t_kill + stalled_s + IN_FLIGHT_S, ("feedback went on after the actuator was killed",
-                                                        t_last - t_kill, stalled_s)  # fmt: skip
+    assert t_last <= t_kill + stalled_s + IN_FLIGHT_S, (
+        "feedback went on after the actuator was killed",
+        t_last - t_kill,
+        stalled_s,
+    )
     assert t_fault - t_last <= TIMEOUT_S + stalled_s + 2 * PERIOD_S, (t_fault - t_last, stalled_s)
     after = data[data[:, C["t_s"]] >= t_fault]
     force = np.abs(after[:, C["cmd_shift_force_N"]]) + np.abs(after[:, C["cmd_select_force_N"]])
@@ -434,8 +448,16 @@ def test_cli_duration_json_prints_one_summary(capsys):
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1
     summary = json.loads(out[0])
-    for key in ("ticks", "overruns", "faults", "state_changes", "shifts_completed", "gear", "max_command_force_N",
-                "bad_frames"):  # fmt: skip
+    for key in (
+        "ticks",
+        "overruns",
+        "faults",
+        "state_changes",
+        "shifts_completed",
+        "gear",
+        "max_command_force_N",
+        "bad_frames",
+    ):
         assert key in summary
     assert set(summary["tick_compute_us"]) == {"p50", "p99"} and set(summary["lateness_us"]) == {"p50", "p99"}
     # the command goes out before the tick's telemetry: its latency is part of the tick's compute time
@@ -465,8 +487,13 @@ def test_signals_and_raw_can_are_recorded(tmp_path):
     signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
     # The virtual rig's feedback timeout of `shiftfeel rig --virtual`: this test is about recording, not the watchdog.
     cfg = load_config(None, rig_cli.VIRTUAL_SAFETY)
-    with Rig(cfg, resolve_profile("fwd-midsize"), virtual=VirtualOptions(),
-             logs=[str(signals), str(frames)], kinds=("physical",)) as rig:  # fmt: skip
+    with Rig(
+        cfg,
+        resolve_profile("fwd-midsize"),
+        virtual=VirtualOptions(),
+        logs=[str(signals), str(frames)],
+        kinds=("physical",),
+    ) as rig:
         st = wait_state(rig, RigState.RUNNING, 60.0)
         rig.wait_for(lambda s: s["ticks"] > st["ticks"] + 500, 10.0, "500 running ticks")
     data = np.genfromtxt(signals, delimiter=",", names=True)

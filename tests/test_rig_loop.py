@@ -51,9 +51,18 @@ class Drive:
 @pytest.fixture
 def rig(physical_renderer):
     renderer = physical_renderer  # compiled once for the session (tests/conftest.py)
-    cfg = load_config(None, {"loop.realtime_priority": 0, "loop.lock_memory": False, "loop.cpu": "none",
-                             "loop.wakeup_latency_us": -1, "safety.ramp_in_s": 0.02, "safety.feedback_timeout_s": 0.5,
-                             "safety.enable_timeout_s": 5.0})  # fmt: skip
+    cfg = load_config(
+        None,
+        {
+            "loop.realtime_priority": 0,
+            "loop.lock_memory": False,
+            "loop.cpu": "none",
+            "loop.wakeup_latency_us": -1,
+            "safety.ramp_in_s": 0.02,
+            "safety.feedback_timeout_s": 0.5,
+            "safety.enable_timeout_s": 5.0,
+        },
+    )
     channel = f"loop-{uuid.uuid4().hex}"
     host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     drive_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)

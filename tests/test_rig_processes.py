@@ -62,8 +62,9 @@ def test_a_child_dies_with_its_parent_after_a_kill_9():
 def test_die_with_parent_when_the_parent_is_already_gone():
     # the parent died before the child armed it: the child's parent is no longer the one it was given
     code = "import signal; from runtime.rt_loop import die_with_parent; die_with_parent(1 << 30, signal.SIGTERM)"
-    proc = subprocess.run([sys.executable, "-c", code + "; print('survived')"], capture_output=True, text=True,
-                          cwd=ROOT, timeout=WAIT_S)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-c", code + "; print('survived')"], capture_output=True, text=True, cwd=ROOT, timeout=WAIT_S
+    )
     assert proc.returncode == -signal.SIGTERM and "survived" not in proc.stdout
 
 

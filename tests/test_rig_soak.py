@@ -97,8 +97,22 @@ class Output:
 @pytest.mark.timeout(SOAK_S + START_TIMEOUT_S + 120.0)  # the suite's 300 s per test would cut a soak short
 def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the_supervisor(tmp_path, capsys):
     mf4, blf = tmp_path / "soak.mf4", tmp_path / "soak.blf"
-    cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", DRIVER, "--duration",
-           str(SOAK_S + START_TIMEOUT_S), "--json", "--log", str(mf4), "--log", str(blf)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "author.cli",
+        "rig",
+        "--virtual",
+        "--driver",
+        DRIVER,
+        "--duration",
+        str(SOAK_S + START_TIMEOUT_S),
+        "--json",
+        "--log",
+        str(mf4),
+        "--log",
+        str(blf),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         out = Output(proc)
@@ -159,8 +173,10 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
     assert frames[-1].timestamp >= t_kill_wall - KILL_SURVIVAL_S, t_kill_wall - frames[-1].timestamp
     with capsys.disabled():
         mb = {k: tuple(round(v / 2**20, 1) for v in d) for k, d in drift.items()}
-        print(f"\nsoak {SOAK_S:.0f} s: RSS MB (after the first minute, max after it, end): {mb}; "
-              f"{len(ticks)} ticks recorded, the last {t_kill - t_s[-1]:.3f} s before the kill; "
-              f"{len(frames)} CAN frames, the last {t_kill_wall - frames[-1].timestamp:.3f} s before the kill")  # fmt: skip
+        print(
+            f"\nsoak {SOAK_S:.0f} s: RSS MB (after the first minute, max after it, end): {mb}; "
+            f"{len(ticks)} ticks recorded, the last {t_kill - t_s[-1]:.3f} s before the kill; "
+            f"{len(frames)} CAN frames, the last {t_kill_wall - frames[-1].timestamp:.3f} s before the kill"
+        )
     for name, (first, peak, _) in drift.items():
         assert peak - first <= RSS_DRIFT_BYTES, (name, "grew", (peak - first) / 2**20, "MB after the first minute")

@@ -63,8 +63,9 @@ def _render_and_encode(renderer, profile, levers) -> None:
     between the given states and moves with its velocity in between. Fails on a non-finite or unencodable command."""
     cfg = load_config()
     stage = OutputStage(cfg.axis_limits())
-    stage.safety.set_profile_limits(float(profile.limits["limits.max_force"]),
-                                    float(profile.limits["limits.max_stiffness"]))  # fmt: skip
+    stage.safety.set_profile_limits(
+        float(profile.limits["limits.max_force"]), float(profile.limits["limits.max_stiffness"])
+    )
     stage.ramp.to(1.0, 0.0)
     host, drive = ActuatorCodec(HOST), ActuatorCodec(DRIVE)
     packed = renderer.pack(profile)
@@ -81,11 +82,19 @@ def _render_and_encode(renderer, profile, levers) -> None:
         command = stage.render(law, None, lever, 1e-3)
         assert command is not None, f"non-finite model output at tick {k}, lever {lever.tolist()}"
         values = {
-            COMMAND_SET[0]: dict(zip(("Force", "Stiffness", "RefPosition"), command[0, [0, 1, 3]].tolist(), strict=True)),
-            COMMAND_SET[1]: dict(zip(("Force", "Stiffness", "RefPosition"), command[1, [0, 1, 3]].tolist(), strict=True)),
-            COMMAND_SET[2]: {"Damping_Shift": float(command[0, 2]), "RefVelocity_Shift": float(command[0, 4]),
-                             "Damping_Select": float(command[1, 2]), "RefVelocity_Select": float(command[1, 4])},
-        }  # fmt: skip
+            COMMAND_SET[0]: dict(
+                zip(("Force", "Stiffness", "RefPosition"), command[0, [0, 1, 3]].tolist(), strict=True)
+            ),
+            COMMAND_SET[1]: dict(
+                zip(("Force", "Stiffness", "RefPosition"), command[1, [0, 1, 3]].tolist(), strict=True)
+            ),
+            COMMAND_SET[2]: {
+                "Damping_Shift": float(command[0, 2]),
+                "RefVelocity_Shift": float(command[0, 4]),
+                "Damping_Select": float(command[1, 2]),
+                "RefVelocity_Select": float(command[1, 4]),
+            },
+        }
         frames = [drive.decode(frame) for frame in host.encode_set(values)]  # raises ProtocolError: a fault
         assert all(f is not None for f in frames), drive.bad_frames
 
@@ -122,5 +131,8 @@ def test_accepted_physical_profiles_render_finite_encodable_commands(physical_re
 
 def test_the_lever_at_the_largest_feedback_speed_is_encodable(physical_renderer):
     # 3.2767 m/s is a feedback the DBC carries and the command's reference could not: it faulted the rig.
-    _render_and_encode(physical_renderer, resolve_profile("fwd-midsize"),
-                       [(0.0, 0.0, MAX_SPEED_M_S, -MAX_SPEED_M_S), (0.05, 0.0, -MAX_SPEED_M_S, 0.0)])  # fmt: skip
+    _render_and_encode(
+        physical_renderer,
+        resolve_profile("fwd-midsize"),
+        [(0.0, 0.0, MAX_SPEED_M_S, -MAX_SPEED_M_S), (0.05, 0.0, -MAX_SPEED_M_S, 0.0)],
+    )

@@ -235,8 +235,14 @@ def test_wakeup_latency_request_is_held_while_the_process_lives_or_refused_with_
     import sys
     from pathlib import Path
 
-    out = subprocess.run([sys.executable, "-c", _LATENCY_CHILD], capture_output=True, text=True, timeout=60,
-                         cwd=Path(__file__).resolve().parents[1], check=True).stdout  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", _LATENCY_CHILD],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+        check=True,
+    ).stdout
     got = json.loads(out)
     if "CPU wake-up latency at most 7 us (PM QoS)" in got["applied"]:
         assert got["held"] <= 7  # the kernel's aggregate: the strictest request of all processes

@@ -3,8 +3,8 @@
 `python tests/benchmarks/runtime.py [--seconds 60] [--rounds 3] [--rate-hz 1000] [--no-warm] [--wakeup-latency-us US]`
 
 Steps 1 to 4 alternate in `--rounds` rounds of `--seconds / rounds` each, so that the bare loop and the runtime
-loop see the same spells of a shared machine (measured here: the bare loop's p99 lateness went from 7 to 593 us
-between runs minutes apart). Each percentile printed is the median over the rounds of that round's percentile,
+loop see the same spells of a shared machine (whose bare loop's p99 lateness moves by orders of magnitude
+between runs minutes apart: docs/performance.md, "Runtime"). Each percentile printed is the median over the rounds of that round's percentile,
 missed deadlines are summed; `rounds` lists each round's.
 
 1. **Bare loop**: the scheduler alone in its own process, same real-time settings: lateness and missed
@@ -42,7 +42,7 @@ missed deadlines are summed; `rounds` lists each round's.
    protocol's 327675 N/m. `faster_drive` repeats it on a drive with a 3 kHz force bandwidth (the virtual
    drive's default is 1 kHz).
 
-Goals (issue 5): physical tick p99 <= 150 us; lateness p99 <= 1.5 x the bare loop's; impedance hand-off
+Goals: physical tick p99 <= 150 us; lateness p99 <= 1.5 x the bare loop's; impedance hand-off
 >= 10 x the stiffness of force-only commands.
 """
 
@@ -80,8 +80,9 @@ FASTER_DRIVE_HZ = 3000.0  # for comparison: a drive with a faster current loop
 SUBSTEP_S = 1e-4  # the virtual drive's sub-step: command latencies are whole sub-steps
 
 
-def end_stop_trace(stiffness: float, mode: DriveMode, latency_s: float, damping: float = 0.0,
-                   bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> np.ndarray:  # fmt: skip
+def end_stop_trace(
+    stiffness: float, mode: DriveMode, latency_s: float, damping: float = 0.0, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ
+) -> np.ndarray:
     """Knob position (n,) every 1 ms while the hand pushes into an end stop rendered at 1 kHz, on a drive whose
     force follows its target with `bandwidth_Hz`; each command acts from `latency_s` (< 1 ms) after the state it
     was computed from."""
@@ -111,8 +112,13 @@ def end_stop_trace(stiffness: float, mode: DriveMode, latency_s: float, damping:
             lever[:] = (x, select.x, v, select.v)
             depth = x - WALL_M
             if depth > 0.0:
-                law[0] = (-stiffness * depth - damping * v, stiffness if impedance else 0.0,
-                          damping if impedance else 0.0, x, v)  # fmt: skip
+                law[0] = (
+                    -stiffness * depth - damping * v,
+                    stiffness if impedance else 0.0,
+                    damping if impedance else 0.0,
+                    x,
+                    v,
+                )
             else:
                 law[0] = (0.0, 0.0, 0.0, x, v)
             cmd = stage.render(law, None, lever, 1e-3)
@@ -128,8 +134,9 @@ def oscillates(xs: np.ndarray) -> bool:
     return bool(np.ptp(tail) > OSCILLATION_P2P_M or tail.min() < WALL_M - 1e-3)
 
 
-def max_stable_stiffness(mode: DriveMode, latency_s: float, damping: float = 0.0,
-                         bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ) -> float:  # fmt: skip
+def max_stable_stiffness(
+    mode: DriveMode, latency_s: float, damping: float = 0.0, bandwidth_Hz: float = DRIVE_BANDWIDTH_HZ
+) -> float:
     """Highest end-stop stiffness without sustained oscillation, N/m (grid, then bisection in log)."""
     grid = np.geomspace(1e3, PROTOCOL_MAX_STIFFNESS_N_PER_M, 13)
     stable = None
@@ -155,8 +162,11 @@ def stiffness_comparison(latency_s: float, bandwidth_Hz: float = DRIVE_BANDWIDTH
     """Highest stable end-stop stiffness with the impedance hand-off and with force-only commands, N/m."""
     k_imp = max_stable_stiffness(DriveMode.IMPEDANCE, latency_s, bandwidth_Hz=bandwidth_Hz)
     k_force = max_stable_stiffness(DriveMode.FORCE, latency_s, bandwidth_Hz=bandwidth_Hz)
-    return {"max_stiffness_impedance_N_per_m": k_imp, "max_stiffness_force_only_N_per_m": k_force,
-            "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None}  # fmt: skip
+    return {
+        "max_stiffness_impedance_N_per_m": k_imp,
+        "max_stiffness_force_only_N_per_m": k_force,
+        "stiffness_ratio": round(k_imp / k_force, 2) if k_force else None,
+    }
 
 
 def _renderer_alone(conn, cfg, periods: int) -> None:
@@ -193,8 +203,10 @@ def _renderer_alone(conn, cfg, periods: int) -> None:
             t2 = time.perf_counter()
             first.add(t1 - t0)
             hot.add(t2 - t1)
-        out[kind] = {name: dict(zip(("p50", "p99"), h.percentiles_us((50.0, 99.0)), strict=True))
-                     for name, h in (("first", first), ("hot", hot))}  # fmt: skip
+        out[kind] = {
+            name: dict(zip(("p50", "p99"), h.percentiles_us((50.0, 99.0)), strict=True))
+            for name, h in (("first", first), ("hot", hot))
+        }
     conn.send(out)
 
 
@@ -241,13 +253,13 @@ def _rounds(cfg, seconds: float, rounds: int, census_s: float, alone_s: float) -
         "renderer_alone_us": {
             k: {w: med(lambda r, k=k, w=w: r["alone"][k][w]) for w in ("first", "hot")}
             for k in ("physical", "behavioural")
-        },  # fmt: skip
+        },
         "machine_stalls": {
             **census.summary(),
             "tick_p99_floor_us": {
                 **{k: tick_p99_floor_us(census, v["p50"]) for k, v in ticks.items()},
                 "loop_tick": tick_p99_floor_us(census, loop_tick["p50"]),
-            },  # fmt: skip
+            },
         },
         "command_latency_us": med(lambda r: r["runtime"]["command_latency_us"]),
         "lateness_us": med(lambda r: r["runtime"]["lateness_us"]),
@@ -281,16 +293,37 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds of the bare and the runtime loop")
     parser.add_argument("--rounds", type=int, default=3, help="alternations of bare and runtime loop")
     parser.add_argument("--rate-hz", type=float, default=1000.0)
-    parser.add_argument("--census-seconds", type=float, default=6.0, metavar="S",
-                        help="seconds of the stall census per round (it spins half of each second)")  # fmt: skip
-    parser.add_argument("--alone-seconds", type=float, default=6.0, metavar="S",
-                        help="seconds of the renderer-alone baseline per round (both kinds)")  # fmt: skip
+    parser.add_argument(
+        "--census-seconds",
+        type=float,
+        default=6.0,
+        metavar="S",
+        help="seconds of the stall census per round (it spins half of each second)",
+    )
+    parser.add_argument(
+        "--alone-seconds",
+        type=float,
+        default=6.0,
+        metavar="S",
+        help="seconds of the renderer-alone baseline per round (both kinds)",
+    )
     parser.add_argument("--no-warm", action="store_true", help="without the renderer warm-up in the spin")
-    parser.add_argument("--wakeup-latency-us", type=int, default=0, metavar="US",
-                        help="the loops' CPU wake-up latency request (loop.wakeup_latency_us; -1: none)")  # fmt: skip
+    parser.add_argument(
+        "--wakeup-latency-us",
+        type=int,
+        default=0,
+        metavar="US",
+        help="the loops' CPU wake-up latency request (loop.wakeup_latency_us; -1: none)",
+    )
     args = parser.parse_args(argv)
-    cfg = load_config(None, {"loop.rate_hz": args.rate_hz, "loop.warm_renderer": not args.no_warm,
-                             "loop.wakeup_latency_us": args.wakeup_latency_us})  # fmt: skip
+    cfg = load_config(
+        None,
+        {
+            "loop.rate_hz": args.rate_hz,
+            "loop.warm_renderer": not args.no_warm,
+            "loop.wakeup_latency_us": args.wakeup_latency_us,
+        },
+    )
     if args.rounds < 1:
         parser.error(f"--rounds {args.rounds}: must be at least 1")
     loops = _rounds(cfg, args.seconds, args.rounds, args.census_seconds, args.alone_seconds)
