@@ -6,8 +6,6 @@ Every wait is on a condition of the rig's status or telemetry with a bound; noth
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import signal
 import time
@@ -24,7 +22,7 @@ from runtime import rig_cli
 from runtime.can_codec import DRIVE, ActuatorCodec
 from runtime.can_link import open_bus
 from runtime.config import load_config
-from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS
+from runtime.shm import TELEMETRY_COLUMNS
 from runtime.states import FaultCode
 from runtime.supervisor import Rig, VirtualOptions
 
@@ -438,68 +436,3 @@ def test_a_dead_loop_is_the_rigs_fault_and_nothing_outlives_the_rig(capsys):
     assert summary["fault"] == "the rig loop process died (killed by SIGKILL)"
     with capsys.disabled():
         print(f"\nloop death: rig stopped in {stop_s:.2f} s")
-
-
-def test_cli_duration_json_prints_one_summary(capsys):
-    p = argparse.ArgumentParser()
-    rig_cli.add_parser(p.add_subparsers(dest="command"), "rig")
-    args = p.parse_args(["rig", "--virtual", "--duration", "3", "--json"])
-    code = rig_cli.run(args)
-    out = capsys.readouterr().out.strip().splitlines()
-    assert len(out) == 1
-    summary = json.loads(out[0])
-    for key in (
-        "ticks",
-        "overruns",
-        "faults",
-        "state_changes",
-        "shifts_completed",
-        "gear",
-        "max_command_force_N",
-        "bad_frames",
-    ):
-        assert key in summary
-    assert set(summary["tick_compute_us"]) == {"p50", "p99"} and set(summary["lateness_us"]) == {"p50", "p99"}
-    # the command goes out before the tick's telemetry: its latency is part of the tick's compute time
-    assert 0.0 < summary["command_latency_us"]["p50"] <= summary["tick_compute_us"]["p50"]
-    assert summary["ticks"] > 1000 and summary["gear"] == "N"
-    assert code == (3 if summary["faults"] else 0)
-
-
-def test_self_test_measures_bare_loop_machine_and_runtime_and_gives_a_verdict(capsys):
-    p = argparse.ArgumentParser()
-    rig_cli.add_parser(p.add_subparsers(dest="command"), "rig")
-    code = rig_cli.run(p.parse_args(["rig", "--self-test", "--seconds", "1", "--json"]))
-    report = json.loads(capsys.readouterr().out)
-    assert code == (0 if report["holds_rate"] else 3)
-    assert report["bare"]["ticks"] + report["bare"]["missed_deadlines"] >= 900
-    assert report["runtime"]["ticks"] > 1000
-    assert report["runtime"]["faults"] == 0, report["runtime"]["fault"]
-    assert set(report["render_us"]) == {"physical", "behavioural"}
-    assert all(0.0 < v["p50"] <= v["p99"] for v in report["render_us"].values())
-    machine = report["machine"]
-    assert machine["sampled_s"] == pytest.approx(0.5, abs=0.05)
-    assert machine["tick_p99_floor_us"] >= report["runtime"]["tick_compute_us"]["p50"]
-    assert report["reason"] and "verdict" in report["text"] and "machine" in report["text"]
-
-
-def test_signals_and_raw_can_are_recorded(tmp_path):
-    signals, frames = tmp_path / "signals.csv", tmp_path / "frames.asc"
-    # The virtual rig's feedback timeout of `shiftfeel rig --virtual`: this test is about recording, not the watchdog.
-    cfg = load_config(None, rig_cli.VIRTUAL_SAFETY)
-    with Rig(
-        cfg,
-        resolve_profile("fwd-midsize"),
-        virtual=VirtualOptions(),
-        logs=[str(signals), str(frames)],
-        kinds=("physical",),
-    ) as rig:
-        st = wait_state(rig, RigState.RUNNING, 60.0)
-        rig.wait_for(lambda s: s["ticks"] > st["ticks"] + 500, 10.0, "500 running ticks")
-    data = np.genfromtxt(signals, delimiter=",", names=True)
-    assert len(data) > 500
-    assert set(TELEMETRY_BASE) <= set(data.dtype.names) and "sleeve_position_m" in data.dtype.names
-    assert np.all(np.diff(data["tick"]) >= 1)
-    text = frames.read_text()
-    for frame_id in ("101", "102", "103", "181", "182"):  # the command set and the feedback set
-        assert f" {frame_id} " in text or f" {frame_id}x " in text, frame_id

@@ -97,22 +97,9 @@ class Output:
 @pytest.mark.timeout(SOAK_S + START_TIMEOUT_S + 120.0)  # the suite's 300 s per test would cut a soak short
 def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the_supervisor(tmp_path, capsys):
     mf4, blf = tmp_path / "soak.mf4", tmp_path / "soak.blf"
-    cmd = [
-        sys.executable,
-        "-m",
-        "author.cli",
-        "rig",
-        "--virtual",
-        "--driver",
-        DRIVER,
-        "--duration",
-        str(SOAK_S + START_TIMEOUT_S),
-        "--json",
-        "--log",
-        str(mf4),
-        "--log",
-        str(blf),
-    ]
+    # a command line reads best as one
+    cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--driver", DRIVER, "--duration",
+           str(SOAK_S + START_TIMEOUT_S), "--json", "--log", str(mf4), "--log", str(blf)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         out = Output(proc)
