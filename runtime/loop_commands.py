@@ -48,7 +48,9 @@ class NanInjector:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.renderer, name)
 
-    def tick(self, packed: np.ndarray, state: np.ndarray, lever: np.ndarray):
+    def tick(
+        self, packed: np.ndarray, state: np.ndarray, lever: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         state, command, signals = self.renderer.tick(packed, state, lever)
         if self.armed:
             self.armed = False
