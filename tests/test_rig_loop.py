@@ -1,4 +1,4 @@
-"""The loop (`runtime.loop_process.RigLoop`) in this process, on its real scheduler and a real renderer, with a
+"""The loop (`runtime.rig_loop.RigLoop`) in this process, on its real scheduler and a real renderer, with a
 drive played by this test over python-can's in-process virtual bus: what the loop does with feedback it should
 not believe, and with a drive that reports a fault in `DriveStatus` only."""
 
@@ -16,8 +16,9 @@ from runtime.can_codec import DRIVE, FEEDBACK_SET, ActuatorCodec
 from runtime.can_link import ActuatorLink
 from runtime.config import load_config
 from runtime.interfaces import DriveStatus
-from runtime.loop_process import LoopOptions, RigLoop
-from runtime.shm import MailboxMessage, RigShm
+from runtime.rig_loop import LoopOptions, RigLoop
+from runtime.shm_blocks import MailboxMessage
+from runtime.shm_segment import RigShm
 from runtime.states import FaultCode
 
 KIND = "physical"
@@ -50,9 +51,18 @@ class Drive:
 @pytest.fixture
 def rig(physical_renderer):
     renderer = physical_renderer  # compiled once for the session (tests/conftest.py)
-    cfg = load_config(None, {"loop.realtime_priority": 0, "loop.lock_memory": False, "loop.cpu": "none",
-                             "loop.wakeup_latency_us": -1, "safety.ramp_in_s": 0.02, "safety.feedback_timeout_s": 0.5,
-                             "safety.enable_timeout_s": 5.0})  # fmt: skip
+    cfg = load_config(
+        None,
+        {
+            "loop.realtime_priority": 0,
+            "loop.lock_memory": False,
+            "loop.cpu": "none",
+            "loop.wakeup_latency_us": -1,
+            "safety.ramp_in_s": 0.02,
+            "safety.feedback_timeout_s": 0.5,
+            "safety.enable_timeout_s": 5.0,
+        },
+    )
     channel = f"loop-{uuid.uuid4().hex}"
     host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     drive_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)

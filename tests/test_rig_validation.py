@@ -83,11 +83,19 @@ def _render_and_encode(renderer, profile, levers) -> None:
         command = stage.render(law, None, lever, 1e-3)
         assert command is not None, f"non-finite model output at tick {k}, lever {lever.tolist()}"
         values = {
-            COMMAND_SET[0]: dict(zip(("Force", "Stiffness", "RefPosition"), command[0, [0, 1, 3]].tolist(), strict=True)),
-            COMMAND_SET[1]: dict(zip(("Force", "Stiffness", "RefPosition"), command[1, [0, 1, 3]].tolist(), strict=True)),
-            COMMAND_SET[2]: {"Damping_Shift": float(command[0, 2]), "RefVelocity_Shift": float(command[0, 4]),
-                             "Damping_Select": float(command[1, 2]), "RefVelocity_Select": float(command[1, 4])},
-        }  # fmt: skip
+            COMMAND_SET[0]: dict(
+                zip(("Force", "Stiffness", "RefPosition"), command[0, [0, 1, 3]].tolist(), strict=True)
+            ),
+            COMMAND_SET[1]: dict(
+                zip(("Force", "Stiffness", "RefPosition"), command[1, [0, 1, 3]].tolist(), strict=True)
+            ),
+            COMMAND_SET[2]: {
+                "Damping_Shift": float(command[0, 2]),
+                "RefVelocity_Shift": float(command[0, 4]),
+                "Damping_Select": float(command[1, 2]),
+                "RefVelocity_Select": float(command[1, 4]),
+            },
+        }
         frames = [drive.decode(frame) for frame in host.encode_set(values)]  # raises ProtocolError: a fault
         assert all(f is not None for f in frames), drive.bad_frames
 
