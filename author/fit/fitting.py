@@ -11,8 +11,8 @@ import numpy as np
 
 from profiles import Profile
 
-from .loss import FitProblem
 from .optimizer import LMResult, levenberg_marquardt
+from .problem import FitProblem
 
 
 @dataclass

@@ -149,7 +149,7 @@ def fit_case(case: Case, *, duration_s: float = DURATION_S, phases: int = PHASES
     from profiles import resolve_profile
 
     from .fitting import run_fit
-    from .loss import build_problem
+    from .problem import build_problem
     from .report import analyse
     from .targets import Target
     from .transforms import resolve_free

@@ -255,7 +255,7 @@ class FitPanel:
 
     def _fit(self, job: FitJob) -> None:
         from author.fit.fitting import run_fit
-        from author.fit.loss import alignment_problem, build_problem
+        from author.fit.problem import alignment_problem, build_problem
         from author.fit.report import analyse
         from author.fit.transforms import resolve_free
         from physics.simulate import phase_grid
