@@ -55,7 +55,7 @@ def perturbed(truth):
 @pytest.fixture(scope="session")
 def recovery_problem(truth, perturbed):
     """The recovery problem (time and travel terms); built once, since its target is simulated."""
-    from author.fit.problem import build_problem
+    from author.fit import build_problem
     from author.fit.targets import Target
     from author.fit.transforms import resolve_free
 

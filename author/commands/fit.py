@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     start = load_with_sets(args.start, args.set)
     names = None if args.free is None else [n.strip() for n in args.free.split(",") if n.strip()]
     free = resolve_free(start.kind, names)  # bad names fail before anything is simulated
-    from author.fit.problem import parse_terms
+    from author.fit import parse_terms
 
     terms = parse_terms(args.terms)
     refine = None if args.refine is None else parse_terms(args.refine)
@@ -135,8 +135,8 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from author.fit import alignment_problem, build_problem
     from author.fit.fitting import run_fit
-    from author.fit.problem import alignment_problem, build_problem
     from author.fit.report import analyse, format_text, summary, write_report
     from physics.simulate import phase_grid
 

@@ -13,7 +13,6 @@ from .population import smoothed_jacobian as smoothed_jacobian
 from .problem import FitProblem as FitProblem
 from .problem import alignment_problem as alignment_problem
 from .problem import build_problem as build_problem
-from .problem import parse_terms as parse_terms
 from .report import Analysis as Analysis
 from .report import analyse as analyse
 from .report import summary as summary
@@ -23,5 +22,6 @@ from .studies import sensitivity as sensitivity
 from .studies import sweep as sweep
 from .targets import Target as Target
 from .targets import parse_targets as parse_targets
+from .terms import parse_terms as parse_terms
 from .transforms import DEFAULT_FREE as DEFAULT_FREE
 from .transforms import resolve_free as resolve_free

@@ -32,7 +32,8 @@ import numpy as np
 
 from .jacobian import _pool
 from .optimizer import LMResult
-from .problem import FitProblem, TargetLayout, target_residuals
+from .problem import FitProblem
+from .residuals import TargetLayout, target_residuals
 from .simulation import JACOBIAN_COMPILER_OPTIONS
 
 LANES = 5  # simulations per compiled call (vmap lanes); the calls of a population run on the CPUs at once
@@ -253,7 +254,7 @@ def spread_weighted(problem: FitProblem, z: np.ndarray, reference_N: float) -> F
     """
     from scipy.ndimage import maximum_filter1d
 
-    from .problem import window_mean
+    from .sampling import window_mean
 
     sims = problem.simulate(z)
     targets = []

@@ -34,7 +34,7 @@ import numpy as np
 from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 
 from .fitting import FitResult
-from .problem import METRIC_UNITS
+from .terms import METRIC_UNITS
 
 IDENT_NOISE_N = 0.1
 IDENT_REL = 0.1

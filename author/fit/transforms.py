@@ -152,18 +152,19 @@ class Transform:
     def to_z(self, values: Mapping[str, np.ndarray]) -> np.ndarray:
         """Unbounded variables of values inside their ranges (a value on a bound moves START_MARGIN inside)."""
         theta = self.flatten(values)
-        lo, hi = self._scaled(self.lower), self._scaled(self.upper)
-        u = (self._scaled(theta) - lo) / (hi - lo)
+        lo, hi = self.scaled(self.lower), self.scaled(self.upper)
+        u = (self.scaled(theta) - lo) / (hi - lo)
         u = np.clip(u, START_MARGIN, 1.0 - START_MARGIN)
         return np.log(u) - np.log1p(-u)
 
-    def _scaled(self, v):
+    def scaled(self, v):
+        """`v` (n,) on the scale the logistic map is linear in: the log of a log-scaled value, else the value."""
         return np.where(self.log, np.log(np.where(self.log, v, 1.0)), v)
 
     def theta(self, z, xp=np):
         """Flat values (n,) of z (n,); `xp` is numpy or jax.numpy."""
-        lo = xp.asarray(self._scaled(self.lower))
-        hi = xp.asarray(self._scaled(self.upper))
+        lo = xp.asarray(self.scaled(self.lower))
+        hi = xp.asarray(self.scaled(self.upper))
         s = lo + (hi - lo) / (1.0 + xp.exp(-z))
         log = xp.asarray(self.log)
         return xp.where(log, xp.exp(xp.where(log, s, 0.0)), s)
@@ -171,7 +172,7 @@ class Transform:
     def dtheta_dz(self, z: np.ndarray) -> np.ndarray:
         """Derivative of each value with respect to its z (n,)."""
         u = 1.0 / (1.0 + np.exp(-z))
-        span = self._scaled(self.upper) - self._scaled(self.lower)
+        span = self.scaled(self.upper) - self.scaled(self.lower)
         d = span * u * (1.0 - u)
         return np.where(self.log, self.theta(z) * d, d)
 

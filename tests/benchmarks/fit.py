@@ -46,9 +46,9 @@ def _cpu_model() -> str:
 def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
     from scipy.optimize import least_squares
 
+    from author.fit import build_problem
     from author.fit.fitting import run_fit
     from author.fit.population import spread_reference, spread_weighted
-    from author.fit.problem import build_problem
     from author.fit.recovery import LIBRARY_PHYSICAL, PHASES, POPULATION_TERMS, TOLERANCE, case_trace, draw_cases
     from author.fit.targets import Target
     from author.fit.transforms import resolve_free
