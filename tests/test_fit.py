@@ -440,13 +440,12 @@ def test_default_free_sets_are_fittable():
         assert resolve_free(kind, None)
 
 
-# The recovery battery (issue 13): every physical library profile as it is (its own light ring damping), 8
-# seeded cases each of 2-5 parameters changed by 10-40 %, robot and force manoeuvres alternately, the simulated
-# trace as the target and the unchanged profile as the start; every case is counted. The issue's goal is 90 %
-# of the cases within 2 % on every free value; this method does not reach it: measured 6 of the first 16 cases
-# (fwd-midsize 5 of 8, rwd-sports 1 of 8) on the shared 2-core machine, 10-160 s a case, so the whole battery
-# (50 fits) takes 15-60 minutes and runs only when asked (SHIFTFEEL_FIT_BATTERY=1); `BATTERY_FLOOR` keeps the
-# measured rate. `test_population_fit_on_each_library_profile` runs one case of each profile in every CI run.
+# The recovery battery: every physical library profile as it is (its own light ring damping), 8 seeded cases
+# each of 2-5 parameters changed by 10-40 %, robot and force manoeuvres alternately, the simulated trace as the
+# target and the unchanged profile as the start; every case is counted. The goal is 90 % of the cases within 2 %
+# on every free value, which the population fit does not reach; `BATTERY_FLOOR` keeps the rate it reaches
+# (docs/performance.md, "Fitting and studies"). The whole battery (50 fits) takes 15-60 minutes, so it runs only
+# when asked (SHIFTFEEL_FIT_BATTERY=1). `test_population_fit_on_each_library_profile` runs one case of each profile in every CI run.
 BATTERY_CASES = 8
 BATTERY_FLOOR = 0.3
 NOISY_CASES = 2  # per profile, 1 % force noise: the 95 % intervals are counted
@@ -495,7 +494,7 @@ def test_population_fit_on_each_library_profile(capsys):
         print("\n" + table(results))
 
 
-# --- issue 13: honest reports, geometry, rig recordings ---------------------------------------------------------
+# --- honest reports, synchronizer geometry, rig recordings --------------------------------------------------
 
 
 def _synthetic_trace_result(residual_scale: float):
@@ -552,7 +551,7 @@ def test_report_withholds_intervals_far_above_the_noise():
 
 
 def test_sync_geometry_makes_impossible_designs_invalid():
-    """The issue's fitted design (dog teeth at 8.95 mm beyond an end stop at 5.41 mm) and other impossible orders
+    """A fitted design with its dog teeth at 8.95 mm beyond an end stop at 5.41 mm, and other impossible orders,
     are invalid, naming the field; the library's physical profiles are valid."""
     from author.fit.recovery import LIBRARY_PHYSICAL
     from profiles.model import sync_geometry_problems

@@ -1,6 +1,11 @@
-"""Fitting profiles to target shifts, and parameter studies (issue 4).
+"""Fitting profiles to target shifts, and parameter studies of one shift.
 
-Imports JAX: command modules import this package inside `run`, never at module level.
+A fit (`build_problem`, `run_fit`) moves a profile's free parameters (`resolve_free`, `DEFAULT_FREE`) until its
+simulated knob force matches the targets (`parse_targets`: recorded traces or other profiles), by
+Levenberg-Marquardt on forward-mode Jacobians (`levenberg_marquardt`) or, for chaotic shifts, on batched
+populations of simulations (`population_lm`); `analyse`, `summary` and `write_report` say how well the values
+are determined. Studies (`sensitivity`, `monte_carlo`, `sweep`) differentiate or batch one shift. The package
+imports JAX: command modules import it inside `run`, never at module level.
 """
 
 from .fitting import FitResult as FitResult

@@ -1,11 +1,10 @@
 """A forward-mode Jacobian split into groups of tangents that run at the same time, one group per CPU.
 
 On XLA's CPU backend one jitted computation runs its simulation loop on one core: the n tangents of a Jacobian
-(`jax.vmap` of `jax.jvp`) ride along a single loop and cost 1.5-1.7 residual evaluations each (measured on the
-fit benchmark's shift). JAX releases the GIL while a computation runs, so G groups of about n / G tangents,
-each its own forward pass from a worker thread, use G cores; each group also computes the primal, one residual
-evaluation more per group. Measured on this 2-core machine: 10 tangents 19 ms in two groups against 34 ms in
-one, 36 tangents 62 ms against 109 ms.
+(`jax.vmap` of `jax.jvp`) ride along a single loop and cost 1.5-1.7 residual evaluations each. JAX releases the
+GIL while a computation runs, so G groups of about n / G tangents, each its own forward pass from a worker
+thread, use G cores; each group also computes the primal, one residual evaluation more per group (timings:
+docs/performance.md, "Fitting and studies").
 
 Every group has the same number of tangents (the last is padded with zero tangents, whose columns are dropped),
 so one compiled program serves all groups. The first call of a structure runs its first group alone, so that it

@@ -1,38 +1,16 @@
 """Damped Gauss-Newton (Levenberg-Marquardt) on a residual vector with exact Jacobians and secant updates between them.
 
-Each iteration solves `(J^T J + lam D) step = -J^T r` (as the least-squares problem `[J; sqrt(lam D)] step =
-[-r; 0]`, which stays accurate when `J^T J` is ill-conditioned), with Marquardt's scaling `D` = the largest
-diagonal of `J^T J` seen so far (Moré), raised to at least `iso` times its largest element. Marquardt's scaling
-(`iso` 0, where a fit starts) converges to float precision and reaches far-off optima. But a variable the data
-barely see (one that acts only past the horizon, a flat valley) gets a long step from it; where such steps fail,
-more damping shortens every variable's step and the fit crawls. So a rejected step on an exact Jacobian first
-raises `iso` (0, then `ISOTROPY_FIRST`, then times `ISOTROPY_GROWTH` up to `isotropy_cap`), which damps the
-barely-seen variables as if they were `iso` times as curved as the most curved one and leaves the others'
-steps alone; only a rejected step at the cap raises the damping, and `iso` stays raised for the rest of the fit.
-Measured against a fixed `iso` 0: the fit benchmark (tests/benchmarks/fit.py) reaches the common loss with 3
-Jacobians and 13 simulations instead of 7 and 44 (default set) and 3 and 15 instead of 5 and 23 (curve set);
-feel to design (tests/test_fit.py) ends 25, 25, 20 times lower at trust regions 0.4, 0.5, 0.6 (fixed: 6, 38,
-32); the 7-parameter recovery comes back to float precision as before, and with 1 % force noise 13 of 15
-noise realisations come back to the true basin (fixed: 14 of 15). A fixed `iso` 0.1 was as fast on the
-benchmark, but left the recovery at a relative loss of 3e-9 and feel to design 5 times lower.
-
-A step is taken when the loss falls by some part of what the linear model predicts; the damping then follows
-Nielsen's rule with Marquardt's factor as its floor (`lam *= max(1/10, 1 - (2 rho - 1)^3)`, a rejected step doubles
-the growth): Gauss-Newton steps near a solution, gradient-like steps far from it, and out of a run of rejected
-steps in a few taken ones (with the secant updates below, Nielsen's floor of 1/3 took 11 Jacobians and 55 steps to
-the benchmark's default-set loss, 1/10 6 and 33). A step longer than `max_step` in z (a box trust region) is
-clipped component by component. A trial point whose simulation is not finite is a rejected step.
-
-A Jacobian costs as many simulations as there are variables (forward mode: 1.5-1.7 residual evaluations per
-tangent, its tangents spread over the CPUs: author/fit/jacobian.py), a trial step one. So after a taken step whose
-loss fell by at least `SECANT_GAIN` of the prediction (the linear model held), the next Jacobian is Broyden's
-rank-one secant update of the last one (`J += (r_new - r - J step) step^T / |step|^2`, exact along the step)
-instead of a new one (`secant` True, the default); a new exact Jacobian is computed where a secant one fails (a
-step rejected or barely taken), before a stop on the loss or the step is accepted, and at the end (the covariance
-of the report needs it). Measured: the benchmark's default set 6 Jacobians instead of 39 to the same loss, the
-7-parameter recovery 11 instead of 20, feel to design (tests/test_fit.py) 87 instead of 234, and over trust regions
-0.4, 0.5, 0.6 it ended 31, 24, 31 times lower where a Jacobian per step ended 37, 5, 7 times lower (a far-off
-start's end is a matter of path).
+Each iteration solves `(J^T J + lam D) step = -J^T r` as the least-squares problem `[J; sqrt(lam D)] step =
+[-r; 0]` (accurate where `J^T J` is ill-conditioned). `D` is Marquardt's scaling (the largest diagonal of `J^T J`
+seen so far, as Moré takes it) raised to at least `iso` times its largest element. A rejected step on an exact
+Jacobian first raises `iso` (0, `ISOTROPY_FIRST`, then times `ISOTROPY_GROWTH` up to `isotropy_cap`: the
+variables the data barely see get damped as if they were that curved), and only at the cap the damping `lam`.
+A step is taken when the loss falls by some part of what the linear model predicts; `lam` then follows Nielsen's
+rule with `DAMPING_FLOOR` as its floor. A step is clipped to `max_step` in each z (a box trust region); a trial
+point whose simulation is not finite is a rejected step. After a taken step that held the linear model
+(`SECANT_GAIN`), the next Jacobian is Broyden's rank-one secant update of the last one; an exact one is evaluated
+where a secant one fails, before a stop on the loss or the step is accepted, and at the end (for the report's
+covariance). Why these choices, and what they were measured against: docs/decisions.md, "Fitting and studies".
 
 Stopping (the first that holds): the loss fell by less than `ftol` of itself on a taken step, a step (taken
 or not, as in scipy's `least_squares`) is below `xtol` of the variables' size, the gradient `|J^T r|_inf` is

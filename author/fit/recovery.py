@@ -36,11 +36,8 @@ EXCLUSIVE = (frozenset({"sync.cone_mu", "gearbox.drag_torque"}),)
 TOLERANCE = 0.02  # a case is recovered when every free value is within this share of the truth
 DURATION_S = 0.6
 PHASES = 8
-# The population fit's loss: the force over time. Its running integral (`--terms time=1,impulse=1`) turns a
-# release that moves in time into a loss of the square of the shift: on a fwd-midsize trace (cone mu x1.25,
-# stiffness x0.7) cone mu ended -5 % instead of -11 %, but the first fwd-midsize battery case, recovered within
-# 0.2 % by time alone, ended with backlash +10 % and efficiency -4.7 %; the default stays the one the battery
-# measured.
+# The population fit's loss: the force over time alone, the loss the recovery battery measures (why not its
+# running integral as well: docs/decisions.md, "Fitting and studies").
 POPULATION_TERMS = {"time": 1.0}
 
 

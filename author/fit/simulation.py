@@ -1,8 +1,8 @@
 """The simulation a fit and a study differentiate: one shift (or a batch over tooth phases) as trace columns.
 
 A thin layer over `physics.simulate.run_shift_loop` (the same jitted driver `shiftfeel simulate` uses), with scan
-unrolling 1 (measured here: a forward-mode Jacobian of 5500 steps for 8 parameters compiled in 12 s instead of
-31 s with unrolling 8, and ran in 0.17 s instead of 1.7 s) and one rule for the robot driver: the robot starts where the
+unrolling 1 (a forward-mode Jacobian compiles and runs several times faster than with unrolling 8:
+docs/performance.md, "Fitting and studies") and one rule for the robot driver: the robot starts where the
 simulated knob rests, so a parameter that moves the knob's rest position (lever ratio, sleeve travel) does
 not preload the robot's spring; its target position stays where the manoeuvre puts it.
 """
@@ -25,8 +25,8 @@ _SIGNALS = {"slip": "slip_speed_rad_s", "ring": "ring_axial_force_N", "dog": "do
 # XLA's CPU compiler hands a matrix product with 8 or more columns to a library kernel (YNNPACK). Under n
 # tangents (a Jacobian: `jax.vmap` of `jax.jvp`) the model's gear selections (`pick @ ...` in physics/physical.py,
 # (2, 7) by (7,)) become (2, 7) by (7, n) products, and a loop whose body holds a library kernel runs kernel by
-# kernel instead of as one compiled function (physics/jaxconfig.py): measured 167 ms instead of 39 ms for the
-# Jacobian of n = 10 over 4600 steps. Without the library the products are compiled in line like the rest.
+# kernel instead of as one compiled function (physics/jaxconfig.py), about four times slower (docs/performance.md).
+# Without the library the products are compiled in line like the rest.
 JACOBIAN_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 

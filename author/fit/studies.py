@@ -9,7 +9,7 @@
   (the discrete ones, e.g. the clash flag and the nibble count, belong here), their distribution and the
   probability of a clash.
 - `sweep`: batched runs over a grid of parameter or operating values (`NAME=START:STOP:N`, several make a full
-  grid), the "pre-processor" of seed 001; metrics of `physics.metrics` per point.
+  grid), the "pre-processor" of `docs/references.md [2]`; metrics of `physics.metrics` per point.
 
 Monte Carlo and sweeps run through the batch engine (`physics.batch`: vmapped chunks of a fixed size, one
 compilation, the chunks on every core or device, gathered in order) with a progress bar; `--ray` runs the same

@@ -9,9 +9,9 @@ A target is one of
   operating point of the shift (the input speed when the clutch opens, the vehicle speed);
 - a **profile** of either kind (a file or a library name): its simulated trace under the same manoeuvre.
 
-On the command line a target may carry `@NAME=VALUE` operating values for its shift (seed 001 tests three
-force levels at three vehicle speeds): `fwd-midsize@operating.shift_speed=400` simulates both the target and
-the fitted profile at that input speed.
+On the command line a target may carry `@NAME=VALUE` operating values for its shift (the shift tests of
+`docs/references.md [2]` take three force levels at three vehicle speeds): `fwd-midsize@operating.shift_speed=400`
+simulates both the target and the fitted profile at that input speed.
 """
 
 from __future__ import annotations
