@@ -73,8 +73,8 @@ def _port_open(port: int) -> bool:
 
 
 def _study_argv(extra: list[str]) -> list[str]:
-    return [str(BIN / "shiftfeel"), "study", "fwd-midsize", "--monte-carlo", str(RUNS), "--duration", str(DURATION_S),
-            "--seed", str(SEED), "--tolerance", "sync.cone_mu=0.1", "--no-progress", *extra]  # fmt: skip
+    study = f"study fwd-midsize --monte-carlo {RUNS} --duration {DURATION_S} --seed {SEED} --tolerance sync.cone_mu=0.1"
+    return [str(BIN / "shiftfeel"), *study.split(), "--no-progress", *extra]
 
 
 @pytest.mark.slow
@@ -82,8 +82,8 @@ def test_monte_carlo_on_ray_survives_a_killed_worker_and_equals_the_local_run(tm
     port = _free_port()
     temp = tempfile.mkdtemp(prefix="sfray-", dir="/tmp")  # short: Ray's socket paths must stay under 107 bytes
     env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_USAGE_STATS_ENABLED="0")
-    head_cmd = [str(BIN / "ray"), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
-                "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"]  # fmt: skip
+    options = f"--head --block --node-ip-address=127.0.0.1 --port={port} --num-cpus=2 --include-dashboard=false"
+    head_cmd = [str(BIN / "ray"), "start", *options.split(), f"--temp-dir={temp}", "--disable-usage-stats"]
     log = (tmp_path / "head.log").open("w")
     head = subprocess.Popen(head_cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:

@@ -282,8 +282,8 @@ def test_a_start_whose_derivatives_explode_is_named_in_the_report(feel_fit, tmp_
     """fwd-midsize as shipped (ring damping 2e-3): the ring's chatter makes the shift chaotic for gradients
     (derivatives of 1e18 and more), the fit cannot move, and the report says why and what to do."""
     capsys.readouterr()
-    code = _cli(["crisp-sport", "--start", "fwd-midsize", "--duration", str(FEEL_S), "--terms", "time=1",
-                 "--max-iterations", "2", "--no-progress", "--json", "--out", str(tmp_path / "f.json")])  # fmt: skip
+    options = f"--start fwd-midsize --duration {FEEL_S} --terms time=1 --max-iterations 2 --no-progress --json"
+    code = _cli(["crisp-sport", *options.split(), "--out", str(tmp_path / "f.json")])
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert any("derivatives explode" in w and "sync.ring_damping" in w for w in data["warnings"]), data["warnings"]
@@ -445,7 +445,8 @@ def test_default_free_sets_are_fittable():
 # target and the unchanged profile as the start; every case is counted. The goal is 90 % of the cases within 2 %
 # on every free value, which the population fit does not reach; `BATTERY_FLOOR` keeps the rate it reaches
 # (docs/performance.md, "Fitting and studies"). The whole battery (50 fits) takes 15-60 minutes, so it runs only
-# when asked (SHIFTFEEL_FIT_BATTERY=1). `test_population_fit_on_each_library_profile` runs one case of each profile in every CI run.
+# when asked (SHIFTFEEL_FIT_BATTERY=1). `test_population_fit_on_each_library_profile` runs one case of each
+# profile in every CI run.
 BATTERY_CASES = 8
 BATTERY_FLOOR = 0.3
 NOISY_CASES = 2  # per profile, 1 % force noise: the 95 % intervals are counted
@@ -639,8 +640,8 @@ def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_pa
     rows = "\n".join(f"{i},{t:.6f},{x:.9g},{f:.9g}" for i, (t, x, f) in enumerate(zip(*cols.values(), strict=True)))
     (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N\n" + rows + "\n")
     out = tmp_path / "fitted.json"
-    code = _cli([str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names),
-                 "--max-iterations", "3", "--terms", "time=1,impulse=1", "--no-progress", "--json", "--out", str(out)])  # fmt: skip
+    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names), "--out", str(out)]
+    code = _cli([*argv, "--max-iterations", "3", "--terms", "time=1,impulse=1", "--no-progress", "--json"])
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert data["final_loss"] < data["initial_loss"]

@@ -112,8 +112,8 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
 
 def test_monte_carlo_over_phase_and_tolerances(profile_file, tmp_path, capsys):
     out = tmp_path / "mc.csv"
-    study = [str(profile_file), "--monte-carlo", "6", "--tolerance", "sync.cone_mu=0.1", "--duration", str(MC_S),
-             "--seed", "3", "--json", "--no-progress"]  # fmt: skip
+    options = f"--monte-carlo 6 --tolerance sync.cone_mu=0.1 --duration {MC_S} --seed 3 --json --no-progress"
+    study = [str(profile_file), *options.split()]
     code = _cli([*study, "--out", str(out)])
     assert code == 0
     result = json.loads(capsys.readouterr().out)

@@ -137,8 +137,15 @@ def case_trace(case: Case, duration_s: float = DURATION_S) -> tuple[dict[str, np
     return cols, truth
 
 
-def fit_case(case: Case, *, duration_s: float = DURATION_S, phases: int = PHASES, max_iterations: int = 20,
-             z_jitter: float = 0.0, trace: dict[str, np.ndarray] | None = None) -> CaseResult:  # fmt: skip
+def fit_case(
+    case: Case,
+    *,
+    duration_s: float = DURATION_S,
+    phases: int = PHASES,
+    max_iterations: int = 20,
+    z_jitter: float = 0.0,
+    trace: dict[str, np.ndarray] | None = None,
+) -> CaseResult:
     """Fit the unchanged library profile to the case's trace with the population fit (`population`), as
     `shiftfeel fit TRACE.csv --start PROFILE --free ...` does. `z_jitter`: relative change of the start
     values (a robustness check: the result must not depend on the last bits)."""
