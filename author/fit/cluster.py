@@ -179,9 +179,9 @@ def run_study_on_ray(
 
 def _sensitivity_task(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents):
     """On a worker: one chunk of a sensitivity, the same jitted call a local run makes for it."""
-    from .studies import _metric_jvp
+    from .studies import metric_jvp
 
-    value, derivs = _metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents)
+    value, derivs = metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents)
     return np.asarray(value), np.asarray(derivs)
 
 

@@ -35,7 +35,8 @@ def tangent_groups(n: int, cpus: int | None = None) -> int:
 
 
 @cache
-def _pool(workers: int) -> ThreadPoolExecutor:
+def thread_pool(workers: int) -> ThreadPoolExecutor:
+    """One pool of `workers` threads per size, shared by every Jacobian (and population) of this process."""
     return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jacobian")
 
 
@@ -51,7 +52,7 @@ def grouped_jacobian(block: TangentBlock, n: int, key: Hashable) -> tuple[np.nda
     else:
         first = key not in _compiled
         head = [block(blocks[0])] if first else []
-        results = head + list(_pool(groups).map(block, blocks[len(head) :]))
+        results = head + list(thread_pool(groups).map(block, blocks[len(head) :]))
     _compiled.add(key)
     r = np.asarray(results[0][0])
     jac = np.concatenate([np.asarray(j) for _, j in results], axis=1)[:, :n]

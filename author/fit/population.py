@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .jacobian import _pool
+from .jacobian import thread_pool
 from .optimizer import LMResult
 from .problem import FitProblem
 from .residuals import TargetLayout, target_residuals
@@ -99,7 +99,7 @@ def population_residuals(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
         head = [call(0)] if first or calls == 1 else []
         rest = list(range(len(head), calls))
         if len(rest) > 1 and _cpus() > 1:
-            tail = list(_pool(min(_cpus(), len(rest))).map(call, rest))
+            tail = list(thread_pool(min(_cpus(), len(rest))).map(call, rest))
         else:
             tail = [call(c) for c in rest]
         _compiled.add(tl)

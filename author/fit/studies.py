@@ -59,7 +59,7 @@ def sensitivity_names(profile: Profile) -> list[str]:
 
 
 @partial(jax.jit, static_argnames=("kind", "names", "n_steps", "position"), compiler_options=JACOBIAN_COMPILER_OPTIONS)
-def _metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents):
+def metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents):
     """Smooth metrics at scale 1 and their derivatives along each row of `tangents` (k, len(names))."""
 
     def metrics_of(scales):
@@ -151,7 +151,7 @@ def sensitivity(
             tangents = np.zeros((SENSITIVITY_CHUNK, n))
             for row, j in enumerate(idx):
                 tangents[row, j] = 1.0
-            value, derivs = _metric_jvp(
+            value, derivs = metric_jvp(
                 sim.kind,
                 names,
                 sim.params,
