@@ -154,7 +154,7 @@ def run_fit(
     up to `max_iterations` steps each) before `problem` itself: a continuation from a loss with a wide basin
     to the one that is wanted. Two kinds are built in:
 
-    - `loss.alignment_problem`: the smooth metrics of profile targets only. Far from the target, force curves
+    - `problem.alignment_problem`: the smooth metrics of profile targets only. Far from the target, force curves
       whose features (blocking, end of travel) stand at other times and places give a loss with many local
       minima; the metrics say directly where and how strong each feature is, so matching them first brings the
       features into register;
@@ -165,78 +165,42 @@ def run_fit(
     z0 = problem.transform.to_z(problem.start.all_values())
     t0 = time.perf_counter()
     z_start, done = z0, []
-
-    def numbered_on(before: int) -> Callable[[int, float, float], None] | None:
-        if on_iteration is None:
-            return None
-        return lambda it, loss, lam: on_iteration(before + it, loss, lam)
-
-    def weighted(p: FitProblem, at: np.ndarray) -> FitProblem:
-        if method != "population" or not any(tl.phase_mean for tl in p.layout.targets):
-            return p
-        from .population import spread_reference, spread_weighted
-
-        return spread_weighted(p, at, spread_reference(p))
-
     search_sets = 0
     if method == "population" and search:
         from .population import global_search
 
-        first = weighted(stages[0] if stages else problem, z0)
+        first = _weighted(stages[0] if stages else problem, z0, method)
         z_start, search_sets = global_search(first, z0)
     for k, stage in enumerate(stages):
         before = sum(d.iterations for d in done)
-        stage = weighted(stage, z_start)
-        pre = _optimise(
-            stage, z_start, max_iterations, progress, f"stage {k + 1}", numbered_on(before), method, **options
-        )
+        stage = _weighted(stage, z_start, method)
+        report = _numbered_on(on_iteration, before)
+        pre = _optimise(stage, z_start, max_iterations, progress, f"stage {k + 1}", report, method, **options)
         done.append(pre)
         z_start = pre.z
         if pre.interrupted:
             break
 
-    def residuals(p: FitProblem, at: np.ndarray) -> np.ndarray:
-        if method == "population":
-            from .population import population_residuals
-
-            return population_residuals(p, at[None, :])[0]
-        return p.residuals(at)
-
-    def residuals_and_jacobian(p: FitProblem, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if method == "population":
-            from .population import smoothed_jacobian
-
-            return smoothed_jacobian(p, at)
-        return p.residuals_and_jacobian(at)
-
     if done and done[-1].interrupted:  # interrupted in a stage: its best point is the best so far
-        problem = weighted(problem, z_start)
-        r = residuals(problem, z_start)
+        problem = _weighted(problem, z_start, method)
+        r = _residuals(problem, z_start, method)
         lm = LMResult(z_start, float(r @ r), float(r @ r), 0, 1, 0, "interrupted", True, r, None)
     else:
         before = sum(d.iterations for d in done)
-        problem = weighted(problem, z_start)
-        lm = _optimise(problem, z_start, max_iterations, progress, "fit", numbered_on(before), method, **options)
+        problem = _weighted(problem, z_start, method)
+        report = _numbered_on(on_iteration, before)
+        lm = _optimise(problem, z_start, max_iterations, progress, "fit", report, method, **options)
     if method == "population" and search and not lm.interrupted:
-        from .population import POLISH_ROUNDS, POLISH_SEARCH, global_search, population_lm
-
-        for round_ in range(POLISH_ROUNDS):  # look around the end for a lower loss the smoothed steps missed
-            z_s, sets = global_search(problem, lm.z, rounds=POLISH_SEARCH, seed=1 + round_)
-            search_sets += sets
-            if np.array_equal(z_s, lm.z):
-                break
-            done.append(lm)
-            lm = population_lm(problem, z_s, max_iterations=max_iterations, **options)
-            if lm.interrupted:
-                break
+        lm, sets = _polish(problem, lm, done, max_iterations, options)
+        search_sets += sets
     if done:
-        r0 = residuals(problem, z0)
+        r0 = _residuals(problem, z0, method)
         lm = _merge(done, lm, float(r0 @ r0))
     if search_sets:
         lm.parameter_sets += search_sets
     seconds = time.perf_counter() - t0
     if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
-        r, jac = residuals_and_jacobian(problem, lm.z)
+        r, jac = _residuals_and_jacobian(problem, lm.z, method)
     else:
         r, jac = lm.residuals, lm.jacobian
     start_values = {p.name: np.asarray(problem.start.all_values()[p.name], np.float64) for p in problem.transform.free}
@@ -244,3 +208,61 @@ def run_fit(
     labels = ", ".join(s.target.label for s in problem.setups)
     profile = fitted_profile(problem.start, problem, fitted, labels)
     return FitResult(problem, lm, z0, start_values, fitted, profile, seconds, jac, r)
+
+
+def _numbered_on(
+    on_iteration: Callable[[int, float, float], None] | None, before: int
+) -> Callable[[int, float, float], None] | None:
+    """`on_iteration` with the iterations of a stage numbered on from the `before` of the stages before it."""
+    if on_iteration is None:
+        return None
+    return lambda it, loss, lam: on_iteration(before + it, loss, lam)
+
+
+def _weighted(p: FitProblem, at: np.ndarray, method: str) -> FitProblem:
+    """A population fit over the phases' mean force: `p` with its time windows weighted by the fitted force's
+    spread over the tooth phases at `at` (`population.spread_weighted`); otherwise `p` itself."""
+    if method != "population" or not any(tl.phase_mean for tl in p.layout.targets):
+        return p
+    from .population import spread_reference, spread_weighted
+
+    return spread_weighted(p, at, spread_reference(p))
+
+
+def _residuals(p: FitProblem, at: np.ndarray, method: str) -> np.ndarray:
+    """The residuals (m,) at `at` as the method evaluates them."""
+    if method == "population":
+        from .population import population_residuals
+
+        return population_residuals(p, at[None, :])[0]
+    return p.residuals(at)
+
+
+def _residuals_and_jacobian(p: FitProblem, at: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """`(r (m,), J (m, n))` at `at` as the method evaluates them (smoothed for the population method)."""
+    if method == "population":
+        from .population import smoothed_jacobian
+
+        return smoothed_jacobian(p, at)
+    return p.residuals_and_jacobian(at)
+
+
+def _polish(
+    problem: FitProblem, lm: LMResult, done: list[LMResult], max_iterations: int, options: dict
+) -> tuple[LMResult, int]:
+    """After a population fit: populations around its end look for a lower loss the smoothed steps missed, and
+    the LM runs again from a better point, up to `POLISH_ROUNDS` times. Each run that a later one follows goes
+    to `done`. Returns the last run and the parameter sets the populations simulated."""
+    from .population import POLISH_ROUNDS, POLISH_SEARCH, global_search, population_lm
+
+    search_sets = 0
+    for round_ in range(POLISH_ROUNDS):
+        z_s, sets = global_search(problem, lm.z, rounds=POLISH_SEARCH, seed=1 + round_)
+        search_sets += sets
+        if np.array_equal(z_s, lm.z):
+            break
+        done.append(lm)
+        lm = population_lm(problem, z_s, max_iterations=max_iterations, **options)
+        if lm.interrupted:
+            break
+    return lm, search_sets

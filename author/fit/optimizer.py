@@ -66,6 +66,7 @@ def _loss(r: np.ndarray) -> float:
     return value if np.isfinite(value) else np.inf
 
 
+# One function: every branch of the loop reads and sets the same state (z, r, J, exact, damping, isotropy).
 def levenberg_marquardt(
     residuals: Callable[[np.ndarray], np.ndarray],
     residuals_and_jacobian: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],

@@ -16,7 +16,7 @@ target does not see at all (singular value below `RANK_RCOND` of the largest, co
 correlation exceeds `CORRELATION_WARN` in magnitude are flagged: the target constrains their combination.
 
 **Out of reach** (for profile targets): smooth metrics whose fitted value misses the target's by more than
-`REACH_REL` (and two units of `loss.METRIC_UNITS`), shift phases (of the target's phase signal) whose RMS
+`REACH_REL` (and two units of `terms.METRIC_UNITS`), shift phases (of the target's phase signal) whose RMS
 force error stays above `REACH_PHASE_N` and `REACH_REL` of the target's RMS force there, and effects of a
 behavioural target that the physical model has no counterpart for.
 """
@@ -35,6 +35,7 @@ from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 
 from .fitting import FitResult
 from .terms import METRIC_UNITS
+from .transforms import Transform
 
 IDENT_NOISE_N = 0.1
 IDENT_REL = 0.1
@@ -150,10 +151,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     diag = np.clip(np.diag(cov), 0.0, None)
     stderr = noise * np.sqrt(diag)
     stderr = np.where(weak, np.inf, stderr)
-    d = np.sqrt(np.where(diag > 0, diag, 1.0))
-    corr = cov / d[:, None] / d[None, :]
-    corr = np.where(np.outer(diag > 0, diag > 0), np.clip(corr, -1.0, 1.0), np.nan)
-    np.fill_diagonal(corr, 1.0)
+    corr = _correlation(cov, diag)
     theta = tr.flatten(result.fitted_values)
     warnings: list[str] = []
     unidentified: list[str] = []
@@ -198,6 +196,26 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
         if theta[i] - tr.lower[i] < 1e-3 * span or tr.upper[i] - theta[i] < 1e-3 * span:
             side = "lower" if theta[i] - tr.lower[i] < 1e-3 * span else "upper"
             warnings.append(f"{label}: ended at its {side} bound; the target wants it beyond its range")
+    warnings.extend(_correlation_warnings(labels, corr))
+    params = _param_reports(tr, tr.flatten(result.start_values), theta, stderr)
+    analysis = Analysis(labels, params, stderr, corr, noise, warnings, unidentified)
+    if fit_sims is not None:
+        _reach(result, analysis, fit_sims, start_sims)
+    return analysis
+
+
+def _correlation(cov: np.ndarray, diag: np.ndarray) -> np.ndarray:
+    """The correlation matrix (n, n) of the covariance `cov` with variances `diag` (n,); NaN where one is 0."""
+    d = np.sqrt(np.where(diag > 0, diag, 1.0))
+    corr = cov / d[:, None] / d[None, :]
+    corr = np.where(np.outer(diag > 0, diag > 0), np.clip(corr, -1.0, 1.0), np.nan)
+    np.fill_diagonal(corr, 1.0)
+    return corr
+
+
+def _correlation_warnings(labels: list[str], corr: np.ndarray) -> list[str]:
+    """One warning per pair of free values correlated beyond `CORRELATION_WARN`."""
+    warnings = []
     n = len(labels)
     for i in range(n):
         for j in range(i + 1, n):
@@ -206,9 +224,13 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
                     f"{labels[i]} and {labels[j]} are correlated (r = {corr[i, j]:+.3f}): the target "
                     f"constrains a combination of them, not each"
                 )
+    return warnings
+
+
+def _param_reports(tr: Transform, start_flat: np.ndarray, theta: np.ndarray, stderr: np.ndarray) -> list[ParamReport]:
+    """One report per free parameter (a table's elements as lists) from flat start, fitted and error values (n,)."""
     params = []
     i = 0
-    start_flat = tr.flatten(result.start_values)
     for p in tr.free:
         sl = slice(i, i + p.size)
 
@@ -219,10 +241,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
             ParamReport(p.name, p.spec.unit, pick(start_flat), pick(theta), p.spec.lower, p.spec.upper, pick(stderr))
         )
         i += p.size
-    analysis = Analysis(labels, params, stderr, corr, noise, warnings, unidentified)
-    if fit_sims is not None:
-        _reach(result, analysis, fit_sims, start_sims)
-    return analysis
+    return params
 
 
 def _reach(result: FitResult, analysis: Analysis, fit_sims, start_sims) -> None:
