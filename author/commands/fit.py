@@ -137,21 +137,9 @@ def run(args: argparse.Namespace) -> int:
 
     from author.fit import alignment_problem, build_problem
     from author.fit.fitting import run_fit
-    from author.fit.report import analyse, format_text, summary, write_report
-    from physics.simulate import phase_grid
+    from author.fit.report import analyse, write_report
 
-    method = args.method
-    if method is None:
-        method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
-    if method == "population":
-        from author.fit.recovery import PHASES, POPULATION_TERMS
-
-        phases = phase_grid(args.phases or PHASES)
-        terms = {k: w for k, w in terms.items() if k in ("time", "impulse", "travel")} or {"time": 1.0}
-        if args.terms is None:
-            terms = dict(POPULATION_TERMS)
-    else:
-        phases = phase_grid(args.phases) if args.phases else None
+    method, phases, terms = _method(args, start, targets, terms)
     problem = build_problem(
         start,
         targets,
@@ -189,6 +177,37 @@ def run(args: argparse.Namespace) -> int:
     analysis = analyse(result, fit_sims, start_sims)
     if args.report:
         write_report(args.report, result, analysis, fit_sims, start_sims)
+    _print(args, result, analysis)
+    if result.lm.interrupted:
+        print("interrupted: wrote the best parameters so far", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _method(args: argparse.Namespace, start, targets, terms: dict[str, float]):
+    """`(method, phases, terms)`: `--method` or its default for the start and the targets (the population fit for
+    a physical start fitted to traces only), the tooth phases (P,) or None, and the terms that method takes."""
+    from physics.simulate import phase_grid
+
+    method = args.method
+    if method is None:
+        method = "population" if start.kind == "physical" and not any(t.is_profile for t in targets) else "exact"
+    if method == "population":
+        from author.fit.recovery import PHASES, POPULATION_TERMS
+
+        phases = phase_grid(args.phases or PHASES)
+        terms = {k: w for k, w in terms.items() if k in ("time", "impulse", "travel")} or {"time": 1.0}
+        if args.terms is None:
+            terms = dict(POPULATION_TERMS)
+    else:
+        phases = phase_grid(args.phases) if args.phases else None
+    return method, phases, terms
+
+
+def _print(args: argparse.Namespace, result, analysis) -> None:
+    """The fit's summary on stdout: JSON with `--json`, else the text report and where the files went."""
+    from author.fit.report import format_text, summary
+
     if args.json:
         out = summary(result, analysis)
         out["out"] = args.out
@@ -197,7 +216,3 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_text(result, analysis))
         print(f"\nwrote {args.out}" + (f" and the report in {args.report}" if args.report else ""))
-    if result.lm.interrupted:
-        print("interrupted: wrote the best parameters so far", file=sys.stderr)
-        return 130
-    return 0

@@ -5,7 +5,7 @@ The problems are those of the acceptance battery (author/fit/recovery.py): a phy
 as the target, the unchanged profile as the start; `--cases N` of them (default 10), drawn in turn from the
 five profiles with seed `--seed`.
 
-Both optimisers minimise the same residuals (the force over time and its running integral, of the tooth-phase mean of the fitted force, its
+Both optimisers minimise the same residuals (the force over time of the tooth-phase mean of the fitted force, its
 windows weighted by the phase spread at the start: author/fit/population.py) from the same start over the same
 unbounded variables (every value stays inside its range through the transform, so both have the same bounds):
 
@@ -44,74 +44,15 @@ def _cpu_model() -> str:
 
 
 def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
-    from scipy.optimize import least_squares
-
-    from author.fit import build_problem
-    from author.fit.fitting import run_fit
-    from author.fit.population import spread_reference, spread_weighted
-    from author.fit.recovery import LIBRARY_PHYSICAL, PHASES, POPULATION_TERMS, TOLERANCE, case_trace, draw_cases
-    from author.fit.targets import Target
-    from author.fit.transforms import resolve_free
-    from physics.simulate import phase_grid
-    from profiles import resolve_profile
+    """Every case's row (printed as it is done) and the summary of both optimisers over them."""
+    from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases
 
     per_profile = -(-cases // len(LIBRARY_PHYSICAL))
     drawn = [draw_cases(p, per_profile, seed) for p in LIBRARY_PHYSICAL]
     chosen = [drawn[i % len(drawn)][i // len(drawn)] for i in range(cases)]
     rows = []
     for case in chosen:
-        cols, truth = case_trace(case)
-        start = resolve_profile(case.profile)
-        problem = build_problem(
-            start,
-            [Target(case.label, trace=cols)],
-            resolve_free("physical", case.names),
-            phases=phase_grid(PHASES),
-            phase_mean=True,
-            terms=POPULATION_TERMS,
-        )
-        z0 = problem.transform.to_z(start.all_values())
-        weighted = spread_weighted(problem, z0, spread_reference(problem))
-        weighted.residuals(z0)  # compile scipy's single evaluation before timing
-        t0 = time.perf_counter()
-        ours = run_fit(problem, stages=[problem], max_iterations=20, progress=False, method="population")
-        ours_s = time.perf_counter() - t0
-        ours_err = {n: float(ours.fitted_values[n]) / truth[n] - 1.0 for n in case.names}
-
-        evaluations = 0
-
-        def fun(z, weighted=weighted):
-            nonlocal evaluations
-            evaluations += 1
-            return weighted.residuals(z)
-
-        t0 = time.perf_counter()
-        sp = least_squares(fun, z0, method="trf", jac="2-point", max_nfev=max_nfev)
-        sp_s = time.perf_counter() - t0
-        sp_values = problem.values(sp.x)
-        sp_err = {n: float(sp_values[n]) / truth[n] - 1.0 for n in case.names}
-        rows.append(
-            {
-                "case": case.label,
-                "maneuver": case.maneuver,
-                "free": case.names,
-                "ours": {
-                    "success": all(abs(e) <= TOLERANCE for e in ours_err.values()),
-                    "seconds": ours_s,
-                    "sims": ours.simulations,
-                    "errors": ours_err,
-                    "loss": ours.lm.loss,
-                },
-                "scipy": {
-                    "success": all(abs(e) <= TOLERANCE for e in sp_err.values()),
-                    "seconds": sp_s,
-                    "sims": evaluations * problem.shifts_per_evaluation,
-                    "errors": sp_err,
-                    "loss": 2.0 * float(sp.cost),
-                    "status": sp.message,
-                },
-            }
-        )
+        rows.append(_case_row(case, max_nfev))
         print(json.dumps(rows[-1]), flush=True)
 
     def side(name: str) -> dict[str, object]:
@@ -135,6 +76,71 @@ def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
         "ratio": ratio,
         "ratio_over": "cases both solved" if both is not rows else "all cases",
         "rows": rows,
+    }
+
+
+def _case_row(case, max_nfev: int) -> dict[str, object]:
+    """One recovery case fitted by both optimisers from the same start: their success, time, simulations, errors."""
+    from scipy.optimize import least_squares
+
+    from author.fit import build_problem
+    from author.fit.fitting import run_fit
+    from author.fit.population import spread_reference, spread_weighted
+    from author.fit.recovery import PHASES, POPULATION_TERMS, TOLERANCE, case_trace
+    from author.fit.targets import Target
+    from author.fit.transforms import resolve_free
+    from physics.simulate import phase_grid
+    from profiles import resolve_profile
+
+    cols, truth = case_trace(case)
+    start = resolve_profile(case.profile)
+    problem = build_problem(
+        start,
+        [Target(case.label, trace=cols)],
+        resolve_free("physical", case.names),
+        phases=phase_grid(PHASES),
+        phase_mean=True,
+        terms=POPULATION_TERMS,
+    )
+    z0 = problem.transform.to_z(start.all_values())
+    weighted = spread_weighted(problem, z0, spread_reference(problem))
+    weighted.residuals(z0)  # compile scipy's single evaluation before timing
+    t0 = time.perf_counter()
+    ours = run_fit(problem, stages=[problem], max_iterations=20, progress=False, method="population")
+    ours_s = time.perf_counter() - t0
+    ours_err = {n: float(ours.fitted_values[n]) / truth[n] - 1.0 for n in case.names}
+
+    evaluations = 0
+
+    def fun(z):
+        nonlocal evaluations
+        evaluations += 1
+        return weighted.residuals(z)
+
+    t0 = time.perf_counter()
+    sp = least_squares(fun, z0, method="trf", jac="2-point", max_nfev=max_nfev)
+    sp_s = time.perf_counter() - t0
+    sp_values = problem.values(sp.x)
+    sp_err = {n: float(sp_values[n]) / truth[n] - 1.0 for n in case.names}
+    return {
+        "case": case.label,
+        "maneuver": case.maneuver,
+        "free": case.names,
+        "ours": {
+            "success": all(abs(e) <= TOLERANCE for e in ours_err.values()),
+            "seconds": ours_s,
+            "sims": ours.simulations,
+            "errors": ours_err,
+            "loss": ours.lm.loss,
+        },
+        "scipy": {
+            "success": all(abs(e) <= TOLERANCE for e in sp_err.values()),
+            "seconds": sp_s,
+            "sims": evaluations * problem.shifts_per_evaluation,
+            "errors": sp_err,
+            "loss": 2.0 * float(sp.cost),
+            "status": sp.message,
+        },
     }
 
 
