@@ -102,7 +102,7 @@ def test_recovery_with_noise_intervals_cover_truth(recovery_problem, truth):
 
     import jax.numpy as jnp
 
-    from author.fit.report import analyse
+    from author.fit.analysis import analyse
 
     td = dict(recovery_problem.data["targets"][0])
     sigma = 0.01 * float(np.max(np.abs(np.asarray(td["time_target"]))))
@@ -189,8 +189,8 @@ def test_report_flags_correlated_and_unidentifiable_parameters():
     """Two parameters that act only as a product (as cone mu and cone radius do) and one without any effect."""
     from types import SimpleNamespace
 
+    from author.fit.analysis import analyse
     from author.fit.optimizer import LMResult
-    from author.fit.report import analyse
     from author.fit.transforms import Transform, resolve_free
 
     tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "sync.cone_radius", "driveline.wheel_inertia"]))
@@ -536,7 +536,8 @@ def _synthetic_trace_result(residual_scale: float):
 def test_report_withholds_intervals_far_above_the_noise():
     """Residuals of 5 N on a trace whose noise is 0.01 N: a local minimum or a model that cannot reach the
     target is said so, and no interval is printed; at the noise the intervals are given."""
-    from author.fit.report import analyse, format_text, summary, target_noise_N
+    from author.fit.analysis import analyse, target_noise_N
+    from author.fit.report import format_text, summary
 
     far = _synthetic_trace_result(5.0)
     assert target_noise_N(far.problem) == pytest.approx(0.01, rel=0.3)

@@ -136,8 +136,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from author.fit import alignment_problem, build_problem
+    from author.fit.analysis import analyse
     from author.fit.fitting import run_fit
-    from author.fit.report import analyse, write_report
+    from author.fit.report import write_report
 
     method, phases, terms = _method(args, start, targets, terms)
     problem = build_problem(

@@ -8,6 +8,8 @@ are determined. Studies (`sensitivity`, `monte_carlo`, `sweep`) differentiate or
 imports JAX: command modules import it inside `run`, never at module level.
 """
 
+from .analysis import Analysis as Analysis
+from .analysis import analyse as analyse
 from .fitting import FitResult as FitResult
 from .fitting import fitted_profile as fitted_profile
 from .fitting import run_fit as run_fit
@@ -18,8 +20,6 @@ from .population import smoothed_jacobian as smoothed_jacobian
 from .problem import FitProblem as FitProblem
 from .problem import alignment_problem as alignment_problem
 from .problem import build_problem as build_problem
-from .report import Analysis as Analysis
-from .report import analyse as analyse
 from .report import summary as summary
 from .report import write_report as write_report
 from .studies import monte_carlo as monte_carlo

@@ -152,9 +152,9 @@ def fit_case(
     from physics.simulate import phase_grid
     from profiles import resolve_profile
 
+    from .analysis import analyse
     from .fitting import run_fit
     from .problem import build_problem
-    from .report import analyse
     from .targets import Target
     from .transforms import resolve_free
 

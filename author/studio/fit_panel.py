@@ -254,9 +254,8 @@ class FitPanel:
             return self._thread is not None and self._thread.is_alive()
 
     def _fit(self, job: FitJob) -> None:
-        from author.fit import alignment_problem, build_problem
+        from author.fit import alignment_problem, analyse, build_problem
         from author.fit.fitting import run_fit
-        from author.fit.report import analyse
         from author.fit.transforms import resolve_free
         from physics.simulate import phase_grid
 
