@@ -183,7 +183,7 @@ def test_sensitivity_flags_exploding_and_missing_entries():
     CLI text lists them by name instead of printing them as numbers."""
     import numpy as np
 
-    from author.fit.studies import Sensitivity
+    from author.fit.sensitivities import Sensitivity
     from profiles import resolve_profile
 
     profile = resolve_profile("fwd-midsize")

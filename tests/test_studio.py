@@ -87,7 +87,7 @@ def test_metrics_table_is_in_shift_quality_terms_with_the_spread_over_tooth_phas
 
 
 def test_sensitivity_table_names_the_parameters_that_matter_most():
-    from author.fit.studies import Sensitivity
+    from author.fit.sensitivities import Sensitivity
     from author.studio.fit_panel import _sensitivity_html
 
     result = Sensitivity(

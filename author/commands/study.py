@@ -201,7 +201,7 @@ def _run_batch_study(study, ray_address: str | None, progress: bool):
 
 
 def _sensitivity(args, profile, sim, progress: bool) -> int:
-    from author.fit import studies
+    from author.fit import sensitivities
     from physics.maneuvers import PositionManeuver
     from physics.simulate import position_arrays
 
@@ -214,7 +214,7 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
     names = None
     if args.params:
         names = [n.strip() for n in args.params.split(",") if n.strip()]
-        allowed = set(studies.sensitivity_names(profile))
+        allowed = set(sensitivities.sensitivity_names(profile))
         for n in names:
             if n not in allowed:
                 why = "unknown" if n not in profile.param_set else "not differentiable (fixed structure)"
@@ -227,7 +227,7 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
 
         sens = sensitivity_on_ray(profile, sim, maneuver, n_steps, position, args.ray, names=names, progress=progress)
     else:
-        sens = studies.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
+        sens = sensitivities.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
     rows = sens.rows(profile)
     if args.out:
         keys = ["metric", "metric_value", "parameter", "value", "derivative", "elasticity", "trusted"]

@@ -22,8 +22,8 @@ from .problem import alignment_problem as alignment_problem
 from .problem import build_problem as build_problem
 from .report import summary as summary
 from .report import write_report as write_report
+from .sensitivities import sensitivity as sensitivity
 from .studies import monte_carlo as monte_carlo
-from .studies import sensitivity as sensitivity
 from .studies import sweep as sweep
 from .targets import Target as Target
 from .targets import parse_targets as parse_targets

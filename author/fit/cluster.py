@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import os
 import socket
-import sys
 import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -122,11 +121,12 @@ def run_study_on_ray(
 
     Raises `StudyCancelled` on Ctrl-C (after cancelling the outstanding tasks)."""
     import numpy as np
-    from tqdm import tqdm
 
     from physics import batch as engine
     from physics.errors import StudyError
     from physics.metrics import METRIC_KEYS
+
+    from .progress import progress_bar
 
     chunk = engine.chunk_for(study.total)
     bounds = engine.chunk_bounds(study.total, chunk)
@@ -139,7 +139,7 @@ def run_study_on_ray(
         window = IN_FLIGHT_PER_CPU * cluster.cpus()
         refs: dict = {}
         finished = 0
-        bar = tqdm(total=study.total, desc=f"{study.desc} (ray)", file=sys.stderr, leave=False, disable=not progress)
+        bar = progress_bar(study.total, f"{study.desc} (ray)", progress)
         todo = iter(range(len(tasks)))
 
         def submit(i: int) -> None:
@@ -179,7 +179,7 @@ def run_study_on_ray(
 
 def _sensitivity_task(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents):
     """On a worker: one chunk of a sensitivity, the same jitted call a local run makes for it."""
-    from .studies import metric_jvp
+    from .sensitivities import metric_jvp
 
     value, derivs = metric_jvp(kind, names, params, gate, operating, setup, maneuver, n_steps, dt, position, tangents)
     return np.asarray(value), np.asarray(derivs)
@@ -188,18 +188,18 @@ def _sensitivity_task(kind, names, params, gate, operating, setup, maneuver, n_s
 def sensitivity_on_ray(
     profile, sim, maneuver, n_steps: int, position: bool, address: str, *, names=None, progress=True
 ):
-    """`author.fit.studies.sensitivity` with its parameter chunks as Ray tasks (the same chunks and tangents)."""
+    """`author.fit.sensitivities.sensitivity` with its parameter chunks as Ray tasks (the same chunks and tangents)."""
     import numpy as np
-    from tqdm import tqdm
 
     from physics.simulate import setup_arrays
     from physics.smooth_metrics import SMOOTH_METRIC_KEYS
 
-    from .studies import SENSITIVITY_CHUNK, Sensitivity, sensitivity_names
+    from .progress import progress_bar
+    from .sensitivities import Sensitivity, sensitivity_names, tangent_chunks
 
     names = tuple(names or sensitivity_names(profile))
     n = len(names)
-    chunks = [list(range(i, min(i + SENSITIVITY_CHUNK, n))) for i in range(0, n, SENSITIVITY_CHUNK)]
+    chunks = tangent_chunks(n)
     host = lambda tree: {k: np.asarray(v) for k, v in tree.items()}  # noqa: E731
     setup = np.asarray(setup_arrays(sim.setup))
     scaled = np.zeros((len(SMOOTH_METRIC_KEYS), n))
@@ -208,13 +208,10 @@ def sensitivity_on_ray(
         ray = _ray()
         remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False)(_sensitivity_task)
         refs = {}
-        for idx in chunks:
-            tangents = np.zeros((SENSITIVITY_CHUNK, n))
-            for row, j in enumerate(idx):
-                tangents[row, j] = 1.0
+        for idx, tangents in chunks:
             args = (sim.kind, names, host(sim.params), host(sim.gate), host(sim.operating), setup, maneuver)
             refs[remote.remote(*args, n_steps, sim.dt, position, tangents)] = idx
-        bar = tqdm(total=len(chunks), desc="sensitivity (ray)", file=sys.stderr, leave=False, disable=not progress)
+        bar = progress_bar(len(chunks), "sensitivity (ray)", progress)
         try:
             pending = list(refs)
             while pending:

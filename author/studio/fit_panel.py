@@ -409,7 +409,7 @@ class FitPanel:
 
     def _sensitivity(self, profile: Profile, settings: SimSettings) -> None:
         from author.commands.simulate import build_maneuver
-        from author.fit.studies import sensitivity
+        from author.fit import sensitivity
         from physics.simulate import sim_input
 
         self.study.disabled = True
