@@ -3,7 +3,8 @@
 `build_problem` simulates the profile targets (or resamples the trace targets) once, lays out the residual
 data of each (`author.fit.residuals`, sampled as in `author.fit.sampling`, weighted by `author.fit.terms`),
 and returns a `FitProblem`: what the optimisers (`author.fit.optimizer`, `author.fit.population`) minimise and
-the analysis and the report (`author.fit.analysis`, `author.fit.report`) read. `alignment_problem` is the first stage of a fit to profile targets.
+the analysis and the report (`author.fit.analysis`, `author.fit.report`) read. `alignment_problem` is the first
+stage of a fit to profile targets.
 """
 
 from __future__ import annotations

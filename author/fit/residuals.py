@@ -4,9 +4,9 @@ For every target t (weight w_t, sum W) and tooth phase p (P of them), with term 
 `author.fit.terms`):
 
 - **time**: the mean knob force over each `TIME_STEP_S` (1 ms, `author.fit.sampling`) minus the target's over the
-  same time, each weighted `sqrt(w_t / W * c_time / (P m))` for m windows. The window mean (rather than every tenth sample)
-  keeps the chatter of an impact (backlash taken up, a contact closing) from aliasing into the residuals,
-  where it would make them jump with the parameters;
+  same time, each weighted `sqrt(w_t / W * c_time / (P m))` for m windows. The window mean (rather than every
+  tenth sample) keeps the chatter of an impact (backlash taken up, a contact closing) from aliasing into the
+  residuals, where it would make them jump with the parameters;
 - **travel**: the knob force where the knob first reaches each of `TRAVEL_POINTS` positions spread over the
   target's travel (`physics.smooth_metrics.force_at_travel`) minus the target's, weighted
   `sqrt(w_t / W * c_travel / (P K))`;
