@@ -55,7 +55,7 @@ def perturbed(truth):
 @pytest.fixture(scope="session")
 def recovery_problem(truth, perturbed):
     """The recovery problem (time and travel terms); built once, since its target is simulated."""
-    from author.fit.loss import build_problem
+    from author.fit import build_problem
     from author.fit.targets import Target
     from author.fit.transforms import resolve_free
 
@@ -102,7 +102,7 @@ def test_recovery_with_noise_intervals_cover_truth(recovery_problem, truth):
 
     import jax.numpy as jnp
 
-    from author.fit.report import analyse
+    from author.fit.analysis import analyse
 
     td = dict(recovery_problem.data["targets"][0])
     sigma = 0.01 * float(np.max(np.abs(np.asarray(td["time_target"]))))
@@ -189,8 +189,8 @@ def test_report_flags_correlated_and_unidentifiable_parameters():
     """Two parameters that act only as a product (as cone mu and cone radius do) and one without any effect."""
     from types import SimpleNamespace
 
+    from author.fit.analysis import analyse
     from author.fit.optimizer import LMResult
-    from author.fit.report import analyse
     from author.fit.transforms import Transform, resolve_free
 
     tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "sync.cone_radius", "driveline.wheel_inertia"]))
@@ -282,8 +282,8 @@ def test_a_start_whose_derivatives_explode_is_named_in_the_report(feel_fit, tmp_
     """fwd-midsize as shipped (ring damping 2e-3): the ring's chatter makes the shift chaotic for gradients
     (derivatives of 1e18 and more), the fit cannot move, and the report says why and what to do."""
     capsys.readouterr()
-    code = _cli(["crisp-sport", "--start", "fwd-midsize", "--duration", str(FEEL_S), "--terms", "time=1",
-                 "--max-iterations", "2", "--no-progress", "--json", "--out", str(tmp_path / "f.json")])  # fmt: skip
+    options = f"--start fwd-midsize --duration {FEEL_S} --terms time=1 --max-iterations 2 --no-progress --json"
+    code = _cli(["crisp-sport", *options.split(), "--out", str(tmp_path / "f.json")])
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert any("derivatives explode" in w and "sync.ring_damping" in w for w in data["warnings"]), data["warnings"]
@@ -440,13 +440,13 @@ def test_default_free_sets_are_fittable():
         assert resolve_free(kind, None)
 
 
-# The recovery battery (issue 13): every physical library profile as it is (its own light ring damping), 8
-# seeded cases each of 2-5 parameters changed by 10-40 %, robot and force manoeuvres alternately, the simulated
-# trace as the target and the unchanged profile as the start; every case is counted. The issue's goal is 90 %
-# of the cases within 2 % on every free value; this method does not reach it: measured 6 of the first 16 cases
-# (fwd-midsize 5 of 8, rwd-sports 1 of 8) on the shared 2-core machine, 10-160 s a case, so the whole battery
-# (50 fits) takes 15-60 minutes and runs only when asked (SHIFTFEEL_FIT_BATTERY=1); `BATTERY_FLOOR` keeps the
-# measured rate. `test_population_fit_on_each_library_profile` runs one case of each profile in every CI run.
+# The recovery battery: every physical library profile as it is (its own light ring damping), 8 seeded cases
+# each of 2-5 parameters changed by 10-40 %, robot and force manoeuvres alternately, the simulated trace as the
+# target and the unchanged profile as the start; every case is counted. The goal is 90 % of the cases within 2 %
+# on every free value, which the population fit does not reach; `BATTERY_FLOOR` keeps the rate it reaches
+# (docs/performance.md, "Fitting and studies"). The whole battery (50 fits) takes 15-60 minutes, so it runs only
+# when asked (SHIFTFEEL_FIT_BATTERY=1). `test_population_fit_on_each_library_profile` runs one case of each
+# profile in every CI run.
 BATTERY_CASES = 8
 BATTERY_FLOOR = 0.3
 NOISY_CASES = 2  # per profile, 1 % force noise: the 95 % intervals are counted
@@ -495,7 +495,7 @@ def test_population_fit_on_each_library_profile(capsys):
         print("\n" + table(results))
 
 
-# --- issue 13: honest reports, geometry, rig recordings ---------------------------------------------------------
+# --- honest reports, synchronizer geometry, rig recordings --------------------------------------------------
 
 
 def _synthetic_trace_result(residual_scale: float):
@@ -536,7 +536,8 @@ def _synthetic_trace_result(residual_scale: float):
 def test_report_withholds_intervals_far_above_the_noise():
     """Residuals of 5 N on a trace whose noise is 0.01 N: a local minimum or a model that cannot reach the
     target is said so, and no interval is printed; at the noise the intervals are given."""
-    from author.fit.report import analyse, format_text, summary, target_noise_N
+    from author.fit.analysis import analyse, target_noise_N
+    from author.fit.report import format_text, summary
 
     far = _synthetic_trace_result(5.0)
     assert target_noise_N(far.problem) == pytest.approx(0.01, rel=0.3)
@@ -552,7 +553,7 @@ def test_report_withholds_intervals_far_above_the_noise():
 
 
 def test_sync_geometry_makes_impossible_designs_invalid():
-    """The issue's fitted design (dog teeth at 8.95 mm beyond an end stop at 5.41 mm) and other impossible orders
+    """A fitted design with its dog teeth at 8.95 mm beyond an end stop at 5.41 mm, and other impossible orders,
     are invalid, naming the field; the library's physical profiles are valid."""
     from author.fit.recovery import LIBRARY_PHYSICAL
     from profiles.model import sync_geometry_problems
@@ -640,8 +641,8 @@ def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_pa
     rows = "\n".join(f"{i},{t:.6f},{x:.9g},{f:.9g}" for i, (t, x, f) in enumerate(zip(*cols.values(), strict=True)))
     (tmp_path / "run.csv").write_text("seq,time_s,x_m,load_x_N\n" + rows + "\n")
     out = tmp_path / "fitted.json"
-    code = _cli([str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names),
-                 "--max-iterations", "3", "--terms", "time=1,impulse=1", "--no-progress", "--json", "--out", str(out)])  # fmt: skip
+    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names), "--out", str(out)]
+    code = _cli([*argv, "--max-iterations", "3", "--terms", "time=1,impulse=1", "--no-progress", "--json"])
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert data["final_loss"] < data["initial_loss"]

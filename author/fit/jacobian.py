@@ -1,11 +1,10 @@
 """A forward-mode Jacobian split into groups of tangents that run at the same time, one group per CPU.
 
 On XLA's CPU backend one jitted computation runs its simulation loop on one core: the n tangents of a Jacobian
-(`jax.vmap` of `jax.jvp`) ride along a single loop and cost 1.5-1.7 residual evaluations each (measured on the
-fit benchmark's shift). JAX releases the GIL while a computation runs, so G groups of about n / G tangents,
-each its own forward pass from a worker thread, use G cores; each group also computes the primal, one residual
-evaluation more per group. Measured on this 2-core machine: 10 tangents 19 ms in two groups against 34 ms in
-one, 36 tangents 62 ms against 109 ms.
+(`jax.vmap` of `jax.jvp`) ride along a single loop and cost 1.5-1.7 residual evaluations each. JAX releases the
+GIL while a computation runs, so G groups of about n / G tangents, each its own forward pass from a worker
+thread, use G cores; each group also computes the primal, one residual evaluation more per group (timings:
+docs/performance.md, "Fitting and studies").
 
 Every group has the same number of tangents (the last is padded with zero tangents, whose columns are dropped),
 so one compiled program serves all groups. The first call of a structure runs its first group alone, so that it
@@ -36,7 +35,8 @@ def tangent_groups(n: int, cpus: int | None = None) -> int:
 
 
 @cache
-def _pool(workers: int) -> ThreadPoolExecutor:
+def thread_pool(workers: int) -> ThreadPoolExecutor:
+    """One pool of `workers` threads per size, shared by every Jacobian (and population) of this process."""
     return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jacobian")
 
 
@@ -52,7 +52,7 @@ def grouped_jacobian(block: TangentBlock, n: int, key: Hashable) -> tuple[np.nda
     else:
         first = key not in _compiled
         head = [block(blocks[0])] if first else []
-        results = head + list(_pool(groups).map(block, blocks[len(head) :]))
+        results = head + list(thread_pool(groups).map(block, blocks[len(head) :]))
     _compiled.add(key)
     r = np.asarray(results[0][0])
     jac = np.concatenate([np.asarray(j) for _, j in results], axis=1)[:, :n]

@@ -32,9 +32,10 @@ import numpy as np
 
 from physics import REGISTRY
 
-from .jacobian import _pool
-from .loss import FitProblem, TargetLayout, target_residuals
+from .jacobian import thread_pool
 from .optimizer import LMResult
+from .problem import FitProblem
+from .residuals import TargetLayout, target_residuals
 from .simulation import JACOBIAN_COMPILER_OPTIONS
 
 LANES = 5  # simulations per compiled call (vmap lanes); the calls of a population run on the CPUs at once
@@ -100,7 +101,7 @@ def population_residuals(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
         head = [call(0)] if first or calls == 1 else []
         rest = list(range(len(head), calls))
         if len(rest) > 1 and _cpus() > 1:
-            tail = list(_pool(min(_cpus(), len(rest))).map(call, rest))
+            tail = list(thread_pool(min(_cpus(), len(rest))).map(call, rest))
         else:
             tail = [call(c) for c in rest]
         _compiled.add(tl)
@@ -255,7 +256,7 @@ def spread_weighted(problem: FitProblem, z: np.ndarray, reference_N: float) -> F
     """
     from scipy.ndimage import maximum_filter1d
 
-    from .loss import window_mean
+    from .sampling import window_mean
 
     sims = problem.simulate(z)
     targets = []

@@ -36,11 +36,8 @@ EXCLUSIVE = (frozenset({"sync.cone_mu", "gearbox.drag_torque"}),)
 TOLERANCE = 0.02  # a case is recovered when every free value is within this share of the truth
 DURATION_S = 0.6
 PHASES = 8
-# The population fit's loss: the force over time. Its running integral (`--terms time=1,impulse=1`) turns a
-# release that moves in time into a loss of the square of the shift: on a fwd-midsize trace (cone mu x1.25,
-# stiffness x0.7) cone mu ended -5 % instead of -11 %, but the first fwd-midsize battery case, recovered within
-# 0.2 % by time alone, ended with backlash +10 % and efficiency -4.7 %; the default stays the one the battery
-# measured.
+# The population fit's loss: the force over time alone, the loss the recovery battery measures (why not its
+# running integral as well: docs/decisions.md, "Fitting and studies").
 POPULATION_TERMS = {"time": 1.0}
 
 
@@ -140,17 +137,24 @@ def case_trace(case: Case, duration_s: float = DURATION_S) -> tuple[dict[str, np
     return cols, truth
 
 
-def fit_case(case: Case, *, duration_s: float = DURATION_S, phases: int = PHASES, max_iterations: int = 20,
-             z_jitter: float = 0.0, trace: dict[str, np.ndarray] | None = None) -> CaseResult:  # fmt: skip
+def fit_case(
+    case: Case,
+    *,
+    duration_s: float = DURATION_S,
+    phases: int = PHASES,
+    max_iterations: int = 20,
+    z_jitter: float = 0.0,
+    trace: dict[str, np.ndarray] | None = None,
+) -> CaseResult:
     """Fit the unchanged library profile to the case's trace with the population fit (`population`), as
     `shiftfeel fit TRACE.csv --start PROFILE --free ...` does. `z_jitter`: relative change of the start
     values (a robustness check: the result must not depend on the last bits)."""
     from physics.simulate import phase_grid
     from profiles import resolve_profile
 
+    from .analysis import analyse
     from .fitting import run_fit
-    from .loss import build_problem
-    from .report import analyse
+    from .problem import build_problem
     from .targets import Target
     from .transforms import resolve_free
 

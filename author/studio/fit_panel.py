@@ -254,9 +254,8 @@ class FitPanel:
             return self._thread is not None and self._thread.is_alive()
 
     def _fit(self, job: FitJob) -> None:
+        from author.fit import alignment_problem, analyse, build_problem
         from author.fit.fitting import run_fit
-        from author.fit.loss import alignment_problem, build_problem
-        from author.fit.report import analyse
         from author.fit.transforms import resolve_free
         from physics.simulate import phase_grid
 
@@ -410,7 +409,7 @@ class FitPanel:
 
     def _sensitivity(self, profile: Profile, settings: SimSettings) -> None:
         from author.commands.simulate import build_maneuver
-        from author.fit.studies import sensitivity
+        from author.fit import sensitivity
         from physics.simulate import sim_input
 
         self.study.disabled = True
