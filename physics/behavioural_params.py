@@ -16,98 +16,90 @@ being left.
 from __future__ import annotations
 
 from .gears import GEARS
-from .params import ParamSet, ParamSpec
+from .params import MM, MS, N_PER_MM, RPM, ParamSet, spec
 
-MM = ("mm", 1e3)
-N_PER_MM = ("N/mm", 1e-3)
-RPM = ("rpm", 60.0 / (2.0 * 3.141592653589793))
-MS = ("ms", 1e3)
 CURVE_KNOTS = 16
 _CURVE_X = tuple(round(0.005 * i, 6) for i in range(CURVE_KNOTS))  # 0 .. 75 mm
 _ONES = (1.0,) * len(GEARS)
 
 
-def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:
-    return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
-
-
-# One row per parameter, as in physics/physical_params.py.
+# One row per parameter, a table kept out of the formatter (it would spread each row over seven lines).
 # fmt: off
 BEHAVIOURAL_PARAMS = ParamSet(
     "behavioural",
     (
         # --- detents ---------------------------------------------------------------------------------
-        _p("detent.neutral_force", "N", 12.0, 0.0, 80.0, "peak force to push the knob out of neutral"),
-        _p("detent.neutral_width", "m", 0.008, 0.002, 0.03, "travel from neutral over which the neutral detent holds "
+        spec("detent.neutral_force", "N", 12.0, 0.0, 80.0, "peak force to push the knob out of neutral"),
+        spec("detent.neutral_width", "m", 0.008, 0.002, 0.03, "travel from neutral over which the neutral detent holds "
            "(its peak a third of the way)", display=MM),
-        _p("detent.in_gear_force", "N", 15.0, 0.0, 80.0, "peak force to pull the knob out of gear (and the pull into it)"),
-        _p("detent.in_gear_width", "m", 0.008, 0.002, 0.03, "travel before the end stop over which the in-gear detent "
+        spec("detent.in_gear_force", "N", 15.0, 0.0, 80.0, "peak force to pull the knob out of gear (and the pull into it)"),
+        spec("detent.in_gear_width", "m", 0.008, 0.002, 0.03, "travel before the end stop over which the in-gear detent "
            "pulls the knob in and holds it (peak a third of the way out); the gear counts as engaged inside it", display=MM),
         # --- towards the synchronizer -------------------------------------------------------------------
-        _p("travel.free", "m", 0.008, 0.0, 0.04, "free travel: knob travel from neutral to the start of the pre-sync bump; "
+        spec("travel.free", "m", 0.008, 0.0, 0.04, "free travel: knob travel from neutral to the start of the pre-sync bump; "
            "back inside it the synchronizer re-arms for the next shift", display=MM),
-        _p("presync.force", "N", 15.0, 0.0, 100.0, "peak of the pre-sync bump (struts pressing the ring onto the cone)"),
-        _p("presync.width", "m", 0.008, 0.001, 0.03, "travel of the pre-sync bump", display=MM),
+        spec("presync.force", "N", 15.0, 0.0, 100.0, "peak of the pre-sync bump (struts pressing the ring onto the cone)"),
+        spec("presync.width", "m", 0.008, 0.001, 0.03, "travel of the pre-sync bump", display=MM),
         # --- synchronization ------------------------------------------------------------------------------
-        _p("sync.position", "m", 0.018, 0.005, 0.06, "knob travel where the blocking wall stands (chamfers meet)", display=MM),
-        _p("sync.impulse", "N s", 14.0, 0.5, 60.0, "impulse the hand must deliver against the blocking wall before it "
+        spec("sync.position", "m", 0.018, 0.005, 0.06, "knob travel where the blocking wall stands (chamfers meet)", display=MM),
+        spec("sync.impulse", "N s", 14.0, 0.5, 60.0, "impulse the hand must deliver against the blocking wall before it "
            "releases; sync time = impulse / push force (14 N s: 140 ms at 100 N)"),
-        _p("sync.slip_speed", "rad/s", 70.0, 0.0, 400.0, "virtual slip speed at the start of a sync; falls to zero with "
+        spec("sync.slip_speed", "rad/s", 70.0, 0.0, 400.0, "virtual slip speed at the start of a sync; falls to zero with "
            "the impulse delivered; sets the grind frequency", display=RPM),
-        _p("sync.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of the blocking wall (rendered through local "
+        spec("sync.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of the blocking wall (rendered through local "
            "impedance)", display=N_PER_MM),
-        _p("sync.wall_damping", "N s/m", 100.0, 0.0, 2000.0, "damping of the blocking wall while pressed"),
-        _p("sync.release_fraction", "1", 1.0, 0.5, 1.0, "fraction of the sync impulse at which the blocker lets go; "
+        spec("sync.wall_damping", "N s/m", 100.0, 0.0, 2000.0, "damping of the blocking wall while pressed"),
+        spec("sync.release_fraction", "1", 1.0, 0.5, 1.0, "fraction of the sync impulse at which the blocker lets go; "
            "below 1 the rest of the slip is left for the dog teeth: the shift clashes and grinds (a worn synchro)"),
         # --- release and free fly ---------------------------------------------------------------------------
-        _p("release.force", "N", 8.0, 0.0, 60.0, "force left when the blocker releases (ring turning back), falling to "
+        spec("release.force", "N", 8.0, 0.0, 60.0, "force left when the blocker releases (ring turning back), falling to "
            "zero over release.width"),
-        _p("release.width", "m", 0.003, 0.0005, 0.02, "travel after the blocking wall over which the release force fades",
+        spec("release.width", "m", 0.003, 0.0005, 0.02, "travel after the blocking wall over which the release force fades",
            display=MM),
-        _p("free_fly.drag", "N", 1.5, 0.0, 30.0, "Coulomb drag in free fly, from the blocking wall to the in-gear detent"),
+        spec("free_fly.drag", "N", 1.5, 0.0, 30.0, "Coulomb drag in free fly, from the blocking wall to the in-gear detent"),
         # --- second bump ------------------------------------------------------------------------------------
-        _p("second_bump.force", "N", 25.0, 0.0, 150.0, "peak of the second bump at the worst tooth phase (tip to tip); "
+        spec("second_bump.force", "N", 25.0, 0.0, 150.0, "peak of the second bump at the worst tooth phase (tip to tip); "
            "a design target is at most a third of the sync force"),
-        _p("second_bump.width", "m", 0.004, 0.0005, 0.02, "travel of the second bump at the worst tooth phase; glancing "
+        spec("second_bump.width", "m", 0.004, 0.0005, 0.02, "travel of the second bump at the worst tooth phase; glancing "
            "phases start later and end at the same place", display=MM),
-        _p("second_bump.position", "m", 0.036, 0.01, 0.09, "knob travel of the middle of the second bump (the dog teeth "
+        spec("second_bump.position", "m", 0.036, 0.01, 0.09, "knob travel of the middle of the second bump (the dog teeth "
            "tips sit half a width before it)", display=MM),
-        _p("second_bump.gap_fraction", "1", 0.25, 0.0, 0.9, "share of the tooth phase range where the sleeve teeth "
+        spec("second_bump.gap_fraction", "1", 0.25, 0.0, 0.9, "share of the tooth phase range where the sleeve teeth "
            "slide into the gaps without a second bump"),
         # --- end of travel ------------------------------------------------------------------------------------
-        _p("end_stop.position", "m", 0.055, 0.02, 0.1, "knob travel of the end stop in gear; keep it at gate.shift_travel",
+        spec("end_stop.position", "m", 0.055, 0.02, 0.1, "knob travel of the end stop in gear; keep it at gate.shift_travel",
            display=MM),
-        _p("end_stop.stiffness", "N/m", 5.0e4, 1.0e3, 2.0e5, "end stop stiffness (rendered through local impedance)",
+        spec("end_stop.stiffness", "N/m", 5.0e4, 1.0e3, 2.0e5, "end stop stiffness (rendered through local impedance)",
            display=N_PER_MM),
-        _p("end_stop.damping", "N s/m", 150.0, 0.0, 2000.0, "damping of the end stop while pressed (takes the knob's impact)"),
+        spec("end_stop.damping", "N s/m", 150.0, 0.0, 2000.0, "damping of the end stop while pressed (takes the knob's impact)"),
         # --- knob ---------------------------------------------------------------------------------------------
-        _p("knob.mass", "kg", 0.4, 0.05, 5.0, "knob mass rendered by the drive on both axes (offline: the knob's mass)"),
-        _p("knob.damping", "N s/m", 3.0, 0.0, 200.0, "viscous damping of the shift axis"),
-        _p("knob.friction", "N", 1.5, 0.0, 30.0, "Coulomb friction of the shift axis"),
+        spec("knob.mass", "kg", 0.4, 0.05, 5.0, "knob mass rendered by the drive on both axes (offline: the knob's mass)"),
+        spec("knob.damping", "N s/m", 3.0, 0.0, 200.0, "viscous damping of the shift axis"),
+        spec("knob.friction", "N", 1.5, 0.0, 30.0, "Coulomb friction of the shift axis"),
         # --- escape hatch -----------------------------------------------------------------------------------
-        _p("curve.position", "m", _CURVE_X, 0.0, 0.12, "knots of the extra force-travel curve, travel towards the gear",
+        spec("curve.position", "m", _CURVE_X, 0.0, 0.12, "knots of the extra force-travel curve, travel towards the gear",
            display=MM, increasing=True, fittable=False),
-        _p("curve.force", "N", (0.0,) * CURVE_KNOTS, -300.0, 300.0, "extra force at each knot, added to the features "
+        spec("curve.force", "N", (0.0,) * CURVE_KNOTS, -300.0, 300.0, "extra force at each knot, added to the features "
            "(+ resists the shift); with the feature forces at zero it describes the whole shift"),
         # --- effects -------------------------------------------------------------------------------------------
-        _p("grind.force", "N", 6.0, 0.0, 40.0, "grind amplitude when a shift clashes at full slip; falls with the slip"),
-        _p("grind.teeth", "1", 32.0, 12.0, 60.0, "dog teeth: grind frequency = slip speed x teeth / 2 pi", integer=True,
+        spec("grind.force", "N", 6.0, 0.0, 40.0, "grind amplitude when a shift clashes at full slip; falls with the slip"),
+        spec("grind.teeth", "1", 32.0, 12.0, 60.0, "dog teeth: grind frequency = slip speed x teeth / 2 pi", integer=True,
            fittable=False),
-        _p("engine.vibration_force", "N", 0.15, 0.0, 5.0, "engine-order vibration amplitude at the knob, shift axis"),
-        _p("engine.order", "1", 2.0, 0.5, 12.0, "engine order of the vibration (2 for a four-cylinder four-stroke); the "
+        spec("engine.vibration_force", "N", 0.15, 0.0, 5.0, "engine-order vibration amplitude at the knob, shift axis"),
+        spec("engine.order", "1", 2.0, 0.5, 12.0, "engine order of the vibration (2 for a four-cylinder four-stroke); the "
            "engine runs at operating.shift_speed in gear, at operating.neutral_input_speed in neutral"),
-        _p("latch.force", "N", 3.0, 0.0, 30.0, "gate-entry latch: peak force of the notch where the knob enters a slot"),
-        _p("latch.width", "m", 0.003, 0.0005, 0.015, "travel of the gate-entry latch, centred on gate.lane_width", display=MM),
-        _p("click.force", "N", 4.0, 0.0, 30.0, "end-of-slot click: amplitude of the decaying buzz when the knob reaches the "
+        spec("latch.force", "N", 3.0, 0.0, 30.0, "gate-entry latch: peak force of the notch where the knob enters a slot"),
+        spec("latch.width", "m", 0.003, 0.0005, 0.015, "travel of the gate-entry latch, centred on gate.lane_width", display=MM),
+        spec("click.force", "N", 4.0, 0.0, 30.0, "end-of-slot click: amplitude of the decaying buzz when the knob reaches the "
            "end stop"),
-        _p("click.frequency", "Hz", 250.0, 20.0, 1000.0, "frequency of the end-of-slot click"),
-        _p("click.decay_time", "s", 0.006, 0.0005, 0.05, "time constant of the click's decay", display=MS),
-        _p("effects.max_frequency", "Hz", 400.0, 20.0, 1000.0, "ceiling of every vibration frequency; keep it below half "
+        spec("click.frequency", "Hz", 250.0, 20.0, 1000.0, "frequency of the end-of-slot click"),
+        spec("click.decay_time", "s", 0.006, 0.0005, 0.05, "time constant of the click's decay", display=MS),
+        spec("effects.max_frequency", "Hz", 400.0, 20.0, 1000.0, "ceiling of every vibration frequency; keep it below half "
            "the rig's loop rate"),
         # --- per target gear ----------------------------------------------------------------------------------
-        _p("gear.force_scale", "1", _ONES, 0.2, 5.0, "factor on the feature forces of shifts into 1 2 3 4 5 6 R"),
-        _p("gear.impulse_scale", "1", _ONES, 0.2, 5.0, "factor on sync.impulse for shifts into 1 2 3 4 5 6 R"),
-        _p("gear.slip_scale", "1", _ONES, 0.0, 5.0, "factor on sync.slip_speed for shifts into 1 2 3 4 5 6 R"),
+        spec("gear.force_scale", "1", _ONES, 0.2, 5.0, "factor on the feature forces of shifts into 1 2 3 4 5 6 R"),
+        spec("gear.impulse_scale", "1", _ONES, 0.2, 5.0, "factor on sync.impulse for shifts into 1 2 3 4 5 6 R"),
+        spec("gear.slip_scale", "1", _ONES, 0.0, 5.0, "factor on sync.slip_speed for shifts into 1 2 3 4 5 6 R"),
     ),
 )
 # fmt: on

@@ -10,10 +10,7 @@ entry here and new data for a compiled model, never a new shape.
 
 from __future__ import annotations
 
-from .params import ParamSet, ParamSpec
-
-MM = ("mm", 1e3)
-N_PER_MM = ("N/mm", 1e-3)
+from .params import MM, N_PER_MM, ParamSet, spec
 
 # Each layout: planes left to right, each plane (gear at -x, gear at +x); "" = no gear on that side.
 GATE_LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -26,40 +23,36 @@ LAYOUT_NAMES = tuple(GATE_LAYOUTS)
 MAX_PLANES = 4
 
 
-def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:
-    return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
-
-
-# One row per parameter, as in physics/physical_params.py.
+# One row per parameter, a table kept out of the formatter (it would spread each row over seven lines).
 # fmt: off
 GATE_PARAMS = ParamSet(
     "gate",
     (
-        _p("gate.layout", "1", 0.0, 0.0, float(len(LAYOUT_NAMES) - 1), "planes and gears of the gate", choices=LAYOUT_NAMES,
+        spec("gate.layout", "1", 0.0, 0.0, float(len(LAYOUT_NAMES) - 1), "planes and gears of the gate", choices=LAYOUT_NAMES,
            fittable=False),
-        _p("gate.home_plane", "1", 1.0, 0.0, float(MAX_PLANES - 1), "plane the neutral-lane spring returns to (0 = leftmost)",
+        spec("gate.home_plane", "1", 1.0, 0.0, float(MAX_PLANES - 1), "plane the neutral-lane spring returns to (0 = leftmost)",
            integer=True, fittable=False),
-        _p("gate.plane_pitch", "m", 0.022, 0.01, 0.05, "select travel between neighbouring planes, at the knob", display=MM),
-        _p("gate.shift_travel", "m", 0.055, 0.02, 0.1, "knob travel from neutral to a gear (scaled per plane by "
+        spec("gate.plane_pitch", "m", 0.022, 0.01, 0.05, "select travel between neighbouring planes, at the knob", display=MM),
+        spec("gate.shift_travel", "m", 0.055, 0.02, 0.1, "knob travel from neutral to a gear (scaled per plane by "
            "gate.travel_scale)", display=MM),
-        _p("gate.lane_stiffness", "N/m", 900.0, 0.0, 1.0e4, "neutral-lane spring towards the home plane", display=N_PER_MM),
-        _p("gate.lane_preload", "N", 6.0, 0.0, 50.0, "preload of the neutral-lane spring (force to start leaving the home plane)"),
-        _p("gate.plane_detent_force", "N", 4.0, 0.0, 30.0, "peak force of the detent that marks each plane in the neutral lane"),
-        _p("gate.reverse_lockout_force", "N", 25.0, 0.0, 100.0, "extra force needed to enter reverse: on the select axis "
+        spec("gate.lane_stiffness", "N/m", 900.0, 0.0, 1.0e4, "neutral-lane spring towards the home plane", display=N_PER_MM),
+        spec("gate.lane_preload", "N", 6.0, 0.0, 50.0, "preload of the neutral-lane spring (force to start leaving the home plane)"),
+        spec("gate.plane_detent_force", "N", 4.0, 0.0, 30.0, "peak force of the detent that marks each plane in the neutral lane"),
+        spec("gate.reverse_lockout_force", "N", 25.0, 0.0, 100.0, "extra force needed to enter reverse: on the select axis "
            "when reverse has a plane of its own, on the shift axis when it shares one"),
-        _p("gate.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of gate walls and the interlock (rendered through local impedance)",
+        spec("gate.wall_stiffness", "N/m", 4.0e4, 1.0e3, 2.0e5, "stiffness of gate walls and the interlock (rendered through local impedance)",
            display=N_PER_MM),
-        _p("gate.wall_damping", "N s/m", 60.0, 0.0, 1000.0, "damping of gate walls and the interlock while pressed"),
-        _p("gate.slot_width", "m", 0.004, 0.001, 0.015, "free select play inside a plane's slot, at the knob", display=MM),
-        _p("gate.select_damping", "N s/m", 3.0, 0.0, 100.0, "viscous damping of the select axis"),
-        _p("gate.lane_width", "m", 0.006, 0.002, 0.02, "shift travel either side of the neutral lane before the knob is in a "
+        spec("gate.wall_damping", "N s/m", 60.0, 0.0, 1000.0, "damping of gate walls and the interlock while pressed"),
+        spec("gate.slot_width", "m", 0.004, 0.001, 0.015, "free select play inside a plane's slot, at the knob", display=MM),
+        spec("gate.select_damping", "N s/m", 3.0, 0.0, 100.0, "viscous damping of the select axis"),
+        spec("gate.lane_width", "m", 0.006, 0.002, 0.02, "shift travel either side of the neutral lane before the knob is in a "
            "plane's slot: where the interlock wall stands between planes and where a slot begins", display=MM),
-        _p("gate.plane_detent_width", "m", 0.008, 0.002, 0.025, "select travel either side of a plane over which its detent acts "
+        spec("gate.plane_detent_width", "m", 0.008, 0.002, 0.025, "select travel either side of a plane over which its detent acts "
            "(peak at a third of it; keep it below half the pitch)", display=MM),
-        _p("gate.reverse_lockout_width", "m", 0.004, 0.001, 0.015, "travel over which the reverse lock-out force builds "
+        spec("gate.reverse_lockout_width", "m", 0.004, 0.001, 0.015, "travel over which the reverse lock-out force builds "
            "before it gives way (over half that travel)", display=MM),
-        _p("gate.select_friction", "N", 1.0, 0.0, 20.0, "Coulomb friction of the select axis"),
-        _p("gate.travel_scale", "1", (1.0, 1.0, 1.0, 1.0), 0.6, 1.5, "knob travel of each plane (0 = leftmost) relative to "
+        spec("gate.select_friction", "N", 1.0, 0.0, 20.0, "Coulomb friction of the select axis"),
+        spec("gate.travel_scale", "1", (1.0, 1.0, 1.0, 1.0), 0.6, 1.5, "knob travel of each plane (0 = leftmost) relative to "
            "gate.shift_travel; a shift model's positions stretch with it (a reverse plane often throws further)"),
     ),
 )

@@ -6,19 +6,12 @@ Both are parameter sets like the model's, so the validator, `--set` and the UI t
 
 from __future__ import annotations
 
-from .params import ParamSet, ParamSpec
-
-RPM = ("rpm", 60.0 / (2.0 * 3.141592653589793))
-
-
-def _p(name, unit, default, lower, upper, doc, **kw) -> ParamSpec:
-    return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
-
+from .params import RPM, ParamSet, spec
 
 OPERATING_PARAMS = ParamSet(
     "operating",
     (
-        _p(
+        spec(
             "operating.shift_speed",
             "rad/s",
             314.159,
@@ -27,7 +20,7 @@ OPERATING_PARAMS = ParamSet(
             "input shaft speed when the clutch opens for a shift from a gear",
             display=RPM,
         ),
-        _p(
+        spec(
             "operating.neutral_input_speed",
             "rad/s",
             83.8,
@@ -36,7 +29,7 @@ OPERATING_PARAMS = ParamSet(
             "input shaft speed for a shift from neutral (idle)",
             display=RPM,
         ),
-        _p(
+        spec(
             "operating.vehicle_speed",
             "m/s",
             10.0,
@@ -45,7 +38,7 @@ OPERATING_PARAMS = ParamSet(
             "preset vehicle speed for shifts from neutral and on the rig",
             display=("km/h", 3.6),
         ),
-        _p(
+        spec(
             "operating.tooth_phase",
             "1",
             0.3,
@@ -59,8 +52,8 @@ OPERATING_PARAMS = ParamSet(
 LIMITS_PARAMS = ParamSet(
     "limits",
     (
-        _p("limits.max_force", "N", 250.0, 1.0, 1000.0, "largest force the profile may command on either axis"),
-        _p(
+        spec("limits.max_force", "N", 250.0, 1.0, 1000.0, "largest force the profile may command on either axis"),
+        spec(
             "limits.max_stiffness",
             "N/m",
             6.0e4,
@@ -69,7 +62,7 @@ LIMITS_PARAMS = ParamSet(
             "largest local stiffness the profile may command",
             display=("N/mm", 1e-3),
         ),
-        _p(
+        spec(
             "limits.model_step",
             "s",
             1.0e-4,

@@ -62,6 +62,19 @@ class ParamSpec:
         return self.display if self.display is not None else (self.unit, 1.0)
 
 
+def spec(name: str, unit: str, default, lower: float, upper: float, doc: str, **kw) -> ParamSpec:
+    """A `ParamSpec` written as one row: name, unit, default, range, doc, then the optional fields by keyword."""
+    return ParamSpec(name=name, unit=unit, default=default, lower=lower, upper=upper, doc=doc, **kw)
+
+
+# Display units `(unit, scale)` of `ParamSpec.display`: the stored SI value times the scale is shown in the unit.
+MM = ("mm", 1e3)
+N_PER_MM = ("N/mm", 1e-3)
+MS = ("ms", 1e3)
+DEG = ("deg", 180.0 / math.pi)
+RPM = ("rpm", 60.0 / (2.0 * math.pi))
+
+
 def _fmt(value: float) -> str:
     return f"{value:.6g}"
 
