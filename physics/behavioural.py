@@ -52,6 +52,7 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 from .gate import FRICTION_SPEED, bump, contact, detent, gate_hand_force, notch, plane_gears, plane_index
+from .gears import GOLDEN
 
 # State vector layout.
 Q, ARMED, TOOTH_PHASE, ENGAGED, ENGINE_PHASE, GRIND_PHASE, CLICK_ARMED, CLICK_ENVELOPE, CLICK_PHASE = range(9)
@@ -64,7 +65,6 @@ SIGNAL_NAMES = (
     "engaged_gear", "target_gear", "plane", "phase", "slip_speed", "sync_progress", "blocking_force", "tooth_phase",
     "second_bump_size",
 )  # fmt: skip
-GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 TWO_PI = 2.0 * np.pi
 
 Values = Mapping[str, jnp.ndarray]

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 from .contact import coulomb, dead_zone, dead_zone_weight, smooth_sign, table, tooth_contact, wrap
+from .gears import GOLDEN
 
 # State layout.
 X_S, V_S = 0, 1
@@ -34,7 +35,6 @@ TH_1, W_1, Q_12, W_2, Q_23, W_3 = 8, 9, 10, 11, 12, 13
 GEAR_A, GEAR_B = 14, 15  # gear codes of the plane's sides (data carried in the state: 0 none, 1..6, 7 R)
 PHASES = 16  # 7 entries: dog-tooth phase of each gear (1..6, R) at zero shaft angles, fraction of a pitch
 STATE_SIZE = 23
-GOLDEN = 0.6180339887498949
 
 SIGNAL_NAMES = (
     "sleeve_position_m",

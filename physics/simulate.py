@@ -16,10 +16,11 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 from . import metrics as metrics_mod
+from .errors import Problem, ProfileError
+from .gears import GEAR_NAMES, gear_code, parse_shift
 from .maneuvers import ForceManeuver, PositionManeuver, RobotManeuver
 from .models import ModelKind, model_kind
 
-GEAR_CODES = {"N": 0, "1": 1, "2": 2, "3": 3, "4": 4, "5": 5, "6": 6, "R": 7}
 KNOB_COLUMNS = ("time_s", "knob_position_m", "knob_velocity_m_s", "knob_force_N", "mechanism_force_N")
 
 
@@ -67,8 +68,6 @@ class SimInput:
 
 def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray] | None = None) -> SimInput:
     """Build the inputs of a run from a profile (and optionally a shift other than its own)."""
-    from profiles import parse_shift
-
     from .gate_params import GATE_LAYOUTS, LAYOUT_NAMES
 
     field = "operating.shift" if shift is None else "--shift"
@@ -93,17 +92,17 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
     plane_index = next(i for i, plane in enumerate(layout) if b in plane)
     if a == "N":
         partner = [g for g in layout[plane_index] if g and g != b]
-        gear_a = GEAR_CODES[partner[0]] if partner else 0
+        gear_a = gear_code(partner[0]) if partner else 0
         side, w_in = 0.0, float(operating["operating.neutral_input_speed"])
         v_vehicle = float(operating["operating.vehicle_speed"])
     else:
-        gear_a, side = GEAR_CODES[a], -1.0
+        gear_a, side = gear_code(a), -1.0
         w_in = float(operating["operating.shift_speed"])
-        v_vehicle = model.vehicle_speed_in_gear(params, GEAR_CODES[a], w_in)
+        v_vehicle = model.vehicle_speed_in_gear(params, gear_code(a), w_in)
         if v_vehicle is None:
             v_vehicle = float(operating["operating.vehicle_speed"])
     operating["operating.vehicle_speed"] = np.float64(v_vehicle)
-    setup = ShiftSetup(a, b, gear_a, GEAR_CODES[b], side, w_in, v_vehicle, plane_y, plane_y_old, side_old, side_new)
+    setup = ShiftSetup(a, b, gear_a, gear_code(b), side, w_in, v_vehicle, plane_y, plane_y_old, side_old, side_new)
     return SimInput(
         profile.kind,
         jnp_values(params),
@@ -116,12 +115,10 @@ def sim_input(profile, shift: str | None = None, overrides: dict[str, np.ndarray
 
 def _check_gears_in_gate(text: str, field: str, gears: tuple[str, str], layout) -> None:
     """A `ProfileError` naming `field` when a gear of the shift is not in the gate's layout."""
-    from physics.errors import Problem, ProfileError
-
     present = {g for plane in layout for g in plane if g}
     for gear in gears:
         if gear != "N" and gear not in present:
-            have = " ".join(["N", *(g for g in GEAR_CODES if g in present)])
+            have = " ".join(["N", *(g for g in GEAR_NAMES if g in present)])
             raise ProfileError([Problem(field, f"{text!r}: the gate has no gear {gear} (it has {have})")])
 
 

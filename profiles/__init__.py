@@ -4,6 +4,7 @@ from physics.errors import ProfileError as ProfileError
 from physics.errors import UsageError as UsageError
 from physics.errors import UserError as UserError
 from physics.gears import GEAR_NAMES as GEAR_NAMES
+from physics.gears import parse_shift as parse_shift
 
 from .library import DEFAULT_PROFILE as DEFAULT_PROFILE
 from .library import library_names as library_names
@@ -13,5 +14,4 @@ from .model import SCHEMA_VERSION as SCHEMA_VERSION
 from .model import Profile as Profile
 from .model import load_profile as load_profile
 from .model import parse_profile as parse_profile
-from .model import parse_shift as parse_shift
 from .model import section_of as section_of

@@ -30,7 +30,7 @@ import numpy as np
 
 from physics.errors import FileError, Problem, ProfileError, suggest_names
 from physics.gate_params import GATE_LAYOUTS, GATE_PARAMS, LAYOUT_NAMES
-from physics.gears import GEAR_NAMES
+from physics.gears import GEAR_NAMES, parse_shift
 from physics.operating_params import LIMITS_PARAMS, OPERATING_PARAMS
 from physics.params import ParamSet
 from physics.registry import MODEL_PARAMS
@@ -117,18 +117,6 @@ def section_of(kind: str, name: str) -> str | None:
 def _suggest_any(kind: str, name: str) -> str:
     names = [*MODEL_PARAMS[kind].names, *(n for pset in SECTION_SETS.values() for n in pset.names), *_OPERATING_TEXT]
     return suggest_names(name, names)
-
-
-def parse_shift(text: str, field_name: str = "operating.shift") -> tuple[str, str]:
-    """`"1-2"` to `("1", "2")`; the gears are from GEAR_NAMES and differ; the target is not N."""
-    parts = text.split("-") if isinstance(text, str) else []
-    if len(parts) != 2 or parts[0] not in GEAR_NAMES or parts[1] not in GEAR_NAMES or parts[0] == parts[1]:
-        raise ProfileError(
-            [Problem(field_name, f"{text!r} is not a shift like 1-2, 4-5 or N-2 (gears {' '.join(GEAR_NAMES)})")]
-        )
-    if parts[1] == "N":
-        raise ProfileError([Problem(field_name, f"{text!r} ends in neutral; a shift ends in a gear")])
-    return parts[0], parts[1]
 
 
 def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:

@@ -19,6 +19,7 @@ from physics import behavioural as B
 from physics import gate as G
 from physics.behavioural_params import BEHAVIOURAL_PARAMS as BP
 from physics.gate_params import GATE_PARAMS as GP
+from physics.gears import GOLDEN
 from physics.operating_params import OPERATING_PARAMS as OP
 from profiles import parse_profile, resolve_profile
 
@@ -256,7 +257,7 @@ def test_each_shift_draws_a_new_tooth_phase():
     xs, fs, sig = run(case, forces)
     drawn = sig["tooth_phase"][np.r_[0, np.flatnonzero(np.diff(sig["tooth_phase"])) + 1]]  # in order of drawing
     assert len(drawn) >= 3
-    assert drawn == pytest.approx((phi0 + np.arange(len(drawn)) * B.GOLDEN) % 1.0, abs=1e-12)
+    assert drawn == pytest.approx((phi0 + np.arange(len(drawn)) * GOLDEN) % 1.0, abs=1e-12)
     assert len(set(np.round(sig["second_bump_size"], 9))) == len(drawn)
     assert np.all(np.isfinite(fs))
 
