@@ -1,6 +1,6 @@
-"""The physical shift model of one shift plane (seed 000 section 3, seed 001), in JAX.
+"""The physical shift model of one shift plane (docs/references.md [1] section 3, [2]), in JAX.
 
-Degrees of freedom (the fused state vector, float64, indices below):
+Degrees of freedom (`PlaneState`, float64):
 
 - sleeve (inner mass: selector rail, fork, sleeve): position `x_s` from neutral (m), velocity;
 - blocker ring of each synchronizer, side A (gear at -x) and side B (gear at +x): angle relative to the
@@ -14,27 +14,95 @@ The knob (outer linkage) is an input: `lever = [x, y, vx, vy]` at the knob. The 
 element couples the knob, through the lever ratio, to the sleeve. `hand_force` is the force the hand
 applies at the knob (the drive renders the opposite; the outer mass is the manoeuvre's business).
 
+A step is a chain of named stages over the named state (`accelerations`): `linkage`, `synchronizers` (with their
+ring and dog-tooth contacts), `cone_friction`, `sync_torques` (index stops and the torque balance), `sleeve_force`,
+`driveline`, `hand_force` and `signals`; then `integrate` and `ring_stops`. The public entry points (`step`,
+`state_derivative`, `initial_state`) take and return the flat vector `PlaneState.to_flat()`, which shared memory,
+the renderer and the H-gate's appended plane index need.
+
 Sign conventions: every synchronizer quantity of side s in {-1 (A), +1 (B)} is computed in the side's
 own axial coordinate `s * x_s`, which makes the two synchronizers of a plane exact mirror images.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
-from .contact import coulomb, dead_zone, dead_zone_weight, smooth_sign, table, tooth_contact, wrap
+from .contact import coulomb, dead_zone, dead_zone_weight, table
 from .gears import GOLDEN
+from .synchronizer import (
+    N_GEARS,
+    Synchronizers,
+    SyncTorques,
+    cone_friction,
+    sync_constants,
+    sync_phase,
+    sync_torques,
+    synchronizers,
+)
 
-# State layout.
-X_S, V_S = 0, 1
-TH_RA, W_RA, TH_RB, W_RB = 2, 3, 4, 5
-TH_CS, W_CS = 6, 7
-TH_1, W_1, Q_12, W_2, Q_23, W_3 = 8, 9, 10, 11, 12, 13
-GEAR_A, GEAR_B = 14, 15  # gear codes of the plane's sides (data carried in the state: 0 none, 1..6, 7 R)
-PHASES = 16  # 7 entries: dog-tooth phase of each gear (1..6, R) at zero shaft angles, fraction of a pitch
-STATE_SIZE = 23
+
+class PlaneState(NamedTuple):
+    """The state of one shift plane: float64 scalars, `tooth_phases` (N_GEARS,).
+
+    The fields are in the order of the flat vector (`to_flat`); each position comes just before its velocity.
+    """
+
+    sleeve_position: jax.Array  # x_s, m from neutral (+x towards gear B)
+    sleeve_velocity: jax.Array  # m/s
+    ring_angle_a: jax.Array  # blocker ring of side A relative to the hub, rad
+    ring_rate_a: jax.Array  # rad/s
+    ring_angle_b: jax.Array  # rad
+    ring_rate_b: jax.Array  # rad/s
+    countershaft_angle: jax.Array  # rad
+    countershaft_speed: jax.Array  # rad/s
+    output_angle: jax.Array  # gearbox output and final drive J1, at the wheels, rad
+    output_speed: jax.Array  # rad/s
+    halfshaft_twist: jax.Array  # output angle minus wheel angle, rad
+    wheel_speed: jax.Array  # wheels J2, rad/s
+    tyre_twist: jax.Array  # wheel angle minus vehicle angle, rad
+    vehicle_speed: jax.Array  # vehicle J3 at the wheel radius, rad/s
+    gear_a: jax.Array  # gear code of side A (data carried in the state: 0 none, 1..6, 7 R)
+    gear_b: jax.Array  # gear code of side B
+    tooth_phases: jax.Array  # (N_GEARS,) dog-tooth phase of each gear (1..6, R) at zero shaft angles, of a pitch
+
+    @classmethod
+    def from_flat(cls, flat: jax.Array) -> PlaneState:
+        """The named state of a flat vector (STATE_SIZE,)."""
+        n = len(cls._fields) - 1
+        return cls(*(flat[i] for i in range(n)), flat[n : n + N_GEARS])
+
+    def to_flat(self) -> jax.Array:
+        """The flat vector (STATE_SIZE,) float64."""
+        return jnp.concatenate([jnp.stack(self[:-1]).astype(jnp.float64), self.tooth_phases])
+
+
+_FIELDS = PlaneState._fields
+STATE_SIZE = len(_FIELDS) - 1 + N_GEARS
+# Flat indices of the entries the H-gate renderer (physics/hgate.py) and the tests address.
+X_S, V_S = _FIELDS.index("sleeve_position"), _FIELDS.index("sleeve_velocity")
+TH_RA, W_RA = _FIELDS.index("ring_angle_a"), _FIELDS.index("ring_rate_a")
+TH_RB, W_RB = _FIELDS.index("ring_angle_b"), _FIELDS.index("ring_rate_b")
+W_CS = _FIELDS.index("countershaft_speed")
+GEAR_A, GEAR_B = _FIELDS.index("gear_a"), _FIELDS.index("gear_b")
+PHASES = _FIELDS.index("tooth_phases")  # the first of N_GEARS entries
+
+
+class Accelerations(NamedTuple):
+    """Time derivatives of the velocities of `PlaneState` (SI: m/s^2, rad/s^2), scalars."""
+
+    sleeve: jax.Array
+    ring_a: jax.Array
+    ring_b: jax.Array
+    countershaft: jax.Array
+    output: jax.Array
+    wheel: jax.Array
+    vehicle: jax.Array
+
 
 SIGNAL_NAMES = (
     "sleeve_position_m",
@@ -56,77 +124,18 @@ SIGNAL_NAMES = (
     "hand_force_x_N",
 )
 
-CONE_SLIP_EPS = 0.05  # rad/s, regularisation of the cone friction sign
-CONTACT_FORCE_THRESHOLD = 5.0  # N, a tooth contact counts as loaded above this
-SYNC_SLIP_THRESHOLD = 1.0  # rad/s, synchronization counts as reached below this slip
-POINTED_TIP_RADIUS = 2.0e-4  # m, edge radius of a "pointed" tip (and of a flat land's edges): keeps the contact normal
-# from turning faster than the step can follow at tip-to-tip contact
-SIDES = (-1.0, 1.0)  # side A (gear at -x), side B (gear at +x)
-
-
-def gear_index(code):
-    """Gear code (1..6, 7 = R) to the index into the 7-entry gear tables; 0 (no gear) maps to 0."""
-    return jnp.clip(code.astype(jnp.int32) - 1, 0, 6)
-
-
-def _tip(shape, size):
-    """Flat land half-width and tip radius of a tip shape code (0 pointed, 1 flat, 2 rounded)."""
-    return jnp.where(shape == 1.0, size, 0.0), jnp.where(shape == 2.0, size, POINTED_TIP_RADIUS)
-
 
 def prepare(p):
     """Parameters plus the constants derived from them, computed once per run instead of once per step.
 
-    The result is what `derivatives` and `step` read; derived entries start with an underscore.
+    The result is what `accelerations` and `step` read; derived entries start with an underscore.
     """
     c = dict(p)
-    r_b = p["sync.blocker_radius"]
-    c["_pitch"] = 2.0 * jnp.pi * r_b / p["sync.teeth"]
-    land, radius = _tip(p["sync.tip_shape"], p["sync.tip_size"])
-    dland, dradius = _tip(p["sync.dog_tip_shape"], p["sync.dog_tip_size"])
-    # Contact rows: ring A, ring B, dog A, dog B.
-    two = jnp.ones(2)
-    c["_thickness"] = jnp.concatenate([two * p["sync.tooth_thickness"], two * p["sync.dog_tooth_thickness"]])
-    c["_cot"] = jnp.concatenate([two / jnp.tan(p["sync.chamfer_angle"]), two / jnp.tan(p["sync.dog_chamfer_angle"])])
-    c["_land"] = jnp.concatenate([two * land, two * dland])
-    c["_radius"] = jnp.concatenate([two * radius, two * dradius])
-    c["_travel"] = jnp.concatenate([two * p["sync.blocker_travel"], two * p["sync.dog_travel"]])
-    c["_cone_gain"] = p["sync.cone_mu"] * p["sync.cone_radius"] / jnp.sin(p["sync.cone_half_angle"])
+    c.update(sync_constants(p))
     j1, k1, j3 = driveline_constants(p)
     c["_j1"], c["_k1"], c["_j3"] = j1, k1, j3
     c["_j_cs"] = p["gearbox.primary_inertia"] * p["gearbox.constant_mesh_ratio"] ** 2
-    c["_prepared"] = jnp.ones(())
     return c
-
-
-def _phase(c, xi, ring_force, dog_force, slip, ring_angle, present):
-    """Shift phase 1..8 of reference/physics.md section 2, seen from one side's synchronizer (0 if absent).
-
-    From the side's own sleeve travel `xi` and contact forces: 2 neutral free travel, 3 pre-synchronization
-    (strut zone and approach to the chamfers, ring indexed, no chamfer load), 4 blocking (chamfer loaded, slip
-    above the threshold), 5 ring turn-back (chamfer loaded at low slip), 6 free fly (ring turned back or
-    passed, no load), 7 engagement (dog tips reached, not yet through), 8 final travel. Phase 1 (leaving the
-    old gear) is assigned by the caller from the other side.
-    """
-    presync_start = c["sync.presync_position"][1]
-    ring_through = c["sync.blocker_travel"] + c["sync.tooth_thickness"] * c["_cot"][0]
-    dog_through = c["sync.dog_travel"] + c["sync.dog_tooth_thickness"] * c["_cot"][2]
-    loaded = ring_force > CONTACT_FORCE_THRESHOLD
-    turned_back = jnp.abs(ring_angle) < 0.5 * c["sync.index_travel"]
-    free = (xi > ring_through) | ((xi > c["sync.blocker_travel"]) & turned_back)
-    phase = jnp.select(
-        [
-            xi >= dog_through,
-            (xi >= c["sync.dog_travel"]) | (dog_force > CONTACT_FORCE_THRESHOLD),
-            loaded & (jnp.abs(slip) > SYNC_SLIP_THRESHOLD),
-            loaded,
-            free,
-            xi > presync_start,
-        ],
-        [8.0, 7.0, 4.0, 5.0, 6.0, 3.0],
-        2.0,
-    )
-    return phase * present
 
 
 def driveline_constants(p):
@@ -140,212 +149,181 @@ def driveline_constants(p):
     return j1, k1, j3
 
 
-def derivatives(c, operating, state, lever):
-    """Accelerations of every degree of freedom and the signals, for a knob state `lever` (4,).
-
-    `c` is `prepare(params)`. Both synchronizers are computed at once as vectors over the sides (A, B) and
-    their four tooth contacts (ring A, ring B, dog A, dog B) in one call, which keeps the step cheap.
-    Returns `(acc, hand_force_x, signals)` where `acc` holds, at the velocity indices of the state, the time
-    derivative of that velocity (all other entries 0).
-    """
-    x_k, v_k = lever[0], lever[2]
+def linkage(c, s: PlaneState, lever):
+    """Force of the spring-damper-backlash element on the sleeve (N), between the knob (through the lever ratio)
+    and the inner mass. `lever` (4,) = [x, y, vx, vy] at the knob."""
     ratio = c["linkage.ratio"]
-    fd = c["driveline.final_drive"]
-    w_hub = state[W_1] * fd
-    th_out = state[TH_1] * fd
-    r_b = c["sync.blocker_radius"]
-    pitch = c["_pitch"]
-    i_cm = c["gearbox.constant_mesh_ratio"]
-
-    # Spring-damper-backlash element between the outer linkage (at the sleeve) and the inner mass.
-    d = x_k / ratio - state[X_S]
-    d_rate = v_k / ratio - state[V_S]
+    d = lever[0] / ratio - s.sleeve_position
+    d_rate = lever[2] / ratio - s.sleeve_velocity
     half_lash = 0.5 * c["linkage.backlash"]
-    link = c["linkage.stiffness"] * dead_zone(d, half_lash) + c["linkage.damping"] * d_rate * dead_zone_weight(
+    return c["linkage.stiffness"] * dead_zone(d, half_lash) + c["linkage.damping"] * d_rate * dead_zone_weight(
         d, half_lash
     )
 
-    # Both synchronizers, as vectors over the sides (A, B).
-    side = jnp.array(SIDES)
-    gears = jnp.stack([state[GEAR_A], state[GEAR_B]])
-    present = (gears > 0.5).astype(jnp.float64)
-    gi = gear_index(gears)
-    # Per-gear tables read through one-hot weights instead of gathers: vectorises under vmap.
-    pick = (gi[:, None] == jnp.arange(7)[None, :]).astype(jnp.float64)  # (2, 7)
-    gear_ratio = pick @ c["gearbox.ratios"]
-    phase = pick @ state[PHASES : PHASES + 7]
-    th_r = jnp.stack([state[TH_RA], state[TH_RB]])
-    w_r = jnp.stack([state[W_RA], state[W_RB]])
-    xi = side * state[X_S]
-    xi_rate = side * state[V_S]
-    w_gear = state[W_CS] * i_cm / gear_ratio
-    slip = w_gear - w_hub
-    rel_angle = state[TH_CS] * i_cm / gear_ratio - th_out
-    dog_offset = wrap(-(r_b * rel_angle + phase * pitch), pitch)
 
-    axial, tangential, _ = tooth_contact(
-        jnp.concatenate([xi, xi]) - c["_travel"],
-        jnp.concatenate([xi_rate, xi_rate]),
-        jnp.concatenate([-r_b * th_r, dog_offset]),
-        jnp.concatenate([-r_b * w_r, -r_b * slip]),
-        pitch,
-        c["_thickness"],
-        c["_cot"],
-        c["sync.flank_mu"],
-        c["_land"],
-        c["_radius"],
-        c["sync.contact_stiffness"],
-        c["sync.contact_damping"],
-    )
-    ring_ax, dog_ax = axial[:2], axial[2:]
-    ring_tan, dog_tan = tangential[:2], tangential[2:]
-    presync = table(c["sync.presync_position"], c["sync.presync_force"], xi)
-    ring_press = -ring_ax + presync  # axial force pressing each ring on its cone, N
-
-    # Cone friction: static above dynamic near zero slip (a smooth rational blend), sign regularised.
-    cones = pick @ c["sync.cones"]
-    mu_blend = 1.0 + (c["sync.cone_mu_static_ratio"] - 1.0) / (1.0 + (slip / c["sync.cone_stick_speed"]) ** 2)
-    cone_torque = cones * c["_cone_gain"] * mu_blend * ring_press * smooth_sign(slip / CONE_SLIP_EPS) * present
-
-    # Ring index stops (lugs in the hub) as ideal stops: while a ring is at a stop and pushed outwards the lug
-    # takes the whole torque (the ring does not accelerate, the hub gets the reaction); arriving at a stop the
-    # ring's outward speed is reset by `_ring_stops` after the step (an inelastic stop: no stiff lug mode, and
-    # no energy stored in a lug spring that could fling the ring back).
-    ring_drag = -c["sync.ring_damping"] * w_r
-    # `tooth_contact` returns the tangential force on the sleeve along +offset (+u in the hub frame);
-    # the ring's and the gear's teeth get the reaction.
-    net = cone_torque - ring_tan * r_b + ring_drag
-    outward = jnp.sign(th_r)
-    at_stop = (jnp.abs(th_r) >= c["sync.index_travel"]) & (net * outward > 0.0)
-    lug = jnp.where(at_stop, -net, 0.0)
-    ring_torque = (net + lug) * present
-    gear_torque = (-cone_torque - dog_tan * r_b) * present
-    hub_torque = jnp.sum((-(lug + ring_drag) + (ring_tan + dog_tan) * r_b) * present)
-    sync_axial = jnp.sum(side * (ring_ax + dog_ax - presync) * present)
-
-    travel = c["sync.engaged_travel"]
-    end_stop = -c["inner.end_stop_stiffness"] * dead_zone(state[X_S], travel)
-    f_sleeve = (
+def sleeve_force(c, s: PlaneState, link, sync_axial):
+    """Net axial force on the sleeve (N): linkage, inner detent, damping and friction, synchronizers, end stops."""
+    end_stop = -c["inner.end_stop_stiffness"] * dead_zone(s.sleeve_position, c["sync.engaged_travel"])
+    return (
         link
-        + table(c["inner.detent_position"], c["inner.detent_force"], state[X_S])
-        - c["inner.damping"] * state[V_S]
-        - coulomb(c["inner.friction"], state[V_S], 5.0e-3)
+        + table(c["inner.detent_position"], c["inner.detent_force"], s.sleeve_position)
+        - c["inner.damping"] * s.sleeve_velocity
+        - coulomb(c["inner.friction"], s.sleeve_velocity, 5.0e-3)
         + sync_axial
         + end_stop
     )
 
-    w_in = state[W_CS] * i_cm
+
+def driveline(c, operating, s: PlaneState, sync: Synchronizers, torques: SyncTorques):
+    """Accelerations of the countershaft and of the output side (output, wheels, vehicle), rad/s^2: the gears'
+    torques through the constant mesh, drag, the half-shaft and the tyre, and the friction to the preset vehicle
+    speed."""
+    i_cm = c["gearbox.constant_mesh_ratio"]
+    w_in = s.countershaft_speed * i_cm
     drag = i_cm * (coulomb(c["gearbox.drag_torque"], w_in, 1.0) + c["gearbox.drag_viscous"] * w_in)
-    t_cs = jnp.sum(gear_torque * i_cm / gear_ratio) - drag
+    t_cs = jnp.sum(torques.gear * i_cm / sync.gear_ratio) - drag
 
     r = c["driveline.wheel_radius"]
-    t12 = c["_k1"] * state[Q_12] + c["driveline.halfshaft_damping"] * (state[W_1] - state[W_2])
-    t23 = c["driveline.tyre_stiffness"] * state[Q_23] + c["driveline.tyre_damping"] * (state[W_2] - state[W_3])
+    t12 = c["_k1"] * s.halfshaft_twist + c["driveline.halfshaft_damping"] * (s.output_speed - s.wheel_speed)
+    t23 = c["driveline.tyre_stiffness"] * s.tyre_twist + c["driveline.tyre_damping"] * (s.wheel_speed - s.vehicle_speed)
     preset = operating["operating.vehicle_speed"] / r
-    hold = coulomb(c["driveline.hold_torque"], state[W_3] - preset, c["driveline.hold_slip_speed"])
-    resist = coulomb(c["driveline.resistance_force"] * r, state[W_3], 0.1)
-
-    zero = jnp.zeros(())
-    ring_acc = ring_torque / c["sync.ring_inertia"]
-    # Accelerations at the velocity indices, zero elsewhere; built by stacking (no scatter in the hot loop).
-    acc = jnp.concatenate(
-        [
-            jnp.stack(
-                [
-                    zero,
-                    f_sleeve / c["inner.mass"],
-                    zero,
-                    ring_acc[0],
-                    zero,
-                    ring_acc[1],
-                    zero,
-                    t_cs / c["_j_cs"],
-                    zero,
-                    (hub_torque * fd - t12) / c["_j1"],
-                    zero,
-                    (t12 - t23) / c["driveline.wheel_inertia"],
-                    zero,
-                    (t23 - hold - resist) / c["_j3"],
-                ]
-            ),
-            jnp.zeros(STATE_SIZE - 14),
-        ]
+    hold = coulomb(c["driveline.hold_torque"], s.vehicle_speed - preset, c["driveline.hold_slip_speed"])
+    resist = coulomb(c["driveline.resistance_force"] * r, s.vehicle_speed, 0.1)
+    return (
+        t_cs / c["_j_cs"],
+        (torques.hub * c["driveline.final_drive"] - t12) / c["_j1"],
+        (t12 - t23) / c["driveline.wheel_inertia"],
+        (t23 - hold - resist) / c["_j3"],
     )
 
-    hand = (
-        link / (ratio * c["linkage.efficiency"])
+
+def hand_force(c, link, lever):
+    """Force the hand applies at the knob along x (N): the linkage force through the lever ratio and efficiency,
+    the outer detent, damping and friction."""
+    x_k, v_k = lever[0], lever[2]
+    return (
+        link / (c["linkage.ratio"] * c["linkage.efficiency"])
         - table(c["linkage.outer_detent_position"], c["linkage.outer_detent_force"], x_k)
         + c["linkage.outer_damping"] * v_k
         + coulomb(c["linkage.outer_friction"], v_k, 1.0e-2)
     )
+
+
+def signals(c, s: PlaneState, sync: Synchronizers, cone_torque, link, hand) -> dict[str, jax.Array]:
+    """The recorded and rendered signals (SIGNAL_NAMES), scalars; the synchronizer ones are side B's."""
+    travel = c["sync.engaged_travel"]
+    xi, present = sync.travel, sync.present
     half_in = c["sync.dog_travel"] + 0.5 * (travel - c["sync.dog_travel"])
     in_gear = (xi > half_in) & (present > 0.5)
-    engaged = jnp.where(in_gear[1], gears[1], jnp.where(in_gear[0], gears[0], 0.0))
+    engaged = jnp.where(in_gear[1], sync.gears[1], jnp.where(in_gear[0], sync.gears[0], 0.0))
     # The phase of the shift towards B; leaving gear A is phase 1 while the sleeve is still in its dog teeth.
-    phase_b = _phase(c, xi[1], -ring_ax[1], -dog_ax[1], slip[1], th_r[1], present[1])
+    phase_b = sync_phase(
+        c, xi[1], -sync.ring_axial[1], -sync.dog_axial[1], sync.slip[1], sync.ring_angle[1], present[1]
+    )
     shift_phase = jnp.where((xi[0] > c["sync.dog_travel"]) & (present[0] > 0.5), 1.0, phase_b)
-    signals = {
-        "sleeve_position_m": state[X_S],
-        "sleeve_velocity_m_s": state[V_S],
-        "countershaft_speed_rad_s": state[W_CS],
-        "gear_speed_rad_s": w_gear[1],
-        "other_gear_speed_rad_s": w_gear[0],
-        "hub_speed_rad_s": w_hub,
-        "slip_speed_rad_s": slip[1],
+    return {
+        "sleeve_position_m": s.sleeve_position,
+        "sleeve_velocity_m_s": s.sleeve_velocity,
+        "countershaft_speed_rad_s": s.countershaft_speed,
+        "gear_speed_rad_s": sync.gear_speed[1],
+        "other_gear_speed_rad_s": sync.gear_speed[0],
+        "hub_speed_rad_s": s.output_speed * c["driveline.final_drive"],
+        "slip_speed_rad_s": sync.slip[1],
         "cone_torque_Nm": cone_torque[1],
-        "ring_axial_force_N": -ring_ax[1] * present[1],
-        "dog_axial_force_N": -dog_ax[1] * present[1],
-        "presync_force_N": presync[1] * present[1],
+        "ring_axial_force_N": -sync.ring_axial[1] * present[1],
+        "dog_axial_force_N": -sync.dog_axial[1] * present[1],
+        "presync_force_N": sync.presync[1] * present[1],
         "linkage_force_N": link,
-        "ring_angle_rad": state[TH_RB],
-        "vehicle_speed_m_s": state[W_3] * r,
+        "ring_angle_rad": s.ring_angle_b,
+        "vehicle_speed_m_s": s.vehicle_speed * c["driveline.wheel_radius"],
         "engaged_gear": engaged,
         "phase": shift_phase,
         "hand_force_x_N": hand,
     }
-    return acc, hand, signals
 
 
-# Position rates as `NEXT * v[k + 1] + PREV * v[k - 1]` at every state index k (one elementwise expression, which
-# XLA fuses into one loop): d(position) = the velocity after it; d(q12) = w1 - w2, d(q23) = w2 - w3 at the twists.
-_NEXT = np.zeros(STATE_SIZE)
-_NEXT[[X_S, TH_RA, TH_RB, TH_CS, TH_1]] = 1.0
-_NEXT[[Q_12, Q_23]] = -1.0
-_PREV = np.zeros(STATE_SIZE)
-_PREV[[Q_12, Q_23]] = 1.0
-_RING_ANGLE = np.isin(np.arange(STATE_SIZE), (TH_RA, TH_RB))
-_RING_RATE = np.isin(np.arange(STATE_SIZE), (W_RA, W_RB))
+def accelerations(c, operating, s: PlaneState, lever) -> tuple[Accelerations, jax.Array, dict[str, jax.Array]]:
+    """The stages of one evaluation of the plane model, for a knob state `lever` (4,) = [x, y, vx, vy].
+
+    `c` is `prepare(params)`. Returns `(acc, hand_force_x (N), signals)`.
+    """
+    link = linkage(c, s, lever)
+    sync = synchronizers(c, s)
+    cone_torque = cone_friction(c, sync)
+    torques = sync_torques(c, sync, cone_torque)
+    f_sleeve = sleeve_force(c, s, link, torques.axial)
+    countershaft, output, wheel, vehicle = driveline(c, operating, s, sync, torques)
+    hand = hand_force(c, link, lever)
+    ring_acc = torques.ring / c["sync.ring_inertia"]
+    acc = Accelerations(f_sleeve / c["inner.mass"], ring_acc[0], ring_acc[1], countershaft, output, wheel, vehicle)
+    return acc, hand, signals(c, s, sync, cone_torque, link, hand)
 
 
-def _rates(v):
-    """Time derivatives of the positions and twists from the velocities in `v` (STATE_SIZE,), 0 at every other
-    index (the velocities themselves change by the accelerations)."""
-    return _NEXT * jnp.roll(v, -1) + _PREV * jnp.roll(v, 1)
-
-
-def integrate(state, acc, dt):
+def integrate(s: PlaneState, acc: Accelerations, dt) -> PlaneState:
     """Semi-implicit (symplectic) Euler: velocities first, then positions and twists with the new velocities."""
-    new = state + acc * dt
-    return new + _rates(new) * dt
+    v_s = s.sleeve_velocity + acc.sleeve * dt
+    w_ra = s.ring_rate_a + acc.ring_a * dt
+    w_rb = s.ring_rate_b + acc.ring_b * dt
+    w_cs = s.countershaft_speed + acc.countershaft * dt
+    w_1 = s.output_speed + acc.output * dt
+    w_2 = s.wheel_speed + acc.wheel * dt
+    w_3 = s.vehicle_speed + acc.vehicle * dt
+    return s._replace(
+        sleeve_position=s.sleeve_position + v_s * dt,
+        sleeve_velocity=v_s,
+        ring_angle_a=s.ring_angle_a + w_ra * dt,
+        ring_rate_a=w_ra,
+        ring_angle_b=s.ring_angle_b + w_rb * dt,
+        ring_rate_b=w_rb,
+        countershaft_angle=s.countershaft_angle + w_cs * dt,
+        countershaft_speed=w_cs,
+        output_angle=s.output_angle + w_1 * dt,
+        output_speed=w_1,
+        halfshaft_twist=s.halfshaft_twist + (w_1 - w_2) * dt,
+        wheel_speed=w_2,
+        tyre_twist=s.tyre_twist + (w_2 - w_3) * dt,
+        vehicle_speed=w_3,
+    )
+
+
+def ring_stops(c, s: PlaneState) -> PlaneState:
+    """Project the rings back onto their index stops after a step, zeroing outward speed (inelastic stop)."""
+    limit = c["sync.index_travel"]
+
+    def stop(angle, rate):
+        stopped = (jnp.abs(angle) > limit) & (rate * jnp.sign(angle) > 0.0)
+        return jnp.clip(angle, -limit, limit), jnp.where(stopped, 0.0, rate)
+
+    th_a, w_a = stop(s.ring_angle_a, s.ring_rate_a)
+    th_b, w_b = stop(s.ring_angle_b, s.ring_rate_b)
+    return s._replace(ring_angle_a=th_a, ring_rate_a=w_a, ring_angle_b=th_b, ring_rate_b=w_b)
 
 
 def state_derivative(p, operating, state, lever):
     """Time derivative of the whole state (continuous form of `integrate`), for linearisation. Shape (STATE_SIZE,)."""
-    acc, _, _ = derivatives(prepare(p), operating, state, lever)
-    return acc + _rates(state)
-
-
-def _ring_stops(c, state):
-    """Project the rings back onto their index stops after a step, zeroing outward speed (inelastic stop).
-
-    Elementwise over the whole state (the angle of a ring rate's ring sits just before it), so it fuses with the
-    integration into one loop.
-    """
-    limit = c["sync.index_travel"]
-    angle = jnp.roll(state, 1)  # at a ring rate's index: its ring's angle
-    stopped = _RING_RATE & (jnp.abs(angle) > limit) & (state * jnp.sign(angle) > 0.0)
-    clipped = jnp.where(_RING_ANGLE, jnp.clip(state, -limit, limit), state)
-    return jnp.where(stopped, 0.0, clipped)
+    s = PlaneState.from_flat(state)
+    acc, _, _ = accelerations(prepare(p), operating, s, lever)
+    zero = jnp.zeros(())
+    rates = PlaneState(
+        sleeve_position=s.sleeve_velocity,
+        sleeve_velocity=acc.sleeve,
+        ring_angle_a=s.ring_rate_a,
+        ring_rate_a=acc.ring_a,
+        ring_angle_b=s.ring_rate_b,
+        ring_rate_b=acc.ring_b,
+        countershaft_angle=s.countershaft_speed,
+        countershaft_speed=acc.countershaft,
+        output_angle=s.output_speed,
+        output_speed=acc.output,
+        halfshaft_twist=s.output_speed - s.wheel_speed,
+        wheel_speed=acc.wheel,
+        tyre_twist=s.wheel_speed - s.vehicle_speed,
+        vehicle_speed=acc.vehicle,
+        gear_a=zero,
+        gear_b=zero,
+        tooth_phases=jnp.zeros(N_GEARS),
+    )
+    return rates.to_flat()
 
 
 def step(c, gate, operating, state, lever, dt):
@@ -354,12 +332,13 @@ def step(c, gate, operating, state, lever, dt):
     Shapes: state (STATE_SIZE,), lever (4,) -> (state, hand (2,), signals).
     """
     del gate  # the select axis is added by the H-gate wrapper
-    acc, hand_x, signals = derivatives(c, operating, state, lever)
-    return _ring_stops(c, integrate(state, acc, dt)), jnp.stack([hand_x, 0.0]), signals
+    s = PlaneState.from_flat(state)
+    acc, hand_x, sig = accelerations(c, operating, s, lever)
+    return ring_stops(c, integrate(s, acc, dt)).to_flat(), jnp.stack([hand_x, 0.0]), sig
 
 
 def initial_state(p, operating, gear_a, gear_b, engaged_side, input_speed, vehicle_speed, phase_b):
-    """State at the start of a shift on a plane with gears (A at -x, B at +x).
+    """State (STATE_SIZE,) at the start of a shift on a plane with gears (A at -x, B at +x).
 
     `engaged_side` -1: in gear A (sleeve at the end stop, gear A's dog teeth centred on the sleeve teeth);
     0: neutral. `input_speed` (rad/s) when the clutch opens; `vehicle_speed` (m/s) sets the output side;
@@ -368,24 +347,28 @@ def initial_state(p, operating, gear_a, gear_b, engaged_side, input_speed, vehic
     """
     del operating
     w_wheel = vehicle_speed / p["driveline.wheel_radius"]
-    codes = jnp.arange(1.0, 8.0)
+    codes = jnp.arange(1.0, N_GEARS + 1.0)
     phases = phase_b + GOLDEN * (codes - gear_b)
     phases = phases - jnp.floor(phases)
     phases = jnp.where((codes == gear_a) & (engaged_side < 0.0), 0.0, phases)
-    state = jnp.zeros(STATE_SIZE)
-    state = state.at[X_S].set(engaged_side * p["sync.engaged_travel"])
-    state = state.at[W_CS].set(input_speed / p["gearbox.constant_mesh_ratio"])
-    state = state.at[W_1].set(w_wheel).at[W_2].set(w_wheel).at[W_3].set(w_wheel)
-    state = state.at[GEAR_A].set(gear_a).at[GEAR_B].set(gear_b)
-    return state.at[PHASES : PHASES + 7].set(phases)
-
-
-def hub_speed_at(p, vehicle_speed):
-    """Output shaft (hub) speed at a vehicle speed, rad/s."""
-    return vehicle_speed / p["driveline.wheel_radius"] * p["driveline.final_drive"]
-
-
-def cone_torque_per_newton(p, gear_code):
-    """Cone torque per axial newton of a gear's synchronizer, n mu R / sin(alpha), N m / N."""
-    gi = gear_index(jnp.asarray(gear_code))
-    return p["sync.cones"][gi] * p["sync.cone_mu"] * p["sync.cone_radius"] / jnp.sin(p["sync.cone_half_angle"])
+    zero = jnp.zeros(())
+    state = PlaneState(
+        sleeve_position=engaged_side * p["sync.engaged_travel"],
+        sleeve_velocity=zero,
+        ring_angle_a=zero,
+        ring_rate_a=zero,
+        ring_angle_b=zero,
+        ring_rate_b=zero,
+        countershaft_angle=zero,
+        countershaft_speed=input_speed / p["gearbox.constant_mesh_ratio"],
+        output_angle=zero,
+        output_speed=w_wheel,
+        halfshaft_twist=zero,
+        wheel_speed=w_wheel,
+        tyre_twist=zero,
+        vehicle_speed=w_wheel,
+        gear_a=jnp.asarray(gear_a, jnp.float64),
+        gear_b=jnp.asarray(gear_b, jnp.float64),
+        tooth_phases=phases,
+    )
+    return state.to_flat()

@@ -1,8 +1,8 @@
 """Eigenfrequencies of the linearised model and the largest stable fixed step.
 
-Seed 000 bounds the highest eigenfrequency of its real-time model at 250 Hz for a 1 kHz step, i.e.
+docs/references.md [1] bounds the highest eigenfrequency of its real-time model at 250 Hz for a 1 kHz step, i.e.
 `f_max * h <= 0.25`; semi-implicit Euler itself is stable for an undamped mode while `w h < 2`.
-Both are reported; the validator uses the seed's (more conservative) rule.
+Both are reported; the validator uses the paper's (more conservative) rule (docs/physics.md section 5).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 
-SEED_RULE = 0.25  # f_max * h, seed 000: 250 Hz at 1 ms
+SEED_RULE = 0.25  # f_max * h, docs/references.md [1]: 250 Hz at 1 ms
 
 
 @jax.jit
@@ -27,7 +27,7 @@ def jacobians(params, operating, states, levers):
 
 def eigen_report(derivative_fn, state, step_s: float) -> dict[str, float]:
     """Highest oscillation frequency (Hz), fastest mode (1/s), the largest stable steps, and whether `step_s` keeps
-    both the seed's bound on oscillation (`f h <= 0.25`) and explicit stability (`|lambda| h < 2`)."""
+    both the paper's bound on oscillation (`f h <= 0.25`) and explicit stability (`|lambda| h < 2`)."""
     eig = np.linalg.eigvals(np.asarray(jax.jacfwd(derivative_fn)(state)))
     f = float(np.max(np.abs(eig.imag))) / (2.0 * np.pi)
     rate = float(np.max(np.abs(eig)))

@@ -1,4 +1,4 @@
-"""Physics invariants of the physical model (reference/physics.md section 1), checked on the JAX model."""
+"""Physics invariants of the physical model (docs/physics.md section 1), checked on the JAX model."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from physics import physical as ph
 from physics.maneuvers import ForceManeuver, PositionManeuver
 from physics.simulate import sim_input, simulate
 from physics.stability import eigen_report
+from physics.synchronizer import SYNC_SLIP_THRESHOLD
 
 # Friction and drag off, vehicle held by the preset friction: the conditions of the analytic relations.
 IDEAL = {
@@ -45,7 +46,7 @@ def _constant_force_sync(profile, push):
     assert np.all(np.abs(press[held] / axial - 1.0) < 0.03), "axial force not constant while blocking"
     gear = trace.setup.gear_b
     j_r = p["gearbox.primary_inertia"] * p["gearbox.ratios"][gear - 1] ** 2
-    dw = abs(c["slip_speed_rad_s"][start]) - ph.SYNC_SLIP_THRESHOLD
+    dw = abs(c["slip_speed_rad_s"][start]) - SYNC_SLIP_THRESHOLD
     torque = p["sync.cones"][gear - 1] * p["sync.cone_mu"] * axial * p["sync.cone_radius"]
     analytic = j_r * dw * math.sin(p["sync.cone_half_angle"]) / torque
     return held.size * sim.dt, dw, analytic, trace.metrics["sync_impulse_Ns"]
@@ -72,7 +73,7 @@ def _blocks(profile, push):
     phase = trace.columns["phase"]
     passed = np.flatnonzero(phase >= 6)
     assert passed.size > 0
-    return abs(trace.columns["slip_speed_rad_s"][passed[0]]) < 2.0 * ph.SYNC_SLIP_THRESHOLD
+    return abs(trace.columns["slip_speed_rad_s"][passed[0]]) < 2.0 * SYNC_SLIP_THRESHOLD
 
 
 @pytest.mark.parametrize("angle_deg, blocks", [(57.5, True), (42.0, False)])
@@ -91,7 +92,7 @@ def test_blocking_does_not_depend_on_push_force(ideal, angle_deg, blocks):
         }
     )
     p = profile.parameters
-    # Locking safety T_c / T_i from geometry alone (reference/physics.md section 1).
+    # Locking safety T_c / T_i from geometry alone (docs/physics.md section 1).
     t_c = p["sync.cone_mu"] * p["sync.cone_radius"] / math.sin(p["sync.cone_half_angle"])
     tb, mu_b = math.tan(p["sync.chamfer_angle"]), p["sync.flank_mu"]
     t_i = p["sync.blocker_radius"] * (1 - mu_b * tb) / (tb + mu_b)
@@ -105,25 +106,35 @@ def test_synchronizers_of_a_plane_mirror_each_other(ideal):
     p, op = ph.prepare(sim.params), sim.operating
     rng = np.random.default_rng(3)
     for _ in range(20):
-        s = np.array(ph.initial_state(p, op, 1.0, 2.0, 0.0, 300.0, 7.0, 0.3))
-        s[ph.X_S] = rng.uniform(-0.0095, 0.0095)
-        s[ph.V_S] = rng.uniform(-0.1, 0.1)
-        s[ph.TH_RA], s[ph.TH_RB] = rng.uniform(-0.06, 0.06, 2)
-        s[ph.W_RA], s[ph.W_RB] = rng.uniform(-1, 1, 2)
-        s[ph.PHASES : ph.PHASES + 7] = rng.uniform(0, 1, 7)
-        s[ph.GEAR_A] = s[ph.GEAR_B] = 2.0  # the same gear on both sides: an exact mirror image
+        s = ph.PlaneState.from_flat(ph.initial_state(p, op, 1.0, 2.0, 0.0, 300.0, 7.0, 0.3))
+        ring_angles, ring_rates = rng.uniform(-0.06, 0.06, 2), rng.uniform(-1, 1, 2)
+        s = s._replace(
+            sleeve_position=jnp.asarray(rng.uniform(-0.0095, 0.0095)),
+            sleeve_velocity=jnp.asarray(rng.uniform(-0.1, 0.1)),
+            ring_angle_a=jnp.asarray(ring_angles[0]),
+            ring_angle_b=jnp.asarray(ring_angles[1]),
+            ring_rate_a=jnp.asarray(ring_rates[0]),
+            ring_rate_b=jnp.asarray(ring_rates[1]),
+            tooth_phases=jnp.asarray(rng.uniform(0, 1, 7)),
+            gear_a=jnp.asarray(2.0),  # the same gear on both sides: an exact mirror image
+            gear_b=jnp.asarray(2.0),
+        )
         lever = np.array([rng.uniform(-0.06, 0.06), 0.0, rng.uniform(-0.3, 0.3), 0.0])
-        m = s.copy()
-        m[ph.X_S], m[ph.V_S] = -s[ph.X_S], -s[ph.V_S]
-        m[[ph.TH_RA, ph.W_RA, ph.TH_RB, ph.W_RB]] = s[[ph.TH_RB, ph.W_RB, ph.TH_RA, ph.W_RA]]
+        m = s._replace(
+            sleeve_position=-s.sleeve_position,
+            sleeve_velocity=-s.sleeve_velocity,
+            ring_angle_a=s.ring_angle_b,
+            ring_rate_a=s.ring_rate_b,
+            ring_angle_b=s.ring_angle_a,
+            ring_rate_b=s.ring_rate_a,
+        )
         ml = lever * np.array([-1.0, 1.0, -1.0, 1.0])
-        acc, hand, _ = ph.derivatives(p, op, jnp.asarray(s), jnp.asarray(lever))
-        macc, mhand, _ = ph.derivatives(p, op, jnp.asarray(m), jnp.asarray(ml))
-        acc, macc = np.asarray(acc), np.asarray(macc)
+        acc, hand, _ = ph.accelerations(p, op, s, jnp.asarray(lever))
+        macc, mhand, _ = ph.accelerations(p, op, m, jnp.asarray(ml))
         # Detent and outer tables are symmetric by default; the mirrored state must give the mirrored forces.
-        np.testing.assert_allclose(macc[ph.V_S], -acc[ph.V_S], rtol=1e-9, atol=1e-6)
-        np.testing.assert_allclose(macc[ph.W_RA], acc[ph.W_RB], rtol=1e-9, atol=1e-6)
-        np.testing.assert_allclose(macc[ph.W_CS], acc[ph.W_CS], rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(float(macc.sleeve), -float(acc.sleeve), rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(float(macc.ring_a), float(acc.ring_b), rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(float(macc.countershaft), float(acc.countershaft), rtol=1e-9, atol=1e-6)
         np.testing.assert_allclose(float(mhand), -float(hand), rtol=1e-9, atol=1e-6)
 
 
@@ -169,7 +180,8 @@ def test_sleeve_on_linkage_mode_in_the_model(ideal):
     """At 5 mm sleeve travel only the linkage holds the sleeve: its mode is sqrt(k / m)."""
     sim = sim_input(ideal, "1-2")
     p, op = sim.params, sim.operating
-    s = ph.initial_state(p, op, 1.0, 2.0, 0.0, 300.0, 7.0, 0.3).at[ph.X_S].set(0.005)
+    start = ph.PlaneState.from_flat(ph.initial_state(p, op, 1.0, 2.0, 0.0, 300.0, 7.0, 0.3))
+    s = start._replace(sleeve_position=jnp.asarray(0.005)).to_flat()
     x_knob = (0.005 + 0.5 * p["linkage.backlash"] + 2e-4) * p["linkage.ratio"]
     jac = jax.jacfwd(lambda st: ph.state_derivative(p, op, st, jnp.array([x_knob, 0.0, 0.0, 0.0])))(s)
     freqs = np.abs(np.linalg.eigvals(np.asarray(jac)).imag) / (2 * math.pi)

@@ -133,7 +133,7 @@ def main() -> None:
     def rhs(t, y):
         s, xk, vk = y[:-2], y[-2], y[-1]
         lever = jnp.stack([xk, 0.0, vk, 0.0])
-        _, hand, _ = ph.derivatives(ph.prepare(p), op, s, lever)
+        _, hand, _ = ph.accelerations(ph.prepare(p), op, ph.PlaneState.from_flat(s), lever)
         ds = ph.state_derivative(p, op, s, lever)
         f = man.applied_force(t, xk, vk)
         return jnp.concatenate([ds, jnp.stack([vk, (f - hand) / m_outer])])
