@@ -56,6 +56,12 @@ class Case:
         return new
 
 
+def _with(state, **fields):
+    """A flat behavioural state with some fields set by name."""
+    named = B.BehaviouralState.from_flat(state)
+    return named._replace(**{k: jnp.asarray(v, jnp.float64) for k, v in fields.items()}).to_flat()
+
+
 def _unpack(pv, gv, ov):
     return BP.unpack(pv), GP.unpack(gv), OP.unpack(ov)
 
@@ -209,12 +215,12 @@ def test_early_release_clashes_and_grinds_until_the_speeds_converge():
     x = dog + 1e-3
     teeth = float(case.values("grind.teeth"))
     for q in (0.8, 0.9, 0.95):
-        base = B.init_state(p, g, o, 0).at[B.Q].set(q).at[B.ARMED].set(0.0)
-        f_peak = _static(case.p, case.g, case.o, base.at[B.GRIND_PHASE].set(0.25), jnp.array([x, 0.0, 0.0, 0.0]))[0][0]
-        f_zero = _static(case.p, case.g, case.o, base.at[B.GRIND_PHASE].set(0.0), jnp.array([x, 0.0, 0.0, 0.0]))[0][0]
+        base = _with(B.init_state(p, g, o, 0), sync_progress=q, armed=0.0)
+        f_peak = _static(case.p, case.g, case.o, _with(base, grind_phase=0.25), jnp.array([x, 0.0, 0.0, 0.0]))[0][0]
+        f_zero = _static(case.p, case.g, case.o, _with(base, grind_phase=0.0), jnp.array([x, 0.0, 0.0, 0.0]))[0][0]
         assert float(f_peak - f_zero) == pytest.approx(float(case.values("grind.force")) * (1.0 - q), rel=1e-6)
         new_state, _, sig1 = _step(case.p, case.g, case.o, base, jnp.array([x, 0.0, 0.0, 0.0]))
-        frequency = float(new_state[B.GRIND_PHASE]) / DT
+        frequency = float(B.BehaviouralState.from_flat(new_state).grind_phase) / DT
         assert frequency == pytest.approx(float(sig1["slip_speed"]) * teeth / (2 * np.pi), rel=1e-9)
 
 
@@ -232,9 +238,9 @@ def test_second_bump_varies_with_the_tooth_phase():
     )
     phases = np.linspace(0.0, 1.0, 21)
     us = np.linspace(centre - width, centre + width, 201)
-    synced = np.asarray(B.init_state(p, g, o, 0).at[B.Q].set(1.0).at[B.ARMED].set(0.0))
+    synced = np.asarray(_with(B.init_state(p, g, o, 0), sync_progress=1.0, armed=0.0))
     states = np.repeat(synced[None], len(phases) * len(us), axis=0)
-    states[:, B.TOOTH_PHASE] = np.repeat(phases, len(us))
+    states[:, B.BehaviouralState._fields.index("tooth_phase")] = np.repeat(phases, len(us))
     levers = np.zeros((len(phases) * len(us), 4))
     levers[:, 0] = np.tile(us, len(phases))
     states, levers = jnp.asarray(states), jnp.asarray(levers)
@@ -277,7 +283,7 @@ def test_engaged_gear_follows_the_knob():
 def test_blocking_wall_gives_its_local_stiffness():
     case = Case()
     p, g, o = _unpack(case.p, case.g, case.o)
-    state = B.init_state(p, g, o, 0).at[B.ARMED].set(0.0)
+    state = _with(B.init_state(p, g, o, 0), armed=0.0)
     x = float(case.values("sync.position")) + 1e-3
     k = np.asarray(_stiffness(case.p, case.g, case.o, state, jnp.array([x, 0.0, 0.0, 0.0])))
     assert k[0, 0] == pytest.approx(float(case.values("sync.wall_stiffness")), rel=0.02)
@@ -306,7 +312,7 @@ def test_force_travel_curve_alone_describes_the_shift():
         params={**{k: np.float64(v) for k, v in zero.items()}, "curve.force": curve, "sync.impulse": np.float64(0.5)}
     )
     p, g, o = _unpack(case.p, case.g, case.o)
-    synced = B.init_state(p, g, o, 0).at[B.Q].set(1.0)
+    synced = _with(B.init_state(p, g, o, 0), sync_progress=1.0)
     us = np.linspace(0.001, 0.054, 40)
     for s in (1.0, -1.0):
         levers = jnp.asarray(np.stack([s * us, 0 * us, 0 * us, 0 * us], axis=1))
@@ -334,7 +340,7 @@ def test_library_profiles_validate_and_render_finite_forces(library):
         for q, reach in ((0.0, "sync.position"), (1.0, "end_stop.position")):
             us = np.linspace(-1.0, 1.0, SWEEP) * float(case.values(reach))
             levers = jnp.asarray(np.stack([us, np.full_like(us, float(G.plane_y(g, home))), 0 * us, 0 * us], axis=1))
-            state = B.init_state(p, g, o, 0).at[B.Q].set(q).at[B.ARMED].set(0.0)
+            state = _with(B.init_state(p, g, o, 0), sync_progress=q, armed=0.0)
             f, _ = _sweep(case.p, case.g, case.o, jnp.repeat(state[None], SWEEP, axis=0), levers)
             assert np.abs(np.asarray(f)).max() < float(profile.limits["limits.max_force"]), name
         assert float(case.values("end_stop.position")) == pytest.approx(float(case.values("gate.shift_travel")))
