@@ -75,7 +75,7 @@ def workers_for(platform: str | None = None) -> int:
 @dataclass(frozen=True)
 class Lanes:
     """The inputs of a chunk of lanes (host arrays, leading axis the lane): parameters and operating values
-    (name -> (n, ...)) and set-up numbers (n, 9)."""
+    (name -> (n, ...)) and set-up numbers (n, SETUP_SIZE) (`physics.simulate.setup_arrays`)."""
 
     params: Mapping[str, np.ndarray]
     operating: Mapping[str, np.ndarray]
@@ -111,14 +111,14 @@ def broadcast_lanes(params: Mapping, operating: Mapping, setup: np.ndarray, n: i
 def lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
     """`physics.metrics` of a chunk: params and operating dicts and setups with a leading lane axis; each
     metric (n,)."""
-    from .simulate import run_shift_loop
+    from .simulate import SetupArrays, run_shift_loop
 
     model = model_kind(kind)
 
     def one(p, op, setup):
         man = maneuver
         if isinstance(man, RobotManeuver):  # the robot starts where this lane's knob rests
-            man = dataclasses.replace(man, start_m=model.knob_start(p, gate, setup))
+            man = dataclasses.replace(man, start_m=model.knob_start(p, gate, SetupArrays.from_flat(setup)))
         m, _, _ = run_shift_loop(kind, p, gate, op, setup, man, n_steps, dt, False, False, 1)
         return m
 

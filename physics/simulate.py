@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -122,21 +123,36 @@ def _check_gears_in_gate(text: str, field: str, gears: tuple[str, str], layout) 
             raise ProfileError([Problem(field, f"{text!r}: the gate has no gear {gear} (it has {have})")])
 
 
-def setup_arrays(setup: ShiftSetup):
-    return jnp.array(
-        [
-            setup.gear_a,
-            setup.gear_b,
-            setup.engaged_side,
-            setup.input_speed,
-            setup.vehicle_speed,
-            setup.plane_y,
-            setup.plane_y_old,
-            setup.side_old,
-            setup.side_new,
-        ],
-        jnp.float64,
-    )
+class SetupArrays(NamedTuple):
+    """The numbers of a `ShiftSetup` as float64 JAX scalars: what the model kinds read (`ModelKind.initial_state`,
+    `knob_start`, a step that `needs_setup`). Sides are -1 for a gear at -x, +1 at +x, 0 for neutral."""
+
+    gear_a: jax.Array  # gear code of the plane's side at -x (the old gear, or the partner of the target)
+    gear_b: jax.Array  # gear code at +x (the target)
+    engaged_side: jax.Array  # -1: the shift starts in gear A; 0: in neutral
+    input_speed: jax.Array  # rad/s when the clutch opens
+    vehicle_speed: jax.Array  # m/s
+    plane_y: jax.Array  # select position of the target's plane, m
+    plane_y_old: jax.Array  # select position of the old gear's plane, m
+    side_old: jax.Array  # side of the old gear in its plane
+    side_new: jax.Array  # side of the target in its plane
+
+    @classmethod
+    def from_flat(cls, flat: jax.Array) -> SetupArrays:
+        """The named numbers of a flat vector (SETUP_SIZE,)."""
+        return cls(*(flat[i] for i in range(len(cls._fields))))
+
+    def to_flat(self) -> jax.Array:
+        """The flat vector (SETUP_SIZE,) float64 that batches stack along a leading lane axis."""
+        return jnp.stack(self).astype(jnp.float64)
+
+
+SETUP_SIZE = len(SetupArrays._fields)
+
+
+def setup_arrays(setup: ShiftSetup) -> jax.Array:
+    """The set-up numbers of a shift as the flat vector (SETUP_SIZE,) float64 that `run_shift_loop` takes."""
+    return jnp.array([getattr(setup, name) for name in SetupArrays._fields], jnp.float64)
 
 
 # Scan unrolling of the simulation loop. XLA compiles the whole loop into one function (physics/jaxconfig.py), so
@@ -147,11 +163,16 @@ UNROLL = 1
 
 @partial(jax.jit, static_argnames=("kind", "n_steps", "record", "position", "unroll"))
 def run_shift_loop(kind, params, gate, operating, setup_arr, maneuver, n_steps, dt, record, position, unroll=UNROLL):
+    """One shift of `n_steps` model steps in `lax.scan`: `(metrics, rows, final state)`.
+
+    `setup_arr` is `setup_arrays(...)` (SETUP_SIZE,); `maneuver` a Force/RobotManeuver, or with `position` the
+    arrays of `position_arrays`; with `record`, `rows` is `(columns (n_steps, 4 + signals), states (n_steps, S))`.
+    """
     model: ModelKind = model_kind(kind)
-    state0 = model.initial_state(params, gate, operating, setup_arr)
+    setup = SetupArrays.from_flat(setup_arr)
+    state0 = model.initial_state(params, gate, operating, setup)
     prepared = model.prepare(params)
-    knob0 = model.knob_start(params, gate, setup_arr)
-    plane_y = setup_arr[5]
+    knob0 = model.knob_start(params, gate, setup)
     m_outer = model.outer_mass(params)
     acc0 = metrics_mod.init(knob0)
 
@@ -160,8 +181,8 @@ def run_shift_loop(kind, params, gate, operating, setup_arr, maneuver, n_steps, 
         t = i * dt
         if position:
             xk, vk, ak = maneuver[0][i], maneuver[1][i], maneuver[2][i]
-        lever = jnp.stack([xk, plane_y, vk, 0.0])
-        extra = (setup_arr,) if model.needs_setup else ()
+        lever = jnp.stack([xk, setup.plane_y, vk, 0.0])
+        extra = (setup,) if model.needs_setup else ()
         state_next, hand, sig = model.step(prepared, gate, operating, state, lever, dt, *extra)
         mech = hand[0]
         if position:
@@ -202,7 +223,7 @@ class Trace:
 def default_maneuver(sim: SimInput, kind: str = "robot", push_force_N: float = 80.0):
     """The manoeuvre of a kind with defaults matched to the profile's travel."""
     model = model_kind(sim.kind)
-    start = float(model.knob_start(sim.params, sim.gate, setup_arrays(sim.setup)))
+    start = float(model.knob_start(sim.params, sim.gate, SetupArrays.from_flat(setup_arrays(sim.setup))))
     end = float(model.knob_end(sim.params, sim.gate))
     if kind == "robot":
         return RobotManeuver(start_m=start, target_m=end + 0.02)

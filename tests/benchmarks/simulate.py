@@ -52,7 +52,15 @@ def main() -> None:
 
     from physics import batch as engine
     from physics import physical as ph
-    from physics.simulate import default_maneuver, phase_grid, run_shift_loop, setup_arrays, sim_input, simulate_phases
+    from physics.simulate import (
+        SetupArrays,
+        default_maneuver,
+        phase_grid,
+        run_shift_loop,
+        setup_arrays,
+        sim_input,
+        simulate_phases,
+    )
     from profiles import resolve_profile
 
     profile = resolve_profile(args.profile)
@@ -125,10 +133,20 @@ def main() -> None:
     # scipy: the same right-hand side (model plus knob driven by the robot through its spring).
     p, op = sim.params, sim.operating
     m_outer = float(p["linkage.outer_mass"])
+    named = SetupArrays.from_flat(setup)
     state0 = np.asarray(
-        ph.initial_state(p, op, *[float(v) for v in np.asarray(setup)[:5]], float(op["operating.tooth_phase"]))
+        ph.initial_state(
+            p,
+            op,
+            named.gear_a,
+            named.gear_b,
+            named.engaged_side,
+            named.input_speed,
+            named.vehicle_speed,
+            op["operating.tooth_phase"],
+        )
     )
-    knob0 = float(setup[2] * p["sync.engaged_travel"] * p["linkage.ratio"])
+    knob0 = float(named.engaged_side * p["sync.engaged_travel"] * p["linkage.ratio"])
 
     def rhs(t, y):
         s, xk, vk = y[:-2], y[-2], y[-1]
