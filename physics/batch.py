@@ -16,14 +16,13 @@ Monte Carlo and sweeps (`author.fit.studies`), and the chunks a Ray cluster runs
   thread; the chunk is small enough that its working set stays in the core's caches). GPU (or several local
   devices): one worker per device, chunks of `GPU_CHUNK` lanes, placed on its device.
 
-Measured on the 2-core development machine (`tests/benchmarks/simulate.py`, CPU time per lane-step of the
-1 s fwd-midsize 1-2 shift): the vmapped loop costs least per lane at 64 to 128 lanes a chunk and
-40-50 % more at 1000 lanes, where its working set leaves the caches.
+On a CPU the vmapped loop costs least per lane at 64 to 128 lanes a chunk, while its working set stays in the
+core's caches (docs/performance.md, Physics).
 
 Numbers: a lane's metrics equal the unbatched `physics.simulate.simulate` within 1e-9 (relative) on a
 trajectory that is not chaotic; on one that is (fwd-midsize's lightly damped blocker ring chatters), the
 vectorised and the scalar code round differently in the last bit and the difference grows along the shift
-(measured: up to 1 % on `second_load_N`), as between any two builds of the same model.
+(up to 1 % on `second_load_N`), as between any two builds of the same model.
 """
 
 from __future__ import annotations
@@ -45,7 +44,7 @@ from .maneuvers import RobotManeuver
 from .models import model_kind
 
 LANE_MULTIPLE = 8  # AVX-512 holds 8 float64: a chunk of whole vectors runs every lane on the vector path
-CPU_CHUNK = 64  # lanes per chunk on a CPU core (least cost per lane-step measured at 64-128)
+CPU_CHUNK = 64  # lanes per chunk on a CPU core (the least cost per lane-step lies at 64-128)
 GPU_CHUNK = 16384  # lanes per chunk on a GPU (fills an H100-class device; memory per lane is ~10 kB)
 
 

@@ -4,7 +4,7 @@
 - `ForceManeuver`: a knob force ramped up in `ramp_s` and held; the knob (outer mass) moves under it. Like a
   hand (or a throttled shift cylinder) the push fades with knob speed, to zero at `free_speed_m_s`, so the
   knob does not slam through neutral; whenever the knob is held (blocking) the force is the full push.
-- `RobotManeuver`: the open-loop robot driver of shift-quality testing (seed 001): an actuator with a
+- `RobotManeuver`: the open-loop robot driver of shift-quality testing (docs/references.md [2]): an actuator with a
   trapezoidal velocity profile pushes the knob through a spring-damper; spring rate and speed set the
   force level.
 
@@ -46,7 +46,7 @@ class ForceManeuver:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class RobotManeuver:
-    """Velocity-profile actuator pushing the knob through a spring-damper (seed 001's open-loop robot).
+    """Velocity-profile actuator pushing the knob through a spring-damper (docs/references.md [2]: the open-loop robot).
 
     The actuator starts at the knob's start position, accelerates at `accel_m_s2` to `speed_m_s`, and stops
     at `target_m` (the gear position plus an over-travel that preloads the spring).

@@ -1,7 +1,7 @@
 """Shift-quality metrics, accumulated online during a simulation (no trace needs to be stored).
 
 Definitions (knob force F is the force the hand applies at the knob, positive towards the target gear;
-phases as in reference/physics.md section 2, from the model's `phase` signal):
+phases as in docs/physics.md section 2, from the model's `phase` signal):
 
 - `peak_sync_force_N`: largest F during blocking (phase 4).
 - `sync_time_s`: time spent blocking (phase 4): chamfer contact loaded while the slip exceeds the

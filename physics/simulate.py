@@ -152,12 +152,11 @@ SETUP_SIZE = len(SetupArrays._fields)
 
 def setup_arrays(setup: ShiftSetup) -> jax.Array:
     """The set-up numbers of a shift as the flat vector (SETUP_SIZE,) float64 that `run_shift_loop` takes."""
-    return jnp.array([getattr(setup, name) for name in SetupArrays._fields], jnp.float64)
+    return SetupArrays(*(getattr(setup, name) for name in SetupArrays._fields)).to_flat()
 
 
 # Scan unrolling of the simulation loop. XLA compiles the whole loop into one function (physics/jaxconfig.py), so
-# unrolling saves no per-step dispatch; it only lengthens the body: measured 0.35 us a step unrolled once, 0.6 us
-# unrolled 8 times (tests/benchmarks/simulate.py), and compiling takes a quarter of the time.
+# unrolling saves no per-step dispatch and only lengthens the body (docs/performance.md, Physics).
 UNROLL = 1
 
 
@@ -292,5 +291,5 @@ def simulate_phases(sim: SimInput, maneuver, phases: np.ndarray, duration_s: flo
 
 
 def phase_grid(n: int) -> np.ndarray:
-    """n tooth phases spread evenly over one pitch (seed 001 uses 15)."""
+    """n tooth phases spread evenly over one pitch (docs/references.md [2] uses 15)."""
     return (np.arange(n) + 0.5) / n
