@@ -63,9 +63,16 @@ from .gears import GOLDEN
 Values = Mapping[str, jnp.ndarray]
 TWO_PI = 2.0 * np.pi
 SIGNAL_NAMES = (
-    "engaged_gear", "target_gear", "plane", "phase", "slip_speed", "sync_progress", "blocking_force", "tooth_phase",
+    "engaged_gear",
+    "target_gear",
+    "plane",
+    "phase",
+    "slip_speed",
+    "sync_progress",
+    "blocking_force",
+    "tooth_phase",
     "second_bump_size",
-)  # fmt: skip
+)
 
 
 class BehaviouralState(NamedTuple):
