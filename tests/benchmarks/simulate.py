@@ -36,38 +36,16 @@ class _Budget(Exception):
     pass
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--profile", default="fwd-midsize")
-    ap.add_argument("--shift", default="1-2")
-    ap.add_argument("--batch", type=int, default=1000)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds of engine and baseline")
-    ap.add_argument("--scaling", default="1,16,256,4096", help="batch sizes of the scaling table")
-    ap.add_argument("--no-scipy", action="store_true", help="skip the scipy comparison")
-    ap.add_argument("--scipy-budget", type=float, default=120.0, help="seconds before the scipy run is stopped")
-    args = ap.parse_args()
+def _timed(fn, *a):
+    """`(result, wall s, CPU s of the process)` of one call."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    out = fn(*a)
+    return out, time.perf_counter() - t0, time.process_time() - c0
 
-    from scipy.integrate import solve_ivp
 
-    from physics import batch as engine
-    from physics import physical as ph
-    from physics.simulate import (
-        SetupArrays,
-        default_maneuver,
-        phase_grid,
-        run_shift_loop,
-        setup_arrays,
-        sim_input,
-        simulate_phases,
-    )
-    from profiles import resolve_profile
-
-    profile = resolve_profile(args.profile)
-    sim = sim_input(profile, args.shift)
-    man = default_maneuver(sim, "robot")
-    setup = setup_arrays(sim.setup)
-    n_steps = int(round(1.0 / sim.dt))
+def _single_shift(sim, man, setup, n_steps: int, repeats: int):
+    """Best wall time of one unrecorded shift, and its metrics."""
+    from physics.simulate import run_shift_loop
 
     def one():
         out = run_shift_loop("physical", sim.params, sim.gate, sim.operating, setup, man, n_steps, sim.dt, False, False)
@@ -75,11 +53,16 @@ def main() -> None:
 
     one()
     times = []
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         metrics, _, _ = one()
         times.append(time.perf_counter() - t0)
-    single = min(times)
+    return min(times), metrics
+
+
+def _batch(sim, man, setup, n_steps: int, size: int, rounds: int) -> dict:
+    """The batch engine against one vmap on one thread, alternating: best wall and CPU times, equal metrics."""
+    from physics.simulate import phase_grid, run_shift_loop, simulate_phases
 
     @partial(jax.jit, static_argnames=("n_steps",))
     def baseline(params, gate, operating, setup_arr, maneuver, phases, n_steps, dt):
@@ -96,41 +79,41 @@ def main() -> None:
         m = baseline(sim.params, sim.gate, sim.operating, setup, man, jnp.asarray(phases), n_steps, sim.dt)
         return {k: np.asarray(v) for k, v in jax.block_until_ready(m).items()}
 
-    def timed(fn, *a):
-        c0, t0 = time.process_time(), time.perf_counter()
-        out = fn(*a)
-        return out, time.perf_counter() - t0, time.process_time() - c0
-
-    phases = phase_grid(args.batch)
+    phases = phase_grid(size)
     m_engine = simulate_phases(sim, man, phases, 1.0)  # compile
     m_base = run_baseline(phases)
     best_engine, best_base, best_cpu = math.inf, math.inf, math.inf
-    for _ in range(args.rounds):
-        m_engine, wall, cpu = timed(simulate_phases, sim, man, phases, 1.0)
+    for _ in range(rounds):
+        m_engine, wall, cpu = _timed(simulate_phases, sim, man, phases, 1.0)
         if wall < best_engine:
             best_engine, best_cpu = wall, cpu
-        m_base, wall, _ = timed(run_baseline, phases)
+        m_base, wall, _ = _timed(run_baseline, phases)
         best_base = min(best_base, wall)
-    lane_steps = args.batch * n_steps
     equal = all(np.array_equal(m_engine[k], m_base[k], equal_nan=True) for k in m_engine)
+    return {"engine_s": best_engine, "engine_cpu_s": best_cpu, "baseline_s": best_base, "equal": equal}
 
-    scaling = []
-    for size in [int(v) for v in args.scaling.split(",") if v]:
+
+def _scaling(sim, man, n_steps: int, sizes: list[int]) -> list[dict]:
+    """Shifts per second and wall ns per lane-step of the engine at each batch size."""
+    from physics.simulate import phase_grid, simulate_phases
+
+    rows = []
+    for size in sizes:
         grid = phase_grid(size)
         simulate_phases(sim, man, grid, 1.0)
-        walls = [timed(simulate_phases, sim, man, grid, 1.0)[1] for _ in range(2 if size <= 256 else 1)]
-        wall = min(walls)
-        scaling.append({"batch": size, "shifts_per_s": size / wall, "lane_step_ns": wall / (size * n_steps) * 1e9})
-    dev = jax.local_devices()[0]
-    device = {
-        "platform": dev.platform,
-        "kind": dev.device_kind,
-        "count": len(jax.local_devices()),
-        "workers": engine.workers_for(),
-        "chunk": engine.chunk_for(args.batch),
-    }
+        wall = min(_timed(simulate_phases, sim, man, grid, 1.0)[1] for _ in range(2 if size <= 256 else 1))
+        rows.append({"batch": size, "shifts_per_s": size / wall, "lane_step_ns": wall / (size * n_steps) * 1e9})
+    return rows
 
-    # scipy: the same right-hand side (model plus knob driven by the robot through its spring).
+
+def _scipy_shift(sim, man, setup, budget_s: float, skip: bool) -> dict:
+    """The same shift by scipy's BDF on the same right-hand side (model plus knob driven by the robot through its
+    spring), stopped after `budget_s` and extrapolated from the simulated time reached."""
+    from scipy.integrate import solve_ivp
+
+    from physics import physical as ph
+    from physics.simulate import SetupArrays
+
     p, op = sim.params, sim.operating
     m_outer = float(p["linkage.outer_mass"])
     named = SetupArrays.from_flat(setup)
@@ -162,10 +145,10 @@ def main() -> None:
     rhs_jit(0.0, y0).block_until_ready()
     jac_jit(0.0, y0).block_until_ready()
     reached = [0.0]
-    deadline = [0.0]
+    deadline = time.perf_counter() + budget_s
 
     def f(t, y):
-        if time.perf_counter() > deadline[0]:
+        if time.perf_counter() > deadline:
             raise _Budget
         reached[0] = max(reached[0], t)
         return np.asarray(rhs_jit(t, y))
@@ -173,10 +156,9 @@ def main() -> None:
     def jac(t, y):
         return np.asarray(jac_jit(t, y))
 
-    deadline[0] = time.perf_counter() + args.scipy_budget
     t0 = time.perf_counter()
     nfev, fraction, scipy_s = None, 0.0, math.nan
-    if not args.no_scipy:
+    if not skip:
         try:
             sol = solve_ivp(f, (0.0, 1.0), y0, method="BDF", jac=jac, rtol=1e-6, atol=1e-9)
             fraction = 1.0
@@ -184,6 +166,43 @@ def main() -> None:
         except _Budget:
             fraction = reached[0] / 1.0
         scipy_s = (time.perf_counter() - t0) / max(fraction, 1e-9)
+    return {"scipy_shift_s": scipy_s, "scipy_completed_fraction": fraction, "scipy_nfev": nfev}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--profile", default="fwd-midsize")
+    ap.add_argument("--shift", default="1-2")
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds of engine and baseline")
+    ap.add_argument("--scaling", default="1,16,256,4096", help="batch sizes of the scaling table")
+    ap.add_argument("--no-scipy", action="store_true", help="skip the scipy comparison")
+    ap.add_argument("--scipy-budget", type=float, default=120.0, help="seconds before the scipy run is stopped")
+    args = ap.parse_args()
+
+    from physics import batch as engine
+    from physics.simulate import default_maneuver, setup_arrays, sim_input
+    from profiles import resolve_profile
+
+    sim = sim_input(resolve_profile(args.profile), args.shift)
+    man = default_maneuver(sim, "robot")
+    setup = setup_arrays(sim.setup)
+    n_steps = int(round(1.0 / sim.dt))
+
+    single, metrics = _single_shift(sim, man, setup, n_steps, args.repeats)
+    batch = _batch(sim, man, setup, n_steps, args.batch, args.rounds)
+    lane_steps = args.batch * n_steps
+    scaling = _scaling(sim, man, n_steps, [int(v) for v in args.scaling.split(",") if v])
+    dev = jax.local_devices()[0]
+    device = {
+        "platform": dev.platform,
+        "kind": dev.device_kind,
+        "count": len(jax.local_devices()),
+        "workers": engine.workers_for(),
+        "chunk": engine.chunk_for(args.batch),
+    }
+    scipy = _scipy_shift(sim, man, setup, args.scipy_budget, args.no_scipy)
 
     print(
         json.dumps(
@@ -194,21 +213,19 @@ def main() -> None:
                 "single_shift_s": single,
                 "realtime_factor": 1.0 / single,
                 "batch_size": args.batch,
-                "batch_s": best_engine,
-                "batch_shifts_per_s": args.batch / best_engine,
-                "batch_baseline_shifts_per_s": args.batch / best_base,
-                "batch_speedup": best_base / best_engine,
-                "batch_equal_baseline": equal,
-                "lane_step_ns": best_engine / lane_steps * 1e9,
-                "lane_step_cpu_ns": best_cpu / lane_steps * 1e9,
-                "baseline_lane_step_ns": best_base / lane_steps * 1e9,
+                "batch_s": batch["engine_s"],
+                "batch_shifts_per_s": args.batch / batch["engine_s"],
+                "batch_baseline_shifts_per_s": args.batch / batch["baseline_s"],
+                "batch_speedup": batch["baseline_s"] / batch["engine_s"],
+                "batch_equal_baseline": batch["equal"],
+                "lane_step_ns": batch["engine_s"] / lane_steps * 1e9,
+                "lane_step_cpu_ns": batch["engine_cpu_s"] / lane_steps * 1e9,
+                "baseline_lane_step_ns": batch["baseline_s"] / lane_steps * 1e9,
                 "scaling": scaling,
                 "device": device,
-                "shifts_per_s_by_device_kind": {device["kind"]: args.batch / best_engine},
-                "scipy_shift_s": scipy_s,
-                "scipy_completed_fraction": fraction,
-                "scipy_nfev": nfev,
-                "scipy_ratio": scipy_s / single,
+                "shifts_per_s_by_device_kind": {device["kind"]: args.batch / batch["engine_s"]},
+                **scipy,
+                "scipy_ratio": scipy["scipy_shift_s"] / single,
                 "sync_time_s": float(metrics["sync_time_s"]),
             }
         )
