@@ -16,14 +16,13 @@ Monte Carlo and sweeps (`author.fit.studies`), and the chunks a Ray cluster runs
   thread; the chunk is small enough that its working set stays in the core's caches). GPU (or several local
   devices): one worker per device, chunks of `GPU_CHUNK` lanes, placed on its device.
 
-Measured on the 2-core development machine (`tests/benchmarks/simulate.py`, CPU time per lane-step of the
-1 s fwd-midsize 1-2 shift): the vmapped loop costs least per lane at 64 to 128 lanes a chunk and
-40-50 % more at 1000 lanes, where its working set leaves the caches.
+On a CPU the vmapped loop costs least per lane at 64 to 128 lanes a chunk, while its working set stays in the
+core's caches (docs/performance.md, Physics).
 
 Numbers: a lane's metrics equal the unbatched `physics.simulate.simulate` within 1e-9 (relative) on a
 trajectory that is not chaotic; on one that is (fwd-midsize's lightly damped blocker ring chatters), the
 vectorised and the scalar code round differently in the last bit and the difference grows along the shift
-(measured: up to 1 % on `second_load_N`), as between any two builds of the same model.
+(up to 1 % on `second_load_N`), as between any two builds of the same model.
 """
 
 from __future__ import annotations
@@ -45,7 +44,7 @@ from .maneuvers import RobotManeuver
 from .registry import model_kind
 
 LANE_MULTIPLE = 8  # AVX-512 holds 8 float64: a chunk of whole vectors runs every lane on the vector path
-CPU_CHUNK = 64  # lanes per chunk on a CPU core (least cost per lane-step measured at 64-128)
+CPU_CHUNK = 64  # lanes per chunk on a CPU core (the least cost per lane-step lies at 64-128)
 GPU_CHUNK = 16384  # lanes per chunk on a GPU (fills an H100-class device; memory per lane is ~10 kB)
 
 
@@ -75,7 +74,7 @@ def workers_for(platform: str | None = None) -> int:
 @dataclass(frozen=True)
 class Lanes:
     """The inputs of a chunk of lanes (host arrays, leading axis the lane): parameters and operating values
-    (name -> (n, ...)) and set-up numbers (n, 9)."""
+    (name -> (n, ...)) and set-up numbers (n, SETUP_SIZE) (`physics.simulate.setup_arrays`)."""
 
     params: Mapping[str, np.ndarray]
     operating: Mapping[str, np.ndarray]
@@ -111,14 +110,14 @@ def broadcast_lanes(params: Mapping, operating: Mapping, setup: np.ndarray, n: i
 def lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
     """`physics.metrics` of a chunk: params and operating dicts and setups with a leading lane axis; each
     metric (n,)."""
-    from .simulate import run_shift_loop
+    from .simulate import SetupArrays, run_shift_loop
 
     model = model_kind(kind)
 
     def one(p, op, setup):
         man = maneuver
         if isinstance(man, RobotManeuver):  # the robot starts where this lane's knob rests
-            man = dataclasses.replace(man, start_m=model.knob_start(p, gate, setup))
+            man = dataclasses.replace(man, start_m=model.knob_start(p, gate, SetupArrays.from_flat(setup)))
         m, _, _ = run_shift_loop(kind, p, gate, op, setup, man, n_steps, dt, False, False, 1)
         return m
 

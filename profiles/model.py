@@ -40,6 +40,7 @@ from physics import (
     ParamSet,
 )
 from physics.errors import FileError, Problem, ProfileError, suggest_names
+from physics.gears import parse_shift
 from profiles.files import read_regular_file
 
 SCHEMA_VERSION = 1
@@ -123,18 +124,6 @@ def section_of(kind: str, name: str) -> str | None:
 def _suggest_any(kind: str, name: str) -> str:
     names = [*MODEL_PARAMS[kind].names, *(n for pset in SECTION_SETS.values() for n in pset.names), *_OPERATING_TEXT]
     return suggest_names(name, names)
-
-
-def parse_shift(text: str, field_name: str = "operating.shift") -> tuple[str, str]:
-    """`"1-2"` to `("1", "2")`; the gears are from GEAR_NAMES and differ; the target is not N."""
-    parts = text.split("-") if isinstance(text, str) else []
-    if len(parts) != 2 or parts[0] not in GEAR_NAMES or parts[1] not in GEAR_NAMES or parts[0] == parts[1]:
-        raise ProfileError(
-            [Problem(field_name, f"{text!r} is not a shift like 1-2, 4-5 or N-2 (gears {' '.join(GEAR_NAMES)})")]
-        )
-    if parts[1] == "N":
-        raise ProfileError([Problem(field_name, f"{text!r} ends in neutral; a shift ends in a gear")])
-    return parts[0], parts[1]
 
 
 def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:

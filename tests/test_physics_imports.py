@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 PHYSICS = Path(__file__).resolve().parents[1] / "physics"
 UPPER = ("profiles", "author", "runtime")
 
@@ -69,9 +67,6 @@ def test_physics_has_no_import_circles():
         visit(name, ())
 
 
-@pytest.mark.xfail(
-    strict=True, reason="physics.simulate takes parse_shift from profiles until the step branch moves it"
-)
 def test_physics_imports_nothing_above_it():
     upward = {
         name: sorted(d for d in deps if d.split(".")[0] in UPPER) for name, deps in _graph(top_level=False).items()
