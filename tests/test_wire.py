@@ -1,4 +1,4 @@
-"""The Zenoh contract (profiles/wire.py) without a network: keys, replies, payload parsing, status,
+"""The Zenoh contract (profiles/wire/) without a network: keys, replies, payload parsing, status,
 telemetry encoding, and the configuration helper."""
 
 from __future__ import annotations
