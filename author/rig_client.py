@@ -26,8 +26,7 @@ from zenoh import ext
 from physics.errors import NoRigError, Problem, ProfileError, UserError
 from physics.params import check_value
 from physics.registry import MODEL_PARAMS
-from profiles import GEAR_NAMES, Profile, parse_shift, section_of, wire
-from profiles.model import SECTION_SETS
+from profiles import GEAR_NAMES, SECTION_SETS, Profile, parse_shift, section_of, wire
 
 Reply = wire.Ack | wire.Rejection
 RECORD_SUFFIXES = (".mf4", ".csv")

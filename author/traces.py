@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from physics.errors import FileError, TraceError
-from profiles.files import check_regular_file, read_regular_file
+from profiles import check_regular_file, read_regular_file
 
 REQUIRED = ("time_s", "knob_position_m")
 MAX_TRACE_BYTES = 256 * 1024 * 1024

@@ -27,7 +27,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from profiles.stability import validate
+    from profiles import validate
 
     profile = resolve_profile(args.profile)
     validate(profile)  # as `shiftfeel validate`, stability included: exit 2 before anything is sent

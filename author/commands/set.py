@@ -13,8 +13,7 @@ import argparse
 from author.rig_client import add_client_arguments, check_updates, client_from_args, report_lines
 from author.setargs import parse_assignments
 from physics.errors import ProfileError, UserError
-from profiles import wire
-from profiles.stability import validate
+from profiles import validate, wire
 
 
 def check_against_active(client, rig: str, updates: dict[str, object], timeout_s: float) -> None:

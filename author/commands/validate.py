@@ -12,8 +12,7 @@ def add_parser(sub, name: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from physics.errors import ProfileError
-    from profiles import resolve_profile
-    from profiles.stability import check_stability
+    from profiles import check_stability, resolve_profile
 
     status = 0
     for ref in args.profile:

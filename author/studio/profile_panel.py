@@ -9,8 +9,7 @@ from typing import TYPE_CHECKING
 import viser
 
 from physics.errors import ProfileError
-from profiles import Profile, library_names, parse_profile, resolve_profile
-from profiles.model import MAX_PROFILE_BYTES
+from profiles import MAX_PROFILE_BYTES, Profile, library_names, parse_profile, resolve_profile
 
 from .plots import table_html
 
