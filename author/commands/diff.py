@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         json.dump(result, sys.stdout)
         print()
         return 0
-    from author.commands.simulate import DISPLAY, format_value
+    from author.display import DISPLAY, format_value
 
     print(f"{'parameter':<34} {a.id:>22} {b.id:>22}")
     for r in result["parameters"]:

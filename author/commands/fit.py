@@ -110,7 +110,7 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError(f"--huber {args.huber}: the threshold must be a positive force in N")
     if not args.max_step > 0:
         raise UserError(f"--max-step {args.max_step}: must be a positive number")
-    from author.commands.simulate import push_force_arg
+    from author.maneuver_spec import push_force_arg
 
     args.push_force = push_force_arg(args.maneuver, args.push_force)
 

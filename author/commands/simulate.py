@@ -4,17 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
+from author.display import format_metrics
+from author.maneuver_spec import DEFAULT_PUSH_FORCE_N, MANEUVER_HELP, build_maneuver, push_force_arg
 from physics.errors import UsageError
 
-MANEUVER_HELP = (
-    "robot (a shift robot pushing the knob through a spring along a velocity profile, default), "
-    "force (a knob force ramped up in 20 ms and held), or position:FILE.csv (a recorded knob trace: "
-    "time_s, knob_position_m)"
-)
-DEFAULT_PUSH_FORCE_N = 80.0
 PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".tif", ".tiff", ".webp", ".eps")
 
 
@@ -32,37 +27,6 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--out", metavar="trace.csv", help="write the trace, one row per model step")
     p.add_argument("--plot", metavar="fig.png", help="write the figure (speeds, force, sleeve, force over travel)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def push_force_arg(maneuver: str | None, push_force: float | None) -> float:
-    """The knob force of `--maneuver force` (N): `push_force`, or the default when not given. `--push-force`
-    with another manoeuvre is a usage error (the robot pushes through its spring, a trace replays positions)."""
-    if push_force is None:
-        return DEFAULT_PUSH_FORCE_N
-    if maneuver != "force":
-        raise UsageError(
-            f"--push-force applies to --maneuver force only (the manoeuvre here is {maneuver or 'the default'})"
-        )
-    if not (push_force > 0 and math.isfinite(push_force)):
-        raise UsageError(f"--push-force {push_force:g}: must be a positive number of newtons")
-    return float(push_force)
-
-
-def build_maneuver(sim, spec: str, push_force: float):
-    """The manoeuvre named on the command line, with defaults matched to the profile."""
-    from physics.maneuvers import PositionManeuver
-    from physics.simulate import default_maneuver
-
-    if spec in ("robot", "force"):
-        if not (push_force > 0 and math.isfinite(push_force)):
-            raise UsageError(f"--push-force {push_force:g}: must be a positive number of newtons")
-        return default_maneuver(sim, spec, push_force)
-    if spec.startswith("position:"):
-        from author.traces import read_csv_trace
-
-        cols = read_csv_trace(spec.removeprefix("position:"))
-        return PositionManeuver.from_samples(cols["time_s"] - cols["time_s"][0], cols["knob_position_m"], sim.dt)
-    raise UsageError(f"--maneuver {spec!r}: expected {MANEUVER_HELP}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -116,40 +80,3 @@ def _write(write, path, option: str) -> None:
         write()
     except OSError as e:
         raise write_error(path, option, e) from None
-
-
-DISPLAY = {
-    "peak_sync_force_N": ("peak sync force", "N", 1.0),
-    "sync_time_s": ("sync time", "ms", 1e3),
-    "sync_impulse_Ns": ("sync impulse", "N s", 1.0),
-    "second_load_N": ("second load", "N", 1.0),
-    "second_load_ratio": ("second load / sync peak", "", 1.0),
-    "engage_peak_N": ("engagement peak force", "N", 1.0),
-    "nibble_count": ("nibbles", "", 1.0),
-    "clash": ("clash", "", 1.0),
-    "clash_slip_rad_s": ("slip at engagement", "rpm", 60 / 6.283185307179586),
-    "shift_time_s": ("shift time", "ms", 1e3),
-    "knob_travel_m": ("knob travel", "mm", 1e3),
-    "detent_out_peak_N": ("out-of-gear detent peak", "N", 1.0),
-    "release_dip_N": ("release dip", "N", 1.0),
-}
-
-
-def format_metrics(name: str, shift: str, metrics: dict, phases: int | None = None) -> str:
-    """A metrics table in shift-quality terms and display units."""
-    head = f"{name}, shift {shift}" + (f", mean over {phases} tooth phases" if phases else "")
-    lines = [head, "-" * len(head)]
-    for key, value in metrics.items():
-        label, unit, scale = DISPLAY.get(key, (key, "", 1.0))
-        lines.append(f"  {label:<26} {format_value(key, value * scale):>10} {unit}".rstrip())
-    return "\n".join(lines)
-
-
-COUNTS = ("nibble_count", "clash")  # counts (clash: 0 or 1 per shift); a mean over tooth phases is a fraction
-
-
-def format_value(key: str, value: float) -> str:
-    """A metric in display units: counts as integers (a mean of counts with two decimals), the rest to 0.001."""
-    if key in COUNTS:
-        return f"{value:.0f}" if float(value).is_integer() else f"{value:.2f}"
-    return f"{value:.3f}"

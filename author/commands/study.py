@@ -19,9 +19,8 @@ import json
 import math
 import sys
 
+from author.maneuver_spec import MANEUVER_HELP, build_maneuver, push_force_arg
 from physics.errors import UserError
-
-from .simulate import MANEUVER_HELP, build_maneuver, push_force_arg
 
 SHOW_TOP = 8
 

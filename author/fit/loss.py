@@ -347,7 +347,7 @@ class FitProblem:
 
 def _maneuver(spec: str | None, target: Target, target_sim: SimInput | None, sim: SimInput, push_force: float):
     """(maneuver, position) for a target; spec None: robot for a profile target, replay for a trace."""
-    from author.commands.simulate import build_maneuver
+    from author.maneuver_spec import build_maneuver
 
     if spec is None:
         spec = "robot" if target.is_profile else "replay"

@@ -409,8 +409,8 @@ class FitPanel:
             self._thread.start()
 
     def _sensitivity(self, profile: Profile, settings: SimSettings) -> None:
-        from author.commands.simulate import build_maneuver
         from author.fit.studies import sensitivity
+        from author.maneuver_spec import build_maneuver
         from physics.simulate import sim_input
 
         self.study.disabled = True

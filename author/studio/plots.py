@@ -4,7 +4,7 @@
   target as dashed overlays.
 - Idler gear and countershaft speeds over time (figure 12, lower plot).
 - Knob force over knob travel: the feel as engineers draw it.
-- The metrics table in shift-quality terms and display units (`author.commands.simulate.DISPLAY`).
+- The metrics table in shift-quality terms and display units (`author.display.DISPLAY`).
 - Live rig telemetry, and the loss history of a fit.
 
 uPlot draws every series against one x array; overlays sampled elsewhere are appended after the own
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from author.commands.simulate import DISPLAY
+from author.display import DISPLAY
 
 from .simulation import PLOT_POINTS, SimResult, decimate
 

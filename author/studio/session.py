@@ -19,8 +19,7 @@ import numpy as np
 import viser
 
 from physics.errors import ProfileError, UserError
-from profiles import Profile, resolve_profile
-from profiles.stability import stiff_features
+from profiles import Profile, resolve_profile, stiff_features
 
 from .params_panel import ParamsPanel
 from .plots import LivePlot, Overlay, ShiftPlots, message_html, ordered_metrics, table_html
@@ -312,7 +311,7 @@ def compare_html(
     own: Profile, other: Profile, label: str, own_result: SimResult | None, other_result: SimResult | None
 ) -> str:
     """Side-by-side tables: the values that differ, and the metrics of both."""
-    from author.commands.simulate import DISPLAY
+    from author.display import DISPLAY
 
     from .layout import control_for, spec_of
 
