@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from profiles import Profile
+from profiles import RIG_STATES, Profile
 
 COMPARED_METRICS = ("sync_impulse_Ns", "sync_time_s", "mean_sync_force_N", "peak_sync_force_N")
 REPORTED_METRICS = COMPARED_METRICS
@@ -99,8 +99,9 @@ def virtual_drive_bandwidth_Hz() -> float:
     return float(AxisPlant().bandwidth_Hz)
 
 
-def drive_force_filter(force: np.ndarray, t: np.ndarray, bandwidth_Hz: float,
-                       hold_s: float = LOAD_CELL_PERIOD_S) -> np.ndarray:  # fmt: skip
+def drive_force_filter(
+    force: np.ndarray, t: np.ndarray, bandwidth_Hz: float, hold_s: float = LOAD_CELL_PERIOD_S
+) -> np.ndarray:
     """(n,) force (N) at times `t` (s) as the drive's force loop passes it: first order with the time constant
     of the motor's bandwidth plus the mean delay of the load cell's sample-and-hold (`hold_s` / 2); exact for
     any step (the discrete first order of each interval), unit gain, so an impulse is kept."""
@@ -158,9 +159,16 @@ def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.
         towards = np.sign(np.mean(x[a:b]))
         f = force[a:b] * towards
         impulse, duration = float(np.sum(f * dt[a:b])), float(t[b] - t[a])
-        out.append({"start_s": float(t[a]), "end_s": float(t[b]), "sync_impulse_Ns": impulse,
-                    "sync_time_s": duration, "mean_sync_force_N": impulse / duration,
-                    "peak_sync_force_N": windowed_peak(f, PEAK_WINDOW_SAMPLES)})  # fmt: skip
+        out.append(
+            {
+                "start_s": float(t[a]),
+                "end_s": float(t[b]),
+                "sync_impulse_Ns": impulse,
+                "sync_time_s": duration,
+                "mean_sync_force_N": impulse / duration,
+                "peak_sync_force_N": windowed_peak(f, PEAK_WINDOW_SAMPLES),
+            }
+        )
     return out
 
 
@@ -238,9 +246,38 @@ def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object
     rig_m = mean_metrics([a for a, _ in pairs])
     off_m = mean_metrics([b for _, b in pairs])
     err = max_rel_error(rig_m, off_m)
-    return {"rig_metrics": _rounded(rig_m), "offline_metrics": _rounded(off_m), "rel_error": rel_errors(rig_m, off_m),
-            "unpaired": {"rig": len(on_rig) - len(pairs), "offline": len(offline) - len(pairs)},
-            "max_rel_error": None if err is None else round(err, 5)}  # fmt: skip
+    return {
+        "rig_metrics": _rounded(rig_m),
+        "offline_metrics": _rounded(off_m),
+        "rel_error": rel_errors(rig_m, off_m),
+        "unpaired": {"rig": len(on_rig) - len(pairs), "offline": len(offline) - len(pairs)},
+        "max_rel_error": None if err is None else round(err, 5),
+    }
+
+
+def compare_turns(turns: list[tuple[Profile, float, float]], records: np.ndarray, renderers: dict) -> list[dict]:
+    """One comparison (`compare`) per turn of a presentation, in the demo's summary form.
+
+    `turns`: (profile, monotonic time of its push in s, time to its ack in s), in order; a turn's telemetry is
+    what `records` holds from its push to the next one, while the rig runs. `renderers`: kind -> the offline
+    `physics.render.Renderer`. A turn in which the profile's first tick is not found has empty metrics.
+    """
+    running = RIG_STATES.index("RUNNING")
+    out = []
+    for i, (profile, sent, ack_s) in enumerate(turns):
+        stop = turns[i + 1][1] if i + 1 < len(turns) else np.inf
+        after = records[(records["time_s"] >= sent) & (records["time_s"] < stop)]
+        stopped = np.flatnonzero(after["state"] != running)  # the rig's shutdown ends the last turn
+        after = after[: stopped[0]] if len(stopped) else after
+        start = activation_index(after, profile.kind)
+        entry = {"name": profile.id, "kind": profile.kind, "acknowledged": True, "ack_ms": round(ack_s * 1e3, 2)}
+        if start is None:
+            entry.update({"rig_metrics": {}, "offline_metrics": {}, "max_rel_error": None})
+        else:
+            entry.update(compare(renderers[profile.kind], profile, after[start:]))
+            entry["activation_ms"] = round((float(after["time_s"][start]) - sent) * 1e3, 2)
+        out.append(entry)
+    return out
 
 
 def explanation(bandwidth_Hz: float | None = None) -> dict[str, object]:
@@ -256,9 +293,15 @@ def explanation(bandwidth_Hz: float | None = None) -> dict[str, object]:
         "difference: |rig - offline| / offline per metric; the largest of the four is the profile's figure",
         f"left out:   {LEFT_OUT}",
     ]
-    return {"rig": "load cell during the scripted hand's shifts", "offline": "model on the recorded knob motion, "
-            "through the drive's force loop", "compared": list(COMPARED_METRICS), "left_out": LEFT_OUT,
-            "drive_bandwidth_Hz": bandwidth, "drive_filter_tau_s": round(tau_ms * 1e-3, 6), "text": text}  # fmt: skip
+    return {
+        "rig": "load cell during the scripted hand's shifts",
+        "offline": "model on the recorded knob motion, through the drive's force loop",
+        "compared": list(COMPARED_METRICS),
+        "left_out": LEFT_OUT,
+        "drive_bandwidth_Hz": bandwidth,
+        "drive_filter_tau_s": round(tau_ms * 1e-3, 6),
+        "text": text,
+    }
 
 
 def _rounded(m: dict[str, float | None]) -> dict[str, float | None]:

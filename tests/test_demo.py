@@ -109,19 +109,19 @@ def test_too_few_seconds_for_the_profiles_is_a_user_error_before_anything_starts
 
 
 def test_the_demo_text_says_what_missed_deadlines_mean_and_relays_the_rig_stages():
-    from author.commands.demo import _rig_lines, _rig_stage
+    from author.demo_text import rig_lines, rig_stage
 
     s = {"ticks": 9900, "overruns": 100, "faults": 0, "fault": "", "telemetry_lost": 0,
          "missed_deadline_fraction": 0.01, "startup": {"rig_running_s": 12.0, "first_ack_s": 12.1}}  # fmt: skip
-    text = "\n".join(_rig_lines(s))
+    text = "\n".join(rig_lines(s))
     assert "100 of the 1 ms periods (1.00 %)" in text and "like for like" in text
-    assert "dedicated core" in "\n".join(_rig_lines({**s, "missed_deadline_fraction": 0.05}))
+    assert "dedicated core" in "\n".join(rig_lines({**s, "missed_deadline_fraction": 0.05}))
     assert (
-        _rig_stage("INFO runtime.supervisor: rig state INIT -> RUNNING: ramped in")
+        rig_stage("INFO runtime.supervisor: rig state INIT -> RUNNING: ramped in")
         == "the rig: INIT -> RUNNING: ramped in"
     )
-    assert "CAN bus" in _rig_stage("INFO rig-loop runtime.can_link: CAN bus open: interface=socketcand")
-    assert _rig_stage("INFO numexpr.utils: NumExpr defaulting to 2 threads.") is None
+    assert "CAN bus" in rig_stage("INFO rig-loop runtime.can_link: CAN bus open: interface=socketcand")
+    assert rig_stage("INFO numexpr.utils: NumExpr defaulting to 2 threads.") is None
 
 
 def test_a_one_tick_spike_does_not_make_the_compared_peak():

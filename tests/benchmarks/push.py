@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from author.commands.demo import _free_port  # noqa: E402
+from author.demo_rig import free_port  # noqa: E402
 from author.rig_client import RigClient  # noqa: E402
 from profiles import resolve_profile, wire  # noqa: E402
 
@@ -50,7 +50,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=40, help="pushes of each kind of change (default 40)")
     args = ap.parse_args()
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     err = tempfile.TemporaryFile()  # noqa: SIM115 (the rig's stderr, for a failed start)
     cmd = [
         sys.executable,
