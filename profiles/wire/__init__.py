@@ -1,6 +1,6 @@
 """The Zenoh contract between author and rig: keys, payloads, replies, status, telemetry, configuration.
 
-The author side (`author/rig_client.py`) and the rig side (`runtime/zenoh_rig.py`) never import each other;
+The author side (`author/rig_client/`) and the rig side (`runtime/zenoh_rig.py`) never import each other;
 everything both must agree on is defined here, once: the key space (`keys`), what an author sends (`requests`)
 and what a rig answers (`replies`), the rig's status (`status`), the telemetry records (`telemetry`) and the
 Zenoh configuration with its command-line options (`config`). Payload sizes are checked before anything is

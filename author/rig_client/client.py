@@ -1,89 +1,27 @@
-"""The author's side of Zenoh: push profiles, change live parameters, list rigs, record telemetry, e-stop.
-
-Speaks the contract of `profiles.wire` only; it never imports the runtime.
-
-```python
-with RigClient.open(wire.zenoh_config(connect=["tcp/192.168.1.20:7447"])) as client:
-    for reply in client.push(profiles.resolve_profile("fwd-midsize"), rig="*"):
-        print(reply)
-```
-"""
+"""The author's Zenoh session to the rigs and its queries: push, live parameters, reset, active profiles,
+discovery, status, e-stop and telemetry recording. Speaks the contract of `profiles.wire` only."""
 
 from __future__ import annotations
 
-import argparse
-import json
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 from zenoh import ext
 
-from physics.errors import NoRigError, Problem, ProfileError, UserError
-from physics.params import check_value
-from physics.registry import MODEL_PARAMS
-from profiles import GEAR_NAMES, SECTION_SETS, Profile, parse_shift, section_of, wire
+from physics.errors import NoRigError, ProfileError, UserError
+from profiles import Profile, wire
 
-Reply = wire.Ack | wire.Rejection
-RECORD_SUFFIXES = (".mf4", ".csv")
+from .recording import RECORD_SUFFIXES, write_telemetry
+from .results import PushResult, RecordSummary, Reply, RigInfo
+from .updates import check_updates
+
 MAX_RECORD_S = 3600.0
-RECORD_GRACE_S = 5.0  # wall-clock time beyond `--seconds` a recording waits for the rig's records
 """Longest recording (about 400 MB of records in memory at 1 kHz)."""
-
-
-@dataclass(frozen=True)
-class RigInfo:
-    """An online rig and its last status (None when none arrived in time); `warnings` when another Zenoh node
-    than the one whose liveliness token announces the rig answered in its name (or several announce it)."""
-
-    rig: str
-    status: wire.Status | None
-    warnings: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class PushResult:
-    """Replies to a push or parameter change, and the online rigs that did not answer in time."""
-
-    replies: tuple[Reply, ...]
-    silent: tuple[str, ...]
-    warnings: tuple[str, ...] = ()
-
-    @property
-    def exit_code(self) -> int:
-        """0 every answer is an ack, 3 a rig rejected, 4 no answer from some rig (or from any)."""
-        if any(not r.ok for r in self.replies):
-            return 3
-        return 4 if self.silent or not self.replies else 0
-
-
-@dataclass(frozen=True)
-class RecordSummary:
-    """What `record` wrote: records kept (sorted by seq, duplicates removed), lost ones counted from seq gaps."""
-
-    path: Path
-    records: int
-    lost: int
-    duplicates: int
-    bad_batches: int
-    first_seq: int
-    last_seq: int
-    duration_s: float
-
-    def __str__(self) -> str:
-        text = (
-            f"recorded {self.records} records (seq {self.first_seq}..{self.last_seq}, {self.duration_s:.3f} s "
-            f"of rig time) to {self.path}; lost {self.lost}"
-        )
-        if self.duplicates:
-            text += f", {self.duplicates} duplicates dropped"
-        if self.bad_batches:
-            text += f", {self.bad_batches} unreadable batches"
-        return text
+RECORD_GRACE_S = 5.0  # wall-clock time beyond `--seconds` a recording waits for the rig's records
 
 
 class RigClient:
@@ -401,102 +339,7 @@ def _replier_zid(reply: zenoh.Reply) -> str | None:
     return None if rid is None else str(rid.zid)
 
 
-def write_telemetry(records: np.ndarray, path: Path, rig: str) -> None:
-    """Write (n,) `wire.TELEMETRY_DTYPE` records: `.mf4` with one channel per field (unit and doc from
-    `wire.TELEMETRY_FIELDS`, master `time_s`), or `.csv` with a header of the field names."""
-    if path.suffix.lower() == ".csv":
-        fmt = [
-            "%d" if np.dtype(f.dtype).kind == "u" else "%.9g" if f.dtype == "<f4" else "%.17g"
-            for f in wire.TELEMETRY_FIELDS
-        ]
-        np.savetxt(path, records, fmt=fmt, delimiter=",", header=",".join(records.dtype.names), comments="")
-        return
-    from asammdf import MDF, Signal  # heavy import, only when writing MF4
-
-    t = records["time_s"]
-    signals = [
-        Signal(records[f.name], t, unit=f.unit, name=f.name, comment=f.doc)
-        for f in wire.TELEMETRY_FIELDS
-        if f.name != "time_s"
-    ]
-    with MDF(version="4.10") as mdf:
-        mdf.append(signals, comment=f"shiftfeel telemetry of rig {rig}")
-        mdf.save(path, overwrite=True)
-
-
-def check_updates(updates: Mapping[str, object]) -> None:
-    """Check live-parameter values locally: each name exists for some model kind and its value fits its
-    range. The rig checks again against its active profile. Raises `ProfileError` listing every problem."""
-    problems: list[Problem] = []
-    for name, value in updates.items():
-        found = [(kind, section) for kind in MODEL_PARAMS if (section := section_of(kind, name)) is not None]
-        if not found:
-            hints = [pset.suggest(name) for pset in (*MODEL_PARAMS.values(), *SECTION_SETS.values())]
-            problems.append(Problem(name, "unknown parameter" + next((h for h in hints if h), "")))
-            continue
-        kind, section = found[0]
-        pset = MODEL_PARAMS[kind] if section == "parameters" else SECTION_SETS[section]
-        if name in pset:
-            problems.extend(check_value(pset[name], value, name)[1])
-        elif name in ("shift", "operating.shift"):
-            try:
-                parse_shift(value)  # type: ignore[arg-type]
-            except ProfileError as e:
-                problems.extend(e.problems)
-        elif value not in GEAR_NAMES:
-            problems.append(Problem(name, f"{json.dumps(value)[:40]} is not one of {' '.join(GEAR_NAMES)}"))
-    if problems:
-        raise ProfileError(problems)
-
-
 def _check_timeout(timeout_s: float) -> float:
     if not 0.0 < timeout_s <= 60.0:
         raise UserError(f"--timeout {timeout_s}: must be in (0, 60] s")
     return float(timeout_s)
-
-
-# ---------------------------------------------------------------------------------------------------- CLI helpers
-
-
-def add_client_arguments(parser: argparse.ArgumentParser, *, rig: str | None, timeout_s: float) -> None:
-    """`--rig` (None: no such option; "wildcard": an id or '*'; "id": an id), `--timeout` and the Zenoh options."""
-    if rig == "wildcard":
-        parser.add_argument(
-            "--rig", required=True, metavar="ID", type=_rig_argument(True), help="rig id, or '*' for every online rig"
-        )
-    elif rig == "id":
-        parser.add_argument("--rig", required=True, metavar="ID", type=_rig_argument(False), help="rig id")
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=timeout_s,
-        metavar="S",
-        help=f"seconds to wait for the rigs (default {timeout_s:g})",
-    )
-    wire.add_zenoh_arguments(parser)
-
-
-def _rig_argument(wildcard: bool) -> Callable[[str], str]:
-    """An argparse type for `--rig`: a bad id is a usage error (one line, exit 2)."""
-
-    def check(text: str) -> str:
-        try:
-            return wire.check_rig_id(text, wildcard=wildcard)
-        except UserError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
-
-    return check
-
-
-def client_from_args(args: argparse.Namespace) -> RigClient:
-    """A client on a session configured from the options of `add_client_arguments`."""
-    return RigClient.open(wire.config_from_args(args, "author"), args.prefix)
-
-
-def report_lines(result: PushResult, timeout_s: float, hint: str) -> list[str]:
-    """One line per rig: its ack or reason, then the online rigs that said nothing."""
-    lines = [str(r) for r in result.replies] + list(result.warnings)
-    lines += [f"{r}: no answer within {timeout_s:g} s" for r in result.silent]
-    if not result.replies and not result.silent:
-        lines.append(f"no rig answered within {timeout_s:g} s{hint}")
-    return lines
