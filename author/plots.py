@@ -1,4 +1,4 @@
-"""Figures of a simulated shift: the three panels of seed 001 figure 4 plus force over knob travel."""
+"""Figures of a simulated shift: the three panels of docs/references.md [2] figure 4 plus force over knob travel."""
 
 from __future__ import annotations
 

@@ -46,8 +46,9 @@ def load_profile_arg(ref: str) -> Profile:
     try:
         return resolve_profile(ref)
     except ProfileError as e:
-        raise ProfileError(p if p.field.startswith(ref) else Problem(f"{ref}: {p.field}", p.message)
-                           for p in e.problems) from None  # fmt: skip
+        raise ProfileError(
+            p if p.field.startswith(ref) else Problem(f"{ref}: {p.field}", p.message) for p in e.problems
+        ) from None
 
 
 def load_with_sets(ref: str, items: Sequence[str] | None) -> Profile:

@@ -138,41 +138,7 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
     """
     data = _decode(source)
     problems: list[Problem] = []
-    unknown = [key for key in data if key not in TOP_LEVEL]
-    if len(unknown) > len(TOP_LEVEL):
-        raise ProfileError([Problem("profile", f"{len(unknown)} unknown fields (allowed: {', '.join(TOP_LEVEL)})")])
-    for key in unknown:
-        problems.append(Problem(str(key)[:60], f"unknown field (allowed: {', '.join(TOP_LEVEL)})"))
-    version = data.get("schema_version")
-    if version is None:
-        problems.append(Problem("schema_version", "missing"))
-    elif isinstance(version, bool) or not isinstance(version, int):
-        problems.append(Problem("schema_version", f"expected an integer, got {_short(version)}"))
-    elif version != SCHEMA_VERSION:
-        hint = "upgrade shiftfeel" if version > SCHEMA_VERSION else "no migration exists for it"
-        raise ProfileError(
-            [
-                Problem(
-                    "schema_version",
-                    f"version {version} is not supported (this shiftfeel reads {SCHEMA_VERSION}; {hint})",
-                )
-            ]
-        )
-    texts = {}
-    for key, required in (("id", True), ("name", True), ("description", False)):
-        value = data.get(key, "")
-        if not isinstance(value, str):
-            problems.append(Problem(key, f"expected text, got {_short(value)}"))
-            value = ""
-        elif required and not value:
-            problems.append(Problem(key, "missing"))
-        elif len(value) > 500:
-            problems.append(Problem(key, f"longer than 500 characters ({len(value)})"))
-        texts[key] = value
-    if texts["id"] and not _ID_RE.match(texts["id"]):
-        problems.append(
-            Problem("id", f"{_short(texts['id'])} must be 1-64 lower-case letters, digits, '.', '_' or '-'")
-        )
+    texts = _check_header(data, problems)
     kind = data.get("kind")
     if not isinstance(kind, str) or kind not in MODEL_PARAMS:  # a list or an object is not hashable
         problems.append(Problem("kind", f"{_short(kind)} is not one of {', '.join(MODEL_PARAMS)}"))
@@ -224,6 +190,48 @@ def parse_profile(source: bytes | str | Mapping[str, object]) -> Profile:
     return replace(profile, content_hash=_content_hash(profile))
 
 
+def _check_header(data: Mapping[str, object], problems: list[Problem]) -> dict[str, str]:
+    """The top-level fields, schema version and texts of a profile (`id`, `name`, `description`: "" where unfit),
+    their problems appended to `problems`. Raises `ProfileError` at once for too many unknown fields or another
+    schema version."""
+    unknown = [key for key in data if key not in TOP_LEVEL]
+    if len(unknown) > len(TOP_LEVEL):
+        raise ProfileError([Problem("profile", f"{len(unknown)} unknown fields (allowed: {', '.join(TOP_LEVEL)})")])
+    for key in unknown:
+        problems.append(Problem(str(key)[:60], f"unknown field (allowed: {', '.join(TOP_LEVEL)})"))
+    version = data.get("schema_version")
+    if version is None:
+        problems.append(Problem("schema_version", "missing"))
+    elif isinstance(version, bool) or not isinstance(version, int):
+        problems.append(Problem("schema_version", f"expected an integer, got {_short(version)}"))
+    elif version != SCHEMA_VERSION:
+        hint = "upgrade shiftfeel" if version > SCHEMA_VERSION else "no migration exists for it"
+        raise ProfileError(
+            [
+                Problem(
+                    "schema_version",
+                    f"version {version} is not supported (this shiftfeel reads {SCHEMA_VERSION}; {hint})",
+                )
+            ]
+        )
+    texts = {}
+    for key, required in (("id", True), ("name", True), ("description", False)):
+        value = data.get(key, "")
+        if not isinstance(value, str):
+            problems.append(Problem(key, f"expected text, got {_short(value)}"))
+            value = ""
+        elif required and not value:
+            problems.append(Problem(key, "missing"))
+        elif len(value) > 500:
+            problems.append(Problem(key, f"longer than 500 characters ({len(value)})"))
+        texts[key] = value
+    if texts["id"] and not _ID_RE.match(texts["id"]):
+        problems.append(
+            Problem("id", f"{_short(texts['id'])} must be 1-64 lower-case letters, digits, '.', '_' or '-'")
+        )
+    return texts
+
+
 def sync_geometry_problems(p: Mapping[str, object]) -> list[tuple[str, str]]:
     """(parameter, why) for each way a physical profile's synchronizer cannot shift; values in SI.
 
@@ -244,14 +252,20 @@ def sync_geometry_problems(p: Mapping[str, object]) -> list[tuple[str, str]]:
         out.append(("sync.dog_travel", f"{dog:g} m must be more than sync.blocker_travel {blocker:g} m"))
     elif not ring_through < dog:
         out.append(
-            ("sync.dog_travel", f"{dog:g} m: the sleeve meets the dog teeth before it is past the blocker chamfers "
-             f"(at {ring_through:g} m: sync.blocker_travel + sync.tooth_thickness / tan(sync.chamfer_angle))")
-        )  # fmt: skip
+            (
+                "sync.dog_travel",
+                f"{dog:g} m: the sleeve meets the dog teeth before it is past the blocker chamfers "
+                f"(at {ring_through:g} m: sync.blocker_travel + sync.tooth_thickness / tan(sync.chamfer_angle))",
+            )
+        )
     if not dog_through < engaged:
         out.append(
-            ("sync.engaged_travel", f"{engaged:g} m must be more than the end of the dog chamfers at "
-             f"{dog_through:g} m (sync.dog_travel + sync.dog_tooth_thickness / tan(sync.dog_chamfer_angle))")
-        )  # fmt: skip
+            (
+                "sync.engaged_travel",
+                f"{engaged:g} m must be more than the end of the dog chamfers at "
+                f"{dog_through:g} m (sync.dog_travel + sync.dog_tooth_thickness / tan(sync.dog_chamfer_angle))",
+            )
+        )
     half_pitch = math.pi * v("sync.blocker_radius") / v("sync.teeth")
     for name in ("sync.tooth_thickness", "sync.dog_tooth_thickness"):
         if not v(name) < half_pitch:

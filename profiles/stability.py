@@ -1,6 +1,6 @@
 """Stability checks of a profile, beyond ranges: what would make its rendering unstable.
 
-- The model's highest eigenfrequency against its fixed step (seed 000: `f_max * h <= 0.25`), evaluated
+- The model's highest eigenfrequency against its fixed step (`f_max * h <= 0.25`: docs/references.md [1] section 3, docs/physics.md section 5), evaluated
   along the profile's own default shift (so contact states are included).
 - Stiff features against the profile's rendering limit `limits.max_stiffness`: stiffness above it
   cannot be handed to the drive's local impedance, and as force-only commands at the rig's loop period
@@ -121,7 +121,7 @@ def _check_physical_step(profile: Profile) -> list[Problem]:
     f_max = float(np.max(np.abs(eig.imag))) / (2.0 * np.pi)
     # Real (damping-like) eigenvalues come mostly from regularised friction, whose slope holds only within its
     # smoothing speed: beyond it the force saturates, so a too-long step chatters there rather than diverging.
-    # Divergence itself is caught above; the oscillation bound is the seed's.
+    # Divergence itself is caught above; the oscillation bound is that of docs/references.md [1].
     if f_max * h > SEED_RULE:
         return [
             Problem(

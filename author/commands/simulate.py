@@ -18,12 +18,20 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("profile", help="profile file or library name")
     p.add_argument("--shift", help="shift A-B, e.g. 1-2, 4-5, N-2 (default: the profile's)")
     p.add_argument("--maneuver", default="robot", help=MANEUVER_HELP)
-    p.add_argument("--push-force", type=float, metavar="N",
-                   help=f"knob force of --maneuver force, N (default {DEFAULT_PUSH_FORCE_N:g})")  # fmt: skip
+    p.add_argument(
+        "--push-force",
+        type=float,
+        metavar="N",
+        help=f"knob force of --maneuver force, N (default {DEFAULT_PUSH_FORCE_N:g})",
+    )
     p.add_argument("--duration", type=float, default=1.0, metavar="S", help="simulated time, s (default 1)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a value (repeatable)")
-    p.add_argument("--phases", type=int, metavar="N",
-                   help="run N initial dog-tooth phases at once and report their mean metrics and each")  # fmt: skip
+    p.add_argument(
+        "--phases",
+        type=int,
+        metavar="N",
+        help="run N initial dog-tooth phases at once and report their mean metrics and each",
+    )
     p.add_argument("--out", metavar="trace.csv", help="write the trace, one row per model step")
     p.add_argument("--plot", metavar="fig.png", help="write the figure (speeds, force, sleeve, force over travel)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -98,8 +98,6 @@ def run(args: argparse.Namespace) -> int:
     from author.setargs import load_with_sets
 
     profile = load_with_sets(args.profile, args.set)
-    from author.fit import studies
-    from physics.maneuvers import PositionManeuver
     from physics.simulate import sim_input
 
     sim = sim_input(profile, args.shift)
@@ -107,45 +105,61 @@ def run(args: argparse.Namespace) -> int:
     if args.sensitivity:
         return _sensitivity(args, profile, sim, progress)
     if args.monte_carlo is not None:
-        tolerances = studies.parse_tolerances(args.tolerance, profile)
-        maneuver = build_maneuver(sim, args.maneuver, args.push_force)
-        if isinstance(maneuver, PositionManeuver):
-            raise UserError("--monte-carlo needs a robot or force manoeuvre (a recorded position trace has one phase)")
-        n_steps = int(round(args.duration / sim.dt))
-        samples, study = studies.monte_carlo_study(
-            profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed or 0
+        return _monte_carlo(args, profile, sim, progress)
+    return _sweep(args, profile, sim, progress)
+
+
+def _monte_carlo(args: argparse.Namespace, profile, sim, progress: bool) -> int:
+    """`--monte-carlo N`: the distribution of every metric over tooth phase and tolerances."""
+    from author.fit import studies
+    from physics.maneuvers import PositionManeuver
+
+    tolerances = studies.parse_tolerances(args.tolerance, profile)
+    maneuver = build_maneuver(sim, args.maneuver, args.push_force)
+    if isinstance(maneuver, PositionManeuver):
+        raise UserError("--monte-carlo needs a robot or force manoeuvre (a recorded position trace has one phase)")
+    n_steps = int(round(args.duration / sim.dt))
+    samples, study = studies.monte_carlo_study(
+        profile, args.shift, maneuver, n_steps, args.monte_carlo, tolerances, seed=args.seed or 0
+    )
+    metrics = _run_batch_study(study, args.ray, progress)
+    result = {
+        "profile": profile.id,
+        "shift": sim.setup.name,
+        "runs": args.monte_carlo,
+        "tolerances": tolerances,
+        "clash_probability": float(metrics["clash"].mean()),
+        "distribution": {k: studies.distribution(v) for k, v in metrics.items()},
+    }
+    if args.out:
+        names = list(samples)
+        cols = [n for n in names if samples[n].ndim == 1]
+        header = cols + list(metrics)
+        rows = [
+            [float(samples[n][i]) for n in cols] + [float(metrics[k][i]) for k in metrics]
+            for i in range(args.monte_carlo)
+        ]
+        _write_csv(args.out, header, rows)
+    if args.json:
+        json.dump(_clean(result), sys.stdout)
+        print()
+    else:
+        print(
+            f"{profile.name}, shift {sim.setup.name}: {args.monte_carlo} runs over tooth phase"
+            + (f" and tolerances on {', '.join(tolerances)}" if tolerances else "")
         )
-        metrics = _run_batch_study(study, args.ray, progress)
-        result = {
-            "profile": profile.id,
-            "shift": sim.setup.name,
-            "runs": args.monte_carlo,
-            "tolerances": tolerances,
-            "clash_probability": float(metrics["clash"].mean()),
-            "distribution": {k: studies.distribution(v) for k, v in metrics.items()},
-        }
-        if args.out:
-            names = list(samples)
-            cols = [n for n in names if samples[n].ndim == 1]
-            header = cols + list(metrics)
-            rows = [
-                [float(samples[n][i]) for n in cols] + [float(metrics[k][i]) for k in metrics]
-                for i in range(args.monte_carlo)
-            ]
-            _write_csv(args.out, header, rows)
-        if args.json:
-            json.dump(_clean(result), sys.stdout)
-            print()
-        else:
-            print(
-                f"{profile.name}, shift {sim.setup.name}: {args.monte_carlo} runs over tooth phase"
-                + (f" and tolerances on {', '.join(tolerances)}" if tolerances else "")
-            )
-            print(f"  probability of a clash {result['clash_probability']:.1%}")
-            print(f"  {'metric':<22} {'mean':>10} {'std':>10} {'p5':>10} {'p50':>10} {'p95':>10} {'max':>10}")
-            for k, d in result["distribution"].items():
-                print(f"  {k:<22} " + " ".join(f"{d[c]:>10.4g}" for c in ("mean", "std", "p5", "p50", "p95", "max")))
-        return 0
+        print(f"  probability of a clash {result['clash_probability']:.1%}")
+        print(f"  {'metric':<22} {'mean':>10} {'std':>10} {'p5':>10} {'p50':>10} {'p95':>10} {'max':>10}")
+        for k, d in result["distribution"].items():
+            print(f"  {k:<22} " + " ".join(f"{d[c]:>10.4g}" for c in ("mean", "std", "p5", "p50", "p95", "max")))
+    return 0
+
+
+def _sweep(args: argparse.Namespace, profile, sim, progress: bool) -> int:
+    """`--sweep`: every metric on a grid of parameter values."""
+    from author.fit import studies
+    from physics.maneuvers import PositionManeuver
+
     axes = studies.parse_sweep(args.sweep, profile)
     n_steps = int(round(args.duration / sim.dt))
 

@@ -1,6 +1,6 @@
-"""Which parameter goes where, and how it is shown: seed 000's ControlDesk layouts as folders.
+"""Which parameter goes where, and how it is shown: the ControlDesk layouts of docs/references.md [1] as folders.
 
-Seed 000 section 4.1: one layout per subsystem (the synchronizer's layout holds the locking and selector
+docs/references.md [1] section 4.1: one layout per subsystem (the synchronizer's layout holds the locking and selector
 teeth geometry, the cone parameters and the pre-synchronization characteristic). Here each model kind has
 its folders, in order; a folder lists parameters by dotted name and curves as (position, force) table
 pairs. Every parameter of a kind appears in exactly one folder (`tests/test_studio.py` checks it).

@@ -1,4 +1,4 @@
-"""The Parameters tab: every value of the profile as a control, in seed 000's layouts.
+"""The Parameters tab: every value of the profile as a control, in the layouts of docs/references.md [1] section 4.
 
 Scalars are sliders in display units over the range of their definition (a number box where the range
 spans decades, a dropdown for choices); tables of up to 7 values (per gear, per plane) are a slider per

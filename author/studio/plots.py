@@ -1,4 +1,4 @@
-"""uPlot charts and HTML tables of the studio: seed 000 figure 12 and the shift-quality metrics.
+"""uPlot charts and HTML tables of the studio: docs/references.md [1] figure 12 and the shift-quality metrics.
 
 - Knob force and knob position over time (figure 12, upper plot), with the compared profile and the fit
   target as dashed overlays.

@@ -31,7 +31,7 @@ class SimulatePanel:
             "manoeuvre",
             MANEUVERS,
             initial_value=settings.maneuver,
-            hint="robot: seed 001's shift robot pushing the knob through a spring; force: a knob force ramp",
+            hint="robot: a shift robot pushing the knob through a spring; force: a knob force ramp",
         )
         self.shift = gui.add_dropdown(
             "shift",

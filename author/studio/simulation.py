@@ -23,7 +23,7 @@ from physics.errors import UserError
 from profiles import Profile
 
 MANEUVERS = ("robot", "force")
-"""Manoeuvres the studio offers (seed 001's shift robot, and a knob force ramp)."""
+"""Manoeuvres the studio offers (the shift robot of docs/references.md [2], and a knob force ramp)."""
 MAX_PHASES = 64
 """Most tooth phases of one Monte Carlo run from the UI."""
 PLOT_POINTS = 1500
