@@ -2,7 +2,7 @@
 
 A target is a library profile (its simulated shift under the same manoeuvre) or an uploaded trace (CSV
 with `time_s, knob_position_m, knob_force_N`, or MF4 with the channels named here). The fit is
-`author.fit.run_fit` as `shiftfeel fit` runs it (a profile target's smooth metrics first, then the force
+`author.fit.run_fit` as `shiftfeel fit` runs it (`fit_worker`; a profile target's smooth metrics first, then the force
 curves; Levenberg-Marquardt with forward-mode Jacobians), on its own thread: progress and the
 loss history show as it goes, Stop keeps the best point so far, and the fitted profile is drawn as the
 comparison until it is accepted (it becomes the working profile) or discarded. The sensitivity study gives
@@ -16,7 +16,6 @@ import html
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -27,6 +26,7 @@ from physics.errors import UserError
 from physics.registry import MODEL_PARAMS
 from profiles import Profile, library_names, resolve_profile
 
+from .fit_worker import FitJob, StopFit, fit_problem, run_fit_job, run_sensitivity, target_trace
 from .layout import control_for
 from .plots import Overlay, loss_plot, message_html, table_html
 from .simulation import SimSettings
@@ -39,26 +39,12 @@ MAX_TRACE_BYTES = 64 * 1024 * 1024
 TRACE_SUFFIXES = (".csv", ".mf4", ".mdf")
 
 
-class StopFit(KeyboardInterrupt):
-    """Raised in the optimiser's progress callback when Stop is pressed: the optimiser's interruption path
-    (Ctrl-C on the command line) ends the fit and keeps its best point."""
-
-
-@dataclass(frozen=True)
-class FitJob:
-    start: Profile
-    target: object  # author.fit.targets.Target
-    free: tuple[str, ...]
-    settings: SimSettings
-    max_iterations: int
-
-
 class FitPanel:
     """One client's fit and studies, in the current GUI container."""
 
     def __init__(self, session: ClientSession):
         self._session = session
-        self._gui = gui = session.client.gui
+        self._gui = session.client.gui
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -66,6 +52,11 @@ class FitPanel:
         self._result_values: dict[str, object] = {}
         self._free_boxes: dict[str, viser.GuiCheckboxHandle] = {}
         self._free_kind: str | None = None
+        self._add_widgets(session)
+        self._on_events()
+
+    def _add_widgets(self, session: ClientSession) -> None:
+        gui = self._gui
         names = library_names()
         gui.add_markdown(
             "Fit this profile's free parameters to a target; the Simulate tab's manoeuvre, shift, "
@@ -112,6 +103,7 @@ class FitPanel:
             self.study_stop = gui.add_button("Stop study", color="gray", disabled=True)
             self.study_table = gui.add_html("")
 
+    def _on_events(self) -> None:
         @self.free_none.on_click
         def _(_: viser.GuiEvent) -> None:
             for box in self._free_boxes.values():
@@ -119,7 +111,7 @@ class FitPanel:
 
         @self.free_default.on_click
         def _(_: viser.GuiEvent) -> None:
-            from author.fit.transforms import DEFAULT_FREE
+            from author.fit import DEFAULT_FREE
 
             defaults = set(DEFAULT_FREE.get(self._free_kind or "", ()))
             for name, box in self._free_boxes.items():
@@ -159,7 +151,7 @@ class FitPanel:
 
     def free_profile(self, profile: Profile) -> None:
         """Offer the fittable parameters of `profile`'s kind, the documented default set ticked."""
-        from author.fit.transforms import DEFAULT_FREE
+        from author.fit import DEFAULT_FREE
 
         kind = profile.kind
         if kind == self._free_kind:
@@ -215,7 +207,7 @@ class FitPanel:
         )
 
     def _chosen_target(self):
-        from author.fit.targets import Target
+        from author.fit import Target
 
         value = self.target.value
         if value.startswith(f"{UPLOADED}: "):
@@ -254,12 +246,6 @@ class FitPanel:
             return self._thread is not None and self._thread.is_alive()
 
     def _fit(self, job: FitJob) -> None:
-        from author.fit.fitting import run_fit
-        from author.fit.loss import alignment_problem, build_problem
-        from author.fit.report import analyse
-        from author.fit.transforms import resolve_free
-        from physics.simulate import phase_grid
-
         self._clear_result()
         self.run.disabled = True
         self.stop.disabled = False
@@ -268,66 +254,25 @@ class FitPanel:
         self.progress.value = 0.0
         history: list[tuple[int, float]] = []
         t0 = time.perf_counter()
+        last_draw = [0.0]
+
+        def on_iteration(it: int, total: int, loss: float, damping: float) -> None:
+            history.append((it, loss))
+            now = time.perf_counter()
+            if now - last_draw[0] > 0.2:
+                last_draw[0] = now
+                self._show_progress(it, total, loss, damping, history, now - t0)
+            if self._stop.is_set():
+                raise StopFit
+
         try:
-            s = job.settings
             self._set_status(
                 "setting up: simulating the target, compiling the shift and its Jacobian "
                 "(first fit of a shape: tens of seconds)..."
             )
-            # as `shiftfeel fit` chooses: the population fit for a physical start fitted to a trace
-            from author.fit.recovery import PHASES, POPULATION_TERMS
-
-            population = job.start.kind == "physical" and not job.target.is_profile
-            problem = build_problem(
-                job.start,
-                [job.target],
-                resolve_free(job.start.kind, job.free or None),
-                shift=s.shift,
-                maneuver=s.maneuver if job.target.is_profile else None,
-                push_force=s.push_force_N,
-                phases=phase_grid(s.phases or PHASES) if population else phase_grid(s.phases) if s.phases else None,
-                duration_s=s.duration_s,
-                terms=dict(POPULATION_TERMS) if population else None,
-                phase_mean=population,
-            )
-            setup = problem.setups[0]
-            self._session.set_target(
-                Overlay.of_trace(
-                    f"target {job.target.label}",
-                    {
-                        "time_s": setup.columns["time_s"],
-                        "knob_position_m": np.asarray(setup.columns["x"])[0],
-                        "knob_force_N": np.asarray(setup.columns["force"])[0],
-                    },
-                )
-            )
-            last_draw = [0.0]
-
-            def on_iteration(it: int, loss: float, damping: float) -> None:
-                history.append((it, loss))
-                now = time.perf_counter()
-                if now - last_draw[0] > 0.2:
-                    last_draw[0] = now
-                    self._show_progress(it, total, loss, damping, history, now - t0)
-                if self._stop.is_set():
-                    raise StopFit
-
-            # as `shiftfeel fit` does: a profile target's smooth metrics first, then the force curves
-            align = alignment_problem(problem) if job.target.is_profile else None
-            stages = [align] if align is not None else [problem] if population else []
-            total = job.max_iterations * (len(stages) + 1)
-            result = run_fit(
-                problem,
-                max_iterations=job.max_iterations,
-                progress=False,
-                stages=stages,
-                on_iteration=on_iteration,
-                method="population" if population else "exact",
-            )
-            lm = result.lm
-            fitted = result.fitted_values
-            profile = result.profile
-            analysis = analyse(result)
+            problem, population = fit_problem(job)
+            self._session.set_target(Overlay.of_trace(f"target {job.target.label}", target_trace(problem)))
+            outcome = run_fit_job(job, problem, population, on_iteration)
         except UserError as e:
             self._set_status(f"fit failed: {e}", error=True)
             self._session.user_error("Fit failed", e)
@@ -336,20 +281,19 @@ class FitPanel:
             self.run.disabled = False
             self.stop.disabled = True
             self.progress.visible = False
+        result, lm = outcome.result, outcome.result.lm
         if history:
             self._show_progress(history[-1][0], history[-1][0], lm.loss, 0.0, history, result.seconds)
         with self._lock:
-            self._result_values = {
-                name: (np.asarray(v).tolist() if np.asarray(v).shape else float(v)) for name, v in fitted.items()
-            }
+            self._result_values = outcome.values
         self._set_status(
             f"{'stopped' if lm.interrupted else 'done'} ({lm.stop_reason}): loss {lm.initial_loss:.4g} -> "
             f"{lm.loss:.4g} N^2 in {lm.iterations} iterations, {result.simulations} shifts, {result.seconds:.1f} s"
         )
-        self.result.content = _result_html(analysis, job.start.kind, lm.initial_loss, lm.loss)
+        self.result.content = _result_html(outcome.analysis, job.start.kind, lm.initial_loss, lm.loss)
         self.accept.disabled = False
         self.discard.disabled = False
-        self._session.set_compare(profile, "fitted")
+        self._session.set_compare(result.profile, "fitted")
 
     def _show_progress(self, it: int, total: int, loss: float, damping: float, history, seconds: float) -> None:
         with self._session.client.atomic():
@@ -409,10 +353,6 @@ class FitPanel:
             self._thread.start()
 
     def _sensitivity(self, profile: Profile, settings: SimSettings) -> None:
-        from author.fit.studies import sensitivity
-        from author.maneuver_spec import build_maneuver
-        from physics.simulate import sim_input
-
         self.study.disabled = True
         self.study_stop.disabled = False
         self.study_table.content = message_html(
@@ -430,10 +370,7 @@ class FitPanel:
             )
 
         try:
-            sim = sim_input(profile, settings.shift)
-            maneuver = build_maneuver(sim, settings.maneuver, settings.push_force_N)
-            n_steps = int(round(settings.duration_s / sim.dt))
-            result = sensitivity(profile, sim, maneuver, n_steps, False, progress=False, on_chunk=on_chunk)
+            result = run_sensitivity(profile, settings, on_chunk)
         except StopFit:
             self.study_table.content = message_html("sf-study-status", "study stopped", "#868e96")
             return
