@@ -19,9 +19,8 @@ import json
 import math
 import sys
 
+from author.maneuver_spec import MANEUVER_HELP, build_maneuver, push_force_arg
 from physics.errors import UserError
-
-from .simulate import MANEUVER_HELP, build_maneuver, push_force_arg
 
 SHOW_TOP = 8
 
@@ -110,8 +109,8 @@ def run(args: argparse.Namespace) -> int:
     return _sweep(args, profile, sim, progress)
 
 
-def _monte_carlo(args, profile, sim, progress: bool) -> int:
-    """`--monte-carlo N`: N shifts over tooth phase and tolerances; the metrics' distribution, CSV rows per run."""
+def _monte_carlo(args: argparse.Namespace, profile, sim, progress: bool) -> int:
+    """`--monte-carlo N`: the distribution of every metric over tooth phase and tolerances."""
     from author.fit import studies
     from physics.maneuvers import PositionManeuver
 
@@ -156,8 +155,8 @@ def _monte_carlo(args, profile, sim, progress: bool) -> int:
     return 0
 
 
-def _sweep(args, profile, sim, progress: bool) -> int:
-    """`--sweep NAME=START:STOP:N...`: a grid of runs; one row of values and metrics per point."""
+def _sweep(args: argparse.Namespace, profile, sim, progress: bool) -> int:
+    """`--sweep`: every metric on a grid of parameter values."""
     from author.fit import studies
     from physics.maneuvers import PositionManeuver
 
