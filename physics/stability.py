@@ -12,7 +12,7 @@ import numpy as np
 
 from . import jaxconfig  # noqa: F401  (float64)
 
-SEED_RULE = 0.25  # f_max * h, docs/references.md [1]: 250 Hz at 1 ms
+OSCILLATION_STEP_RULE = 0.25  # f_max * h, docs/references.md [1]: 250 Hz at 1 ms
 
 
 @jax.jit
@@ -32,14 +32,14 @@ def eigen_report(derivative_fn, state, step_s: float) -> dict[str, float]:
     f = float(np.max(np.abs(eig.imag))) / (2.0 * np.pi)
     rate = float(np.max(np.abs(eig)))
     largest = 2.0 / rate if rate > 0 else float("inf")
-    seed = SEED_RULE / f if f > 0 else float("inf")
+    bound = OSCILLATION_STEP_RULE / f if f > 0 else float("inf")
     return {
         "highest_eigenfrequency_Hz": f,
         "fastest_rate_per_s": rate,
         "largest_stable_step_s": largest,
-        "seed_bound_step_s": seed,
+        "oscillation_bound_step_s": bound,
         "step_s": step_s,
-        "ok": bool(step_s <= min(largest, seed)),
+        "ok": bool(step_s <= min(largest, bound)),
     }
 
 

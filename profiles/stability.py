@@ -90,7 +90,7 @@ def check_stability(profile: Profile) -> list[Problem]:
 
 def _check_physical_step(profile: Profile) -> list[Problem]:
     from physics.simulate import default_maneuver, sim_input, simulate
-    from physics.stability import SEED_RULE, jacobians
+    from physics.stability import OSCILLATION_STEP_RULE, jacobians
 
     h = float(profile.limits["limits.model_step"])
     sim = sim_input(profile)
@@ -124,12 +124,13 @@ def _check_physical_step(profile: Profile) -> list[Problem]:
     # Real (damping-like) eigenvalues come mostly from regularised friction, whose slope holds only within its
     # smoothing speed: beyond it the force saturates, so a too-long step chatters there rather than diverging.
     # Divergence itself is caught above; the oscillation bound is that of docs/references.md [1].
-    if f_max * h > SEED_RULE:
+    if f_max * h > OSCILLATION_STEP_RULE:
         return [
             Problem(
                 "limits.model_step",
                 f"{h:.3g} s is too long for the model's highest eigenfrequency "
-                f"{f_max:.0f} Hz along its shift (needs <= {SEED_RULE / f_max:.3g} s, seed 000's rule)",
+                f"{f_max:.0f} Hz along its shift (needs <= {OSCILLATION_STEP_RULE / f_max:.3g} s: "
+                f"a fixed step keeps f h <= {OSCILLATION_STEP_RULE:g})",
             )
         ]
     return []

@@ -172,7 +172,7 @@ def test_eigen_report_matches_two_mass_case_by_hand():
     report = eigen_report(derivative, jnp.zeros(4), 1e-4)
     expected = math.sqrt(k * (1 / m1 + 1 / m2)) / (2 * math.pi)
     assert report["highest_eigenfrequency_Hz"] == pytest.approx(expected, rel=1e-9)
-    assert report["seed_bound_step_s"] == pytest.approx(0.25 / expected, rel=1e-9)
+    assert report["oscillation_bound_step_s"] == pytest.approx(0.25 / expected, rel=1e-9)
     assert report["ok"]
 
 

@@ -88,12 +88,12 @@ def test_metrics_table_is_in_shift_quality_terms_with_the_spread_over_tooth_phas
 
 def test_sensitivity_table_names_the_parameters_that_matter_most():
     from author.fit.sensitivities import Sensitivity
-    from author.studio.fit_panel import _sensitivity_html
+    from author.studio.fit_panel import sensitivity_html
 
     result = Sensitivity(
         ("sync_time_s",), ["sync.cone_mu", "linkage.ratio", "inner.mass"], np.array([0.2]), np.array([[-0.3, 0.1, 0.0]])
     )
-    table = _sensitivity_html(result, profiles.resolve_profile("fwd-midsize"), 1.0)
+    table = sensitivity_html(result, profiles.resolve_profile("fwd-midsize"), 1.0)
     row = re.search(r"<td[^>]*>sync_time_s</td>(.*?)</tr>", table).group(1)
     assert row.index("sync.cone_mu -1.50") < row.index("linkage.ratio +0.50") < row.index("inner.mass +0.00")
 

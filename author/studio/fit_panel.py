@@ -380,7 +380,7 @@ class FitPanel:
         finally:
             self.study.disabled = False
             self.study_stop.disabled = True
-        self.study_table.content = _sensitivity_html(result, profile, time.perf_counter() - t0)
+        self.study_table.content = sensitivity_html(result, profile, time.perf_counter() - t0)
 
     def close(self) -> None:
         self._stop.set()
@@ -420,7 +420,7 @@ def _result_html(analysis, kind: str, initial_loss: float, final_loss: float) ->
     )
 
 
-def _sensitivity_html(result, profile: Profile, seconds: float, top: int = 4) -> str:
+def sensitivity_html(result, profile: Profile, seconds: float, top: int = 4) -> str:
     el = result.elasticity()
     ok = result.trusted()
     rows = []
