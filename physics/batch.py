@@ -1,7 +1,7 @@
 """The batch engine: many shifts of one model kind and gate, vmapped in chunks of a fixed size, the chunks run
 side by side on the machine's cores (CPU threads) or devices (GPUs), gathered in order.
 
-Every batched study goes through here: tooth-phase means (`physics.simulate.simulate_phases`, the studio),
+Every batched study goes through here: tooth-phase means (`physics.phases.simulate_phases`, the studio),
 Monte Carlo and sweeps (`author.fit.studies`), and the chunks a Ray cluster runs (`author.fit.cluster`).
 
 - A lane is one shift: its own parameters, operating values and set-up numbers; the manoeuvre is shared (a
@@ -42,6 +42,7 @@ from . import jaxconfig  # noqa: F401  (float64)
 from . import metrics as metrics_mod
 from .maneuvers import RobotManeuver
 from .registry import model_kind
+from .simulate import SetupArrays, run_shift_loop
 
 LANE_MULTIPLE = 8  # AVX-512 holds 8 float64: a chunk of whole vectors runs every lane on the vector path
 CPU_CHUNK = 64  # lanes per chunk on a CPU core (the least cost per lane-step lies at 64-128)
@@ -110,8 +111,6 @@ def broadcast_lanes(params: Mapping, operating: Mapping, setup: np.ndarray, n: i
 def lane_metrics(kind, params, gate, operating, setups, maneuver, n_steps, dt):
     """`physics.metrics` of a chunk: params and operating dicts and setups with a leading lane axis; each
     metric (n,)."""
-    from .simulate import SetupArrays, run_shift_loop
-
     model = model_kind(kind)
 
     def one(p, op, setup):

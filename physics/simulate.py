@@ -260,37 +260,3 @@ def position_arrays(maneuver: PositionManeuver, dt: float, n_max: int):
     v = np.asarray(maneuver.velocities_m_s, np.float64)
     a = np.gradient(v, dt) if v.size > 1 else np.zeros_like(v)
     return jnp.asarray(x), jnp.asarray(v), jnp.asarray(a)
-
-
-def phase_lanes(sim: SimInput, phases: np.ndarray):
-    """Lanes of the batch engine for one run over many initial tooth phases: `lanes_of(start, stop)`."""
-    from .batch import Lanes
-
-    phases = np.asarray(phases, np.float64)
-    setup = np.asarray(setup_arrays(sim.setup))
-    params = {k: np.asarray(v) for k, v in sim.params.items()}
-    operating = {k: np.asarray(v) for k, v in sim.operating.items()}
-
-    def lanes_of(start: int, stop: int) -> Lanes:
-        n = stop - start
-        rep = lambda v: np.broadcast_to(v, (n, *np.shape(v)))  # noqa: E731
-        op = {k: rep(v) for k, v in operating.items()}
-        op["operating.tooth_phase"] = phases[start:stop]
-        return Lanes({k: rep(v) for k, v in params.items()}, op, rep(setup))
-
-    return lanes_of
-
-
-def simulate_phases(sim: SimInput, maneuver, phases: np.ndarray, duration_s: float = 1.0) -> dict[str, np.ndarray]:
-    """Metrics of one shift over many initial tooth phases, through the batch engine (`physics.batch`: vmapped
-    chunks on every core or device). Returns metric -> (n_phases,)."""
-    from .batch import run_lanes
-
-    n_steps = int(round(duration_s / sim.dt))
-    phases = np.asarray(phases, np.float64).reshape(-1)
-    return run_lanes(sim.kind, sim.gate, maneuver, n_steps, sim.dt, phases.size, phase_lanes(sim, phases))
-
-
-def phase_grid(n: int) -> np.ndarray:
-    """n tooth phases spread evenly over one pitch (docs/references.md [2] uses 15)."""
-    return (np.arange(n) + 0.5) / n

@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from physics import batch
 from physics.errors import UserError
 from physics.metrics import METRIC_KEYS
-from physics.simulate import default_maneuver, phase_grid, sim_input, simulate, simulate_phases
+from physics.phases import phase_grid, simulate_phases
+from physics.simulate import default_maneuver, sim_input, simulate
 from profiles import resolve_profile
 
 DURATION_S = 0.4

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from physics.simulate import default_maneuver, phase_grid, sim_input, simulate_phases
+from physics.phases import phase_grid, simulate_phases
+from physics.simulate import default_maneuver, sim_input
 from profiles import resolve_profile
 
 PHYSICAL = ("fwd-midsize", "rwd-sports", "truck-heavy", "worn-synchro", "cable-shifter")

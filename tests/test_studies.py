@@ -59,7 +59,7 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
     """Elasticities by forward-mode JAX against central differences of the same jitted simulation, within 1 %."""
     import jax.numpy as jnp
 
-    from author.fit.simulation import simulate_phases
+    from author.fit.simulation import phase_columns_and_metrics
     from physics.simulate import default_maneuver, setup_arrays, sim_input
 
     code = _cli(
@@ -85,7 +85,7 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
     def metrics(name, scale):
         p = dict(sim.params)
         p[name] = sim.params[name] * scale
-        _, m = simulate_phases(
+        _, m = phase_columns_and_metrics(
             sim.kind, p, sim.gate, sim.operating, setup_arrays(sim.setup), man, phase, n, sim.dt, False
         )
         return {k: float(v[0]) for k, v in m.items()}

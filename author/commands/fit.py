@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
 def _method(args: argparse.Namespace, start, targets, terms: dict[str, float]):
     """`(method, phases, terms)`: `--method` or its default for the start and the targets (the population fit for
     a physical start fitted to traces only), the tooth phases (P,) or None, and the terms that method takes."""
-    from physics.simulate import phase_grid
+    from physics.phases import phase_grid
 
     method = args.method
     if method is None:

@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     plot = check_output_path(args.plot, "--plot", PLOT_SUFFIXES) if args.plot else None
     profile = load_with_sets(args.profile, args.set)
 
-    from physics.simulate import phase_grid, sim_input, simulate, simulate_phases
+    from physics.phases import phase_grid, simulate_phases
+    from physics.simulate import sim_input, simulate
 
     sim = sim_input(profile, args.shift)
     maneuver = build_maneuver(sim, args.maneuver, push_force)

@@ -33,7 +33,7 @@ from .residuals import (
     simulation_args,
 )
 from .sampling import TIME_STEP_S, TRAVEL_POINTS, cumulative_work, travel_grid, window_mean
-from .simulation import simulate_phases
+from .simulation import phase_columns_and_metrics
 from .targets import Target, resample
 from .terms import ALIGN_TERMS, DEFAULT_TERMS, IMPULSE_TIME_S, METRIC_UNITS, WORK_TRAVEL_M
 from .transforms import FreeParam, Transform
@@ -147,7 +147,7 @@ class FitProblem:
         out = []
         for tl, td in zip(self.layout.targets, self.data["targets"], strict=True):
             params, gate = candidate(theta, self.layout, td)
-            cols, metrics = simulate_phases(*simulation_args(tl, td, params, gate))
+            cols, metrics = phase_columns_and_metrics(*simulation_args(tl, td, params, gate))
             out.append(({k: np.asarray(v) for k, v in cols.items()}, {k: np.asarray(v) for k, v in metrics.items()}))
         return out
 
@@ -300,7 +300,7 @@ def _simulate_target(
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """A profile target's trace columns (time_s (n,), the others (P, n)) and smooth metrics (P,) under `man`."""
     t_man = position_arrays(man, tsim.dt, 0) if position else man
-    cols, tm = simulate_phases(
+    cols, tm = phase_columns_and_metrics(
         tsim.kind,
         tsim.params,
         tsim.gate,

@@ -149,7 +149,7 @@ def fit_case(
     """Fit the unchanged library profile to the case's trace with the population fit (`population`), as
     `shiftfeel fit TRACE.csv --start PROFILE --free ...` does. `z_jitter`: relative change of the start
     values (a robustness check: the result must not depend on the last bits)."""
-    from physics.simulate import phase_grid
+    from physics.phases import phase_grid
     from profiles import resolve_profile
 
     from .analysis import analyse

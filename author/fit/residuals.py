@@ -93,7 +93,7 @@ def candidate(theta, layout: Layout, td):
 
 
 def simulation_args(tl, td, params, gate) -> tuple:
-    """The arguments of `phase_columns` and `simulate_phases` for one target (layout `tl`, data `td`)."""
+    """The arguments of `phase_columns` and `phase_columns_and_metrics` for one target (layout `tl`, data `td`)."""
     return (
         tl.kind,
         params,

@@ -67,7 +67,7 @@ def columns_metrics(kind, params, gate, cols, dt):
 
 
 @partial(jax.jit, static_argnames=("kind", "n_steps", "position"))
-def simulate_phases(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position):
+def phase_columns_and_metrics(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position):
     """Jitted `phase_columns` plus their smooth metrics: `(columns, metrics)`."""
     cols = phase_columns(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position)
     return cols, columns_metrics(kind, params, gate, cols, dt)

@@ -45,7 +45,7 @@ def fit_problem(job: FitJob) -> tuple[object, bool]:
     """The job's `author.fit.FitProblem` as `shiftfeel fit` builds it, and whether it is a population fit."""
     from author.fit import build_problem, resolve_free
     from author.fit.recovery import PHASES, POPULATION_TERMS
-    from physics.simulate import phase_grid
+    from physics.phases import phase_grid
 
     s = job.settings
     # as `shiftfeel fit` chooses: the population fit for a physical start fitted to a trace

@@ -129,7 +129,8 @@ def shape_key(profile: Profile, settings: SimSettings) -> tuple:
 
 def run_simulation(profile: Profile, settings: SimSettings, gate: CompileGate) -> SimResult:
     """Simulate one shift of `profile` (and its tooth-phase Monte Carlo when `settings.phases`)."""
-    from physics.simulate import default_maneuver, phase_grid, sim_input, simulate, simulate_phases
+    from physics.phases import phase_grid, simulate_phases
+    from physics.simulate import default_maneuver, sim_input, simulate
 
     settings.check()
     t0 = time.perf_counter()

@@ -89,7 +89,7 @@ def _case_row(case, max_nfev: int) -> dict[str, object]:
     from author.fit.recovery import PHASES, POPULATION_TERMS, TOLERANCE, case_trace
     from author.fit.targets import Target
     from author.fit.transforms import resolve_free
-    from physics.simulate import phase_grid
+    from physics.phases import phase_grid
     from profiles import resolve_profile
 
     cols, truth = case_trace(case)

@@ -62,7 +62,8 @@ def _single_shift(sim, man, setup, n_steps: int, repeats: int):
 
 def _batch(sim, man, setup, n_steps: int, size: int, rounds: int) -> dict:
     """The batch engine against one vmap on one thread, alternating: best wall and CPU times, equal metrics."""
-    from physics.simulate import phase_grid, run_shift_loop, simulate_phases
+    from physics.phases import phase_grid, simulate_phases
+    from physics.simulate import run_shift_loop
 
     @partial(jax.jit, static_argnames=("n_steps",))
     def baseline(params, gate, operating, setup_arr, maneuver, phases, n_steps, dt):
@@ -95,7 +96,7 @@ def _batch(sim, man, setup, n_steps: int, size: int, rounds: int) -> dict:
 
 def _scaling(sim, man, n_steps: int, sizes: list[int]) -> list[dict]:
     """Shifts per second and wall ns per lane-step of the engine at each batch size."""
-    from physics.simulate import phase_grid, simulate_phases
+    from physics.phases import phase_grid, simulate_phases
 
     rows = []
     for size in sizes:
