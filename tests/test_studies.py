@@ -104,8 +104,8 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
             checked += 1
     assert checked >= 25
     # Sorted per metric by |elasticity|, and the physics reads right: more cone friction, a shorter sync.
-    sync = [r for r in rows if r["metric"] == "sync_time_s"]
-    assert [abs(r["elasticity"]) for r in sync] == sorted((abs(r["elasticity"]) for r in sync), reverse=True)
+    sync = [r for r in rows if r["metric"] == "sync_time_s" and np.isfinite(r["shown"])]
+    assert [abs(r["shown"]) for r in sync] == sorted((abs(r["shown"]) for r in sync), reverse=True)
     assert table[("sync_time_s", "sync.cone_mu")]["elasticity"] < -0.3
     assert table[("sync_time_s", "gearbox.primary_inertia")]["elasticity"] > 0.3
 
@@ -178,21 +178,133 @@ def test_bad_study_input():
     assert "sync.teeth" in _error(["fwd-midsize", "--sensitivity", "--params", "sync.teeth"])
 
 
-def test_sensitivity_flags_exploding_and_missing_entries():
-    """Elasticities through a chaotic shift (1e8 and more) and NaN ones are flagged untrusted and sorted last; the
-    CLI text lists them by name instead of printing them as numbers."""
-    import numpy as np
-
+def test_sensitivity_status_from_the_difference_check():
+    """Each entry's status from its tangent and its two central differences: a tangent that agrees with stable
+    differences is shown; one that does not gives way to the difference; differences that disagree, or an
+    exploding one, are flagged chaotic; a missing metric has no elasticity; without a check nothing is shown."""
     from author.fit.sensitivities import Sensitivity
-    from profiles import resolve_profile
 
     profile = resolve_profile("fwd-midsize")
     names = ["linkage.ratio", "sync.cone_mu", "driveline.final_drive"]
-    scaled = np.array([[-2.0, 0.5, -1.5e8], [np.nan, 1.0, 6.4e16]])
-    sens = Sensitivity(("peak_sync_force_N", "release_dip_N"), names, np.array([100.0, 10.0]), scaled)
-    ok = sens.trusted()
-    assert ok.tolist() == [[True, True, False], [False, True, False]]
+    # elasticities (metric value 100 and 10): -2, 0.5, -1.5e6 / nan, 0.1, 6.4e15
+    scaled = np.array([[-200.0, 50.0, -1.5e8], [np.nan, 1.0, 6.4e16]])
+    fd = np.array([[[-2.05, -2.01], [0.9, 0.91], [-0.3, 0.8]], [[-1.0, -1.02], [0.1, 0.1], [80.0, 81.0]]])
+    sens = Sensitivity(("peak_sync_force_N", "release_dip_N"), names, np.array([100.0, 10.0]), scaled, fd)
+    assert sens.status().tolist() == [["tangent", "difference", "chaotic"], ["difference", "tangent", "chaotic"]]
+    shown = sens.shown()
+    assert shown[0, 0] == pytest.approx(-2.0) and shown[0, 1] == pytest.approx(0.91) and np.isnan(shown[0, 2])
     rows = sens.rows(profile)
     first = [r for r in rows if r["metric"] == "peak_sync_force_N"]
     assert [r["parameter"] for r in first] == ["linkage.ratio", "sync.cone_mu", "driveline.final_drive"]
-    assert [r["trusted"] for r in first] == [True, True, False]
+    assert [r["trusted"] for r in first] == [True, False, False]
+    missing = Sensitivity(("second_load_N",), names, np.array([np.nan]), np.zeros((1, 3)), np.zeros((1, 3, 2)))
+    assert missing.status().tolist() == [["no event"] * 3]
+    unchecked = Sensitivity(("peak_sync_force_N",), names, np.array([100.0]), np.ones((1, 3)))
+    assert unchecked.status().tolist() == [["unchecked"] * 3] and np.all(np.isnan(unchecked.shown()))
+
+
+LIBRARY_S = 0.45  # long enough for every library profile to synchronize; engagement may fall outside
+LIBRARY_PARAMS = {
+    "physical": ("linkage.ratio", "linkage.stiffness", "sync.cone_mu", "gearbox.drag_torque"),
+    "behavioural": ("detent.neutral_force", "presync.force", "sync.impulse", "knob.mass"),
+}
+CHECK_STEP = 5e-3  # a third step, between the two of FD_STEPS: the check must hold beyond its own steps
+
+
+@pytest.fixture(scope="session")
+def library_sensitivities():
+    """Every library profile, as it is: its sensitivity (with the difference check) and an independent central
+    difference of each metric at `CHECK_STEP`. One compile per kind (same parameters, steps and lanes)."""
+    from author.fit import sensitivities as sens_mod
+    from physics.simulate import default_maneuver, setup_arrays, sim_input
+    from profiles import library_names
+
+    out = {}
+    for name in library_names():
+        profile = resolve_profile(name)
+        names = LIBRARY_PARAMS[profile.kind]
+        sim = sim_input(profile)
+        man = default_maneuver(sim, "robot")
+        n = int(round(LIBRARY_S / sim.dt))
+        sens = sens_mod.sensitivity(profile, sim, man, n, False, names=names, progress=False)
+        rows = np.ones((sens_mod.FD_CHUNK, len(names)))
+        for j in range(len(names)):
+            rows[2 * j, j], rows[2 * j + 1, j] = 1 + CHECK_STEP, 1 - CHECK_STEP
+        m = np.asarray(
+            sens_mod.scaled_metrics(
+                sim.kind,
+                names,
+                sim.params,
+                sim.gate,
+                sim.operating,
+                setup_arrays(sim.setup),
+                man,
+                n,
+                sim.dt,
+                False,
+                rows,
+            )
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            check = ((m[0 : 2 * len(names) : 2] - m[1 : 2 * len(names) : 2]) / (2 * CHECK_STEP) / sens.values).T
+        out[name] = (profile, sens, check)
+    return out
+
+
+def test_library_sensitivities_print_only_numbers_that_hold(library_sensitivities):
+    """On every library profile as it is (chattering rings included): every printed elasticity is finite and
+    sane, every printed tangent agrees with a central difference at a third step within 10 %, and every
+    entry that is not printed is flagged (chaotic or no event), never NaN or 1e16 in a number's place."""
+    from author.fit.sensitivities import AGREE_ABS, ELASTICITY_TRUST
+
+    kinds, tangents, differences, chaotic = set(), 0, 0, 0
+    for name, (profile, sens, check) in library_sensitivities.items():
+        kinds.add(profile.kind)
+        rows = sens.rows(profile)
+        status = sens.status()
+        for r in rows:
+            assert r["status"] in ("tangent", "difference", "chaotic", "no event"), (name, r)
+            shown = r["shown"]
+            if r["status"] in ("chaotic", "no event"):
+                assert not np.isfinite(shown), (name, r)
+                continue
+            assert np.isfinite(shown) and abs(shown) <= ELASTICITY_TRUST, (name, r)
+        for i, metric in enumerate(sens.metrics):
+            for j, param in enumerate(sens.names):
+                if status[i, j] == "tangent":
+                    el = sens.elasticity()[i, j]
+                    assert abs(el - check[i, j]) <= 0.1 * abs(check[i, j]) + AGREE_ABS, (name, metric, param, el)
+                    tangents += 1
+                differences += status[i, j] == "difference"
+                chaotic += status[i, j] == "chaotic"
+    assert kinds == {"physical", "behavioural"}
+    # The check decides, both ways: tangents that hold are printed, and the chattering rings give some that
+    # do not (printed as differences or flagged).
+    assert tangents >= 20 and differences + chaotic >= 5, (tangents, differences, chaotic)
+
+
+def test_library_sensitivity_cli_flags_instead_of_printing(library_sensitivities, capsys):
+    """The CLI text on the default profile: no nan, inf or absurd number; the untrusted entries by name."""
+    import re
+
+    code = _cli(
+        [
+            "fwd-midsize",
+            "--sensitivity",
+            "--params",
+            ",".join(LIBRARY_PARAMS["physical"]),
+            "--duration",
+            str(LIBRARY_S),
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    text = capsys.readouterr().out
+    assert not re.search(r"\b(nan|inf|-inf)\b", text, re.I)
+    printed = [float(v) for v in re.findall(r"^\s+\S+\s+([+-]\d+\.\d+)", text, re.M)]
+    assert printed and all(abs(v) <= 50 for v in printed)
+    _, sens, _ = library_sensitivities["fwd-midsize"]
+    if np.any(sens.status() == "chaotic"):
+        assert "chaotic: not a number" in text
+    if np.any(sens.status() == "difference"):
+        assert "central difference: the tangent is not stable" in text

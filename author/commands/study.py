@@ -2,7 +2,9 @@
 
 - `--sensitivity`: the derivative of every smooth metric with respect to every fittable parameter, by JAX
   (forward mode through the whole shift), as elasticities (% change of the metric per % change of the
-  parameter; a table counts as one parameter, all knots scaled together), sorted per metric.
+  parameter; a table counts as one parameter, all knots scaled together), sorted per metric. Each is checked
+  against central differences at two steps: where the tangent disagrees with stable differences the
+  difference is printed and marked, where the differences disagree the entry is "chaotic: not a number".
 - `--monte-carlo N`: N shifts with the tooth phase uniform over a pitch and each `--tolerance NAME=REL`
   parameter uniform within +-REL of its value: the distribution of every metric and the probability of a clash.
 - `--sweep NAME=START:STOP:N` (repeatable, a full grid): batched runs over parameter or operating values,
@@ -225,30 +227,38 @@ def _sensitivity(args, profile, sim, progress: bool) -> int:
         from author.fit.cluster import sensitivity_on_ray
 
         sens = sensitivity_on_ray(profile, sim, maneuver, n_steps, position, args.ray, names=names, progress=progress)
+        sens = sensitivities.difference_check(sens, sim, maneuver, n_steps, position)
     else:
         sens = sensitivities.sensitivity(profile, sim, maneuver, n_steps, position, names=names, progress=progress)
     rows = sens.rows(profile)
     if args.out:
-        keys = ["metric", "metric_value", "parameter", "value", "derivative", "elasticity", "trusted"]
+        keys = ["metric", "metric_value", "parameter", "value", "derivative", "elasticity", "difference", "status"]
+        keys += ["shown", "trusted"]
         _write_csv(args.out, keys, [[r[k] for k in keys] for r in rows])
     if args.json:
         json.dump(_clean({"profile": profile.id, "shift": sim.setup.name, "rows": rows}), sys.stdout)
         print()
         return 0
+    steps = " and ".join(f"{h:.1%}" for h in sensitivities.FD_STEPS)
     print(f"{profile.name}, shift {sim.setup.name}: elasticities (% change of the metric per % of the parameter)")
+    print(
+        f"  each checked against central differences at {steps} steps; shown where they agree within "
+        f"{sensitivities.AGREE_REL:.0%}"
+    )
     for metric in sens.metrics:
         mine = [r for r in rows if r["metric"] == metric]
         value = mine[0]["metric_value"] if mine else math.nan
-        print(f"\n  {metric} = {value:.4g}")
-        if not math.isfinite(value):
-            print("    (no such event in this shift)")
+        if not math.isfinite(value) or value == 0:
+            print(f"\n  {metric}: no such event in this shift (no elasticity)")
             continue
-        for r in [r for r in mine if r["trusted"]][:SHOW_TOP]:
-            print(f"    {r['parameter']:<34} {r['elasticity']:+9.3f}")
-        flagged = [r["parameter"] for r in mine if not r["trusted"]]
+        print(f"\n  {metric} = {value:.4g}")
+        for r in [r for r in mine if math.isfinite(r["shown"])][:SHOW_TOP]:
+            note = "" if r["status"] == "tangent" else "  (central difference: the tangent is not stable)"
+            print(f"    {r['parameter']:<34} {r['shown']:+9.3f}{note}")
+        flagged = [r["parameter"] for r in mine if not math.isfinite(r["shown"])]
         if flagged:
             print(
-                f"    untrusted ({len(flagged)}: derivative not finite or exploding through the shift's chaotic "
-                f"trajectory): {', '.join(flagged[:SHOW_TOP])}{', ...' if len(flagged) > SHOW_TOP else ''}"
+                f"    chaotic: not a number ({len(flagged)}: the central differences at the two steps disagree): "
+                f"{', '.join(flagged[:SHOW_TOP])}{', ...' if len(flagged) > SHOW_TOP else ''}"
             )
     return 0

@@ -421,20 +421,30 @@ def _result_html(analysis, kind: str, initial_loss: float, final_loss: float) ->
 
 
 def sensitivity_html(result, profile: Profile, seconds: float, top: int = 4) -> str:
-    el = result.elasticity()
-    ok = result.trusted()
+    shown = result.shown()
+    status = result.status()
     rows = []
     for i, metric in enumerate(result.metrics):
-        order = [j for j in np.argsort(-np.nan_to_num(np.abs(el[i]), nan=0.0)) if ok[i, j]][:top]
-        cells = ", ".join(f"{html.escape(result.names[j])} {el[i, j]:+.2f}" for j in order) or "&mdash;"
-        flagged = int(np.sum(~ok[i]))
+        order = [j for j in np.argsort(-np.nan_to_num(np.abs(shown[i]), nan=-1.0)) if np.isfinite(shown[i, j])][:top]
+        cells = (
+            ", ".join(
+                f"{html.escape(result.names[j])} {shown[i, j]:+.2f}" + ("" if status[i, j] == "tangent" else "&dagger;")
+                for j in order
+            )
+            or "&mdash;"
+        )
+        flagged = int(np.sum(~np.isfinite(shown[i]) & (status[i] != "no event")))
         if flagged:
-            cells += f" ({flagged} untrusted: the derivative explodes)"
+            cells += f" ({flagged} chaotic: not a number)"
+        if np.all(status[i] == "no event"):
+            cells = "no such event in this shift"
         rows.append([html.escape(metric), f"{result.values[i]:.4g}", cells])
     return table_html(
         "sf-sensitivity",
         ["metric", "value", f"largest elasticities (top {top})"],
         rows,
         title=f"Sensitivities of {html.escape(profile.id)} ({len(result.names)} parameters, {seconds:.1f} s)",
-        note="elasticity: % change of the metric per % change of the parameter",
+        note="elasticity: % change of the metric per % change of the parameter, checked against central "
+        "differences; &dagger;: the central difference (the tangent is not stable there); chaotic: the "
+        "differences at two steps disagree",
     )
