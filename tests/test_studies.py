@@ -104,7 +104,7 @@ def test_sensitivities_match_central_differences(damped, profile_file, capsys):
             checked += 1
     assert checked >= 25
     # Sorted per metric by |elasticity|, and the physics reads right: more cone friction, a shorter sync.
-    sync = [r for r in rows if r["metric"] == "sync_time_s" and np.isfinite(r["shown"])]
+    sync = [r for r in rows if r["metric"] == "sync_time_s" and r["shown"] is not None]
     assert [abs(r["shown"]) for r in sync] == sorted((abs(r["shown"]) for r in sync), reverse=True)
     assert table[("sync_time_s", "sync.cone_mu")]["elasticity"] < -0.3
     assert table[("sync_time_s", "gearbox.primary_inertia")]["elasticity"] > 0.3
@@ -203,9 +203,10 @@ def test_sensitivity_status_from_the_difference_check():
     assert unchecked.status().tolist() == [["unchecked"] * 3] and np.all(np.isnan(unchecked.shown()))
 
 
-LIBRARY_S = 0.45  # long enough for every library profile to synchronize; engagement may fall outside
+# The shift and the physical parameters of test_sensitivities_match_central_differences: the same compiles
+LIBRARY_S = SENS_S
 LIBRARY_PARAMS = {
-    "physical": ("linkage.ratio", "linkage.stiffness", "sync.cone_mu", "gearbox.drag_torque"),
+    "physical": SENS_PARAMS,
     "behavioural": ("detent.neutral_force", "presync.force", "sync.impulse", "knob.mass"),
 }
 CHECK_STEP = 5e-3  # a third step, between the two of FD_STEPS: the check must hold beyond its own steps
