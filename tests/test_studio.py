@@ -87,15 +87,18 @@ def test_metrics_table_is_in_shift_quality_terms_with_the_spread_over_tooth_phas
 
 
 def test_sensitivity_table_names_the_parameters_that_matter_most():
+    """Shown entries sorted by size, a central difference marked, chaotic ones counted, never printed."""
     from author.fit.sensitivities import Sensitivity
     from author.studio.fit_panel import sensitivity_html
 
-    result = Sensitivity(
-        ("sync_time_s",), ["sync.cone_mu", "linkage.ratio", "inner.mass"], np.array([0.2]), np.array([[-0.3, 0.1, 0.0]])
-    )
+    names = ["sync.cone_mu", "linkage.ratio", "inner.mass", "driveline.final_drive"]
+    fd = np.array([[[-1.49, -1.5], [0.8, 0.81], [0.0, 0.0], [3.0, -9.0]]])
+    result = Sensitivity(("sync_time_s",), names, np.array([0.2]), np.array([[-0.3, 0.1, 0.0, 4.0e7]]), fd)
     table = sensitivity_html(result, profiles.resolve_profile("fwd-midsize"), 1.0)
     row = re.search(r"<td[^>]*>sync_time_s</td>(.*?)</tr>", table).group(1)
-    assert row.index("sync.cone_mu -1.50") < row.index("linkage.ratio +0.50") < row.index("inner.mass +0.00")
+    assert row.index("sync.cone_mu -1.50") < row.index("linkage.ratio +0.81&dagger;") < row.index("inner.mass +0.00")
+    assert "driveline.final_drive" not in row and "(1 chaotic: not a number)" in row
+    assert "nan" not in row.lower() and "e+07" not in row
 
 
 def test_latest_worker_runs_the_newest_job_and_drops_the_backlog():

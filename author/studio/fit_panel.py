@@ -366,7 +366,10 @@ class FitPanel:
             if self._stop.is_set():
                 raise StopFit
             self.study_table.content = message_html(
-                "sf-study-status", f"{done} of {total} parameters, {time.perf_counter() - t0:.1f} s...", "#495057"
+                "sf-study-status",
+                f"{done / total:.0%} (the tangents, then their check against central differences), "
+                f"{time.perf_counter() - t0:.1f} s...",
+                "#495057",
             )
 
         try:
@@ -433,9 +436,10 @@ def sensitivity_html(result, profile: Profile, seconds: float, top: int = 4) -> 
             )
             or "&mdash;"
         )
-        flagged = int(np.sum(~np.isfinite(shown[i]) & (status[i] != "no event")))
-        if flagged:
-            cells += f" ({flagged} chaotic: not a number)"
+        for word, what in (("chaotic", "chaotic: not a number"), ("unchecked", "unchecked: not shown")):
+            flagged = int(np.sum(status[i] == word))
+            if flagged:
+                cells += f" ({flagged} {what})"
         if np.all(status[i] == "no event"):
             cells = "no such event in this shift"
         rows.append([html.escape(metric), f"{result.values[i]:.4g}", cells])
