@@ -8,7 +8,10 @@ author side never calls runtime code (they meet over Zenoh and the profile file 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import logging
+import os
 import sys
 import traceback
 from collections.abc import Sequence
@@ -53,9 +56,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command (in-process: the tests call it); its exit status."""
+    return _dispatch(argv)[0]
+
+
+def entry() -> None:
+    """The `shiftfeel` program: run the command named by `sys.argv`, then exit. A command module that sets
+    `EXIT_WITHOUT_TEARDOWN` has closed all it opened when its `run` returns; its process ends with `os._exit`
+    once the logs and standard streams are flushed, without the interpreter's teardown (0.5-1.4 s with JAX
+    loaded, `shiftfeel rig`'s exit after a fault cannot spare it)."""
+    code, module = _dispatch(None)
+    if not getattr(module, "EXIT_WITHOUT_TEARDOWN", False):
+        sys.exit(code)
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe: nothing left to write
+            stream.flush()
+    os._exit(code)
+
+
+def _dispatch(argv: Sequence[str] | None) -> tuple[int, object]:
     parser = build_parser()
     args = parser.parse_args(argv)
     module = importlib.import_module(COMMANDS[args.command])
+    return _run(module, args), module
+
+
+def _run(module: object, args: argparse.Namespace) -> int:
     try:
         return int(module.run(args) or 0)
     except UserError as e:
@@ -78,4 +105,4 @@ def usage_exit_code(e: UserError) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -24,6 +24,7 @@ import time
 
 log = logging.getLogger("shiftfeel.rig")
 
+EXIT_WITHOUT_TEARDOWN = True  # `run` has stopped the rig, closed Zenoh and the recordings when it returns
 STATUS_CHECK_S = 0.05
 OVERRUN_WARNING_PERIOD_S = 5.0
 DRIVER_SETTLE_S = 0.5

@@ -8,10 +8,14 @@ then killed.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
+import sys
 import time
+import traceback
+from collections.abc import Callable
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 from typing import Any
@@ -62,6 +66,28 @@ def realtime_process(pid: int, priority: int, cpus: set[int] | None = None) -> s
     return f"process {pid}: {', '.join(done)} ({len(tids)} threads)"
 
 
+def end_without_teardown(target: Callable[..., object], *args: object) -> None:
+    """Target of a rig child process (spawn): run `target(*args)`, flush the logs and the standard streams, then
+    end the process with `os._exit`, its exit code as `multiprocessing` gives it (0 on return, `SystemExit`'s code,
+    1 after an uncaught exception, whose traceback is printed). The interpreter's teardown is skipped: with JAX
+    loaded it takes 0.5-1.4 s, time the rig's stop after a fault cannot spare. The targets close what they opened
+    (shared memory, the bus, recordings, pipes) before they return."""
+    code = 0
+    try:
+        target(*args)
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):  # closed or gone: nothing left to write
+                stream.flush()
+    os._exit(code)
+
+
 def hub_main(conn: Any, stop: Any, parent_pid: int) -> None:
     """Target of the hub process: a socketcand hub on 127.0.0.1, its port sent through `conn`; it runs until
     `stop` (the read end of a pipe) reads the end of file: the supervisor closed its end, or died. It dies with
@@ -83,7 +109,12 @@ def start_hub(ctx: BaseContext) -> tuple[BaseProcess, Any, int]:
     Raises `RigError` when it exits or does not report its port within `HUB_START_TIMEOUT_S`."""
     parent, child = ctx.Pipe(duplex=False)
     stop_reader, stop_writer = ctx.Pipe(duplex=False)
-    hub = ctx.Process(target=hub_main, args=(child, stop_reader, os.getpid()), name="socketcand-hub", daemon=True)
+    hub = ctx.Process(
+        target=end_without_teardown,
+        args=(hub_main, child, stop_reader, os.getpid()),
+        name="socketcand-hub",
+        daemon=True,
+    )
     hub.start()
     stop_reader.close()
     child.close()

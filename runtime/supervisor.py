@@ -29,7 +29,14 @@ from .config import CanSettings, RigConfig, with_can
 from .loop_process import loop_main
 from .profile_mailbox import ProfileMailbox
 from .rig_loop import LoopOptions
-from .rig_processes import ProcessWatch, companion_cpus, end_process, realtime_process, start_hub
+from .rig_processes import (
+    ProcessWatch,
+    companion_cpus,
+    end_process,
+    end_without_teardown,
+    realtime_process,
+    start_hub,
+)
 from .rig_report import gear_name, status_body, summary, to_wire, with_process_exits
 from .shm import (
     CMD_ESTOP,
@@ -169,7 +176,9 @@ class Rig:
             )
             # not a daemon: the raw CAN recorder is a child of the loop process; the loop ends by itself when
             # this process is gone (it checks its parent)
-            self._loop = self._ctx.Process(target=loop_main, args=(self._shm.name, cfg, options), name="rig-loop")
+            self._loop = self._ctx.Process(
+                target=end_without_teardown, args=(loop_main, self._shm.name, cfg, options), name="rig-loop"
+            )
             self._loop.start()
             self._processes.watch("rig loop", self._loop)
             self._wait_ready()

@@ -29,6 +29,7 @@ from physics.errors import BusOpenError, LinkError, UserError, VirtualActuatorEr
 from runtime.actuator_status import ActuatorSnapshot, SharedStatus
 from runtime.can_link import open_bus
 from runtime.driver_hand import DriverParams
+from runtime.rig_processes import end_without_teardown
 from runtime.rt_loop import die_with_parent
 from runtime.socketcand_hub import SocketcandHub
 from runtime.virtual_drive import VirtualActuator, VirtualActuatorConfig
@@ -123,7 +124,10 @@ class VirtualActuatorProcess:
         self._ctx = ctx if ctx is not None else multiprocessing.get_context("spawn")
         self.status = SharedStatus(self._ctx)
         self._process = self._ctx.Process(
-            target=process_main, args=(config, self.status, os.getpid()), name="virtual-actuator", daemon=True
+            target=end_without_teardown,
+            args=(process_main, config, self.status, os.getpid()),
+            name="virtual-actuator",
+            daemon=True,
         )
         self.port = 0
 

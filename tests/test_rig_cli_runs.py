@@ -1,11 +1,20 @@
 """The rig's command line and recordings on the virtual rig, with real processes: `shiftfeel rig --virtual
---duration ... --json`, `--self-test`, and `--log` of signals and raw CAN frames."""
+--duration ... --json`, `--self-test`, `--log` of signals and raw CAN frames, and the CLI's exit after a kill -9
+of one of the rig's processes."""
 
 from __future__ import annotations
 
 import argparse
+import glob
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from test_rig_e2e import wait_state
@@ -83,3 +92,47 @@ def test_signals_and_raw_can_are_recorded(tmp_path):
     text = frames.read_text()
     for frame_id in ("101", "102", "103", "181", "182"):  # the command set and the feedback set
         assert f" {frame_id} " in text or f" {frame_id}x " in text, frame_id
+
+
+CLI_EXIT_BOUND_S = 2.0  # issue 14: the rig shuts down the rest and exits within 2 s of a process's death
+LOADED_MARGIN = 2.0  # a machine with both cores busy (the suite's own load) stretches every stage
+
+
+def test_cli_exits_with_an_honest_summary_and_its_recordings_soon_after_the_actuator_is_killed(tmp_path, capsys):
+    from asammdf import MDF
+    from test_rig_soak import START_TIMEOUT_S, Output, alive, children
+
+    mf4, blf = tmp_path / "signals.mf4", tmp_path / "frames.blf"
+    cmd = [sys.executable, "-m", "author.cli", "rig", "--virtual", "--duration", str(START_TIMEOUT_S + 60.0),
+           "--json", "--log", str(mf4), "--log", str(blf)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out = Output(proc)
+        out.wait_for(r"rig state INIT -> RUNNING", START_TIMEOUT_S)
+        actuator = int(out.wait_for(r"virtual actuator process (\d+)", 10.0).group(1))
+        family = [p for p in children(proc.pid) if "resource_tracker" not in Path(f"/proc/{p}/cmdline").read_text()]
+        family += [c for p in family for c in children(p)]  # the loop's raw CAN recorder
+        shm = glob.glob(f"/dev/shm/shiftfeel-rig-{proc.pid}-*")
+        assert shm, "the rig's shared memory segment is not where it should be"
+        t_kill = time.perf_counter()
+        os.kill(actuator, signal.SIGKILL)
+        stdout = proc.stdout.read()  # to the end of file: the CLI has exited (or closed its stdout to exit)
+        code = proc.wait(30.0)
+        exit_s = time.perf_counter() - t_kill
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10.0)
+    summary = json.loads(stdout)
+    assert code == 3, (code, "".join(out.lines[-20:]))
+    assert summary["state"] == "FAULT" and summary["fault"] == "the virtual actuator process died (killed by SIGKILL)"
+    assert not [p for p in family if alive(p)], "rig processes outlived the CLI"
+    assert not [p for p in shm if Path(p).exists()], "the shared memory outlived the rig"
+    with MDF(mf4) as mdf:  # finalised at the stop: every tick recorded, in order
+        ticks = mdf.get("tick").samples
+    assert len(ticks) > 500 and np.all(np.diff(ticks) >= 1)
+    with can.BLFReader(str(blf)) as reader:
+        assert sum(1 for _ in reader) > 500
+    with capsys.disabled():
+        print(f"\nactuator killed: the CLI exited {exit_s:.2f} s later (code {code}, {len(ticks)} ticks recorded)")
+    assert exit_s < CLI_EXIT_BOUND_S * LOADED_MARGIN, f"the CLI exited {exit_s:.2f} s after the kill"

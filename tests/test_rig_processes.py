@@ -92,3 +92,30 @@ def test_exit_reasons_in_words():
     assert exit_reason("socketcand hub", -9) == "the socketcand hub process died (killed by SIGKILL)"
     assert exit_reason("rig loop", 2) == "the rig loop process exited with code 2"
     assert exit_reason("virtual actuator", None) == "the virtual actuator process is gone"
+
+
+ENDS = textwrap.dedent(
+    """
+    import atexit, sys
+    from runtime.rig_processes import end_without_teardown
+    def target(how):
+        atexit.register(print, "teardown ran")  # the interpreter's teardown would print this
+        print("target ran")
+        if how == "exit 2":
+            raise SystemExit(2)
+        if how == "raise":
+            raise ValueError("broken")
+    end_without_teardown(target, sys.argv[1])
+    print("after os._exit")
+    """
+)
+
+
+def test_a_rig_child_ends_with_its_exit_code_and_its_output_without_the_interpreters_teardown():
+    for how, code in (("return", 0), ("exit 2", 2), ("raise", 1)):
+        proc = subprocess.run(
+            [sys.executable, "-c", ENDS, how], capture_output=True, text=True, cwd=ROOT, timeout=WAIT_S
+        )
+        assert proc.returncode == code, (how, proc.stderr)
+        assert proc.stdout == "target ran\n", (how, proc.stdout)  # flushed though stdout is a pipe
+        assert ("ValueError: broken" in proc.stderr) == (how == "raise"), proc.stderr

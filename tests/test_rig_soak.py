@@ -44,7 +44,7 @@ def _rss(pid: int) -> int:
     return int(re.search(r"^VmRSS:\s+(\d+) kB", text, re.M).group(1)) * 1024
 
 
-def _children(pid: int) -> list[int]:
+def children(pid: int) -> list[int]:
     out = []
     for stat in glob.glob("/proc/[0-9]*/stat"):
         try:
@@ -56,7 +56,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except OSError:
@@ -107,8 +107,8 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
         out.wait_for(r"rig state INIT -> RUNNING", START_TIMEOUT_S)
         actuator = int(out.wait_for(r"virtual actuator process (\d+)", 10.0).group(1))
         t_running = time.monotonic()
-        helpers = [p for p in _children(proc.pid) if "resource_tracker" in Path(f"/proc/{p}/cmdline").read_text()]
-        (loop,) = [p for p in _children(proc.pid) if p not in (hub, actuator, *helpers)]
+        helpers = [p for p in children(proc.pid) if "resource_tracker" in Path(f"/proc/{p}/cmdline").read_text()]
+        (loop,) = [p for p in children(proc.pid) if p not in (hub, actuator, *helpers)]
         watched = {"supervisor": proc.pid, "loop": loop, "actuator": actuator}
         samples: dict[str, list[tuple[float, int]]] = {k: [] for k in watched}
         while (elapsed := time.monotonic() - t_running) < SOAK_S:
@@ -118,17 +118,17 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
             time.sleep(min(5.0, max(0.0, SOAK_S - elapsed)))
         for name, pid in watched.items():
             samples[name].append((time.monotonic() - t_running, _rss(pid)))
-        family = [pid for pid in _children(proc.pid) if pid not in helpers]
-        grandchildren = [c for pid in family for c in _children(pid)]  # the loop's raw CAN recorder
+        family = [pid for pid in children(proc.pid) if pid not in helpers]
+        grandchildren = [c for pid in family for c in children(pid)]  # the loop's raw CAN recorder
         shm = glob.glob(f"/dev/shm/shiftfeel-rig-{proc.pid}-*")
         assert shm, "the rig's shared memory segment is not where it should be"
         t_kill, t_kill_wall = time.perf_counter(), time.time()
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(EXIT_TIMEOUT_S)
         deadline = time.monotonic() + EXIT_TIMEOUT_S
-        while any(_alive(p) for p in family + grandchildren) and time.monotonic() < deadline:
+        while any(alive(p) for p in family + grandchildren) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not [p for p in family + grandchildren if _alive(p)], "rig processes outlived the supervisor"
+        assert not [p for p in family + grandchildren if alive(p)], "rig processes outlived the supervisor"
         while any(Path(p).exists() for p in shm) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not [p for p in shm if Path(p).exists()], "the shared memory outlived the rig"
