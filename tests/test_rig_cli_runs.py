@@ -95,7 +95,7 @@ def test_signals_and_raw_can_are_recorded(tmp_path):
 
 
 CLI_EXIT_BOUND_S = 2.0  # issue 14: the rig shuts down the rest and exits within 2 s of a process's death
-LOADED_MARGIN = 2.0  # a machine with both cores busy (the suite's own load) stretches every stage
+LOADED_MARGIN = 1.5  # a machine with both cores busy stretches every stage (docs/performance.md, "Runtime")
 
 
 def test_cli_exits_with_an_honest_summary_and_its_recordings_soon_after_the_actuator_is_killed(tmp_path, capsys):
