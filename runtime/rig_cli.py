@@ -150,9 +150,20 @@ def _run_rig(args: argparse.Namespace, cfg, profile) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     rig = Rig(cfg, profile, virtual=virtual, logs=args.log)
     node = session = None
+    zenoh_side = bool(args.rig_id or args.listen or args.connect or args.zenoh_config)
+    warm = None
     try:
+        if zenoh_side:
+            # the validator compiles (or loads) its simulation in this process while the loop process loads its
+            # renderers on its own CPU: the two overlap instead of one after the other
+            from profiles import wire
+
+            from .zenoh_rig import ValidatorWarmUp
+
+            warm = ValidatorWarmUp(wire.check_rig_id(args.rig_id or "rig"), profile).start()
         rig.start()
-        if args.rig_id or args.listen or args.connect or args.zenoh_config:
+        if warm is not None:
+            warm.wait()
             node, session = _start_zenoh(args, rig)
         _supervise(args, rig, stop, reason)
     finally:
@@ -171,6 +182,7 @@ def _run_rig(args: argparse.Namespace, cfg, profile) -> int:
 
 
 def _start_zenoh(args: argparse.Namespace, rig):
+    """The rig's Zenoh node, its validator already warm (`ValidatorWarmUp`), and the session it runs on."""
     from profiles import wire
 
     from .zenoh_rig import RigNode
@@ -180,7 +192,7 @@ def _start_zenoh(args: argparse.Namespace, rig):
     if warning := wire.open_rig_warning(config):
         log.warning("%s", warning)
     session = wire.open_session(config)
-    node = RigNode(session, rig_id, rig, prefix=wire.check_prefix(args.prefix)).start()
+    node = RigNode(session, rig_id, rig, prefix=wire.check_prefix(args.prefix), warm_validator=False).start()
     log.info("rig %s on Zenoh (prefix %s)", rig_id, args.prefix)
     rig.on_event = lambda ev: node.status_changed() if ev["event"] == "state" else None
     return node, session

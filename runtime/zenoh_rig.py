@@ -77,6 +77,54 @@ class RigBackend(Protocol):
         ...
 
 
+def warm_validator(rig_id: str, active: Profile | None) -> float:
+    """Validate `active` (or the stock default when `active` has no physical design): the stability check
+    compiles its simulation once per step bucket, which takes seconds; done before the rig goes online, a push
+    is answered in the time of a check. Returns the seconds it took; a failing profile is logged, not raised."""
+    from profiles import DEFAULT_PROFILE, resolve_profile
+
+    checks_step = active is not None and REGISTRY[active.kind].physical_design
+    profile = active if checks_step else resolve_profile(DEFAULT_PROFILE)
+    t0 = time.monotonic()
+    try:
+        validate(profile)
+    except UserError as e:
+        log.warning("rig %s: the active profile fails validation: %s", rig_id, wire.printable(e, 300))
+    took = time.monotonic() - t0
+    log.info("rig %s: validator ready in %.1f s", rig_id, took)
+    return took
+
+
+class ValidatorWarmUp:
+    """`warm_validator` on a thread of its own, so that it overlaps the rig's start-up (the loop process
+    loads its renderers on its CPU meanwhile); `wait()` joins it and raises what it raised.
+
+    Use: `warm = ValidatorWarmUp(rig_id, profile).start()`, start the rig, `warm.wait()`, then a
+    `RigNode(..., warm_validator=False)`.
+    """
+
+    def __init__(self, rig_id: str, active: Profile | None):
+        self._args = (rig_id, active)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="validator-warm-up", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            warm_validator(*self._args)
+        except BaseException as e:  # noqa: BLE001 (handed to the caller's thread by `wait`)
+            self._error = e
+
+    def start(self) -> ValidatorWarmUp:
+        self._thread.start()
+        return self
+
+    def wait(self) -> None:
+        """Until the warm-up has finished; raises the exception it ended with, if any."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+
 @dataclass
 class NodeCounters:
     """What the node has done since it started; published in the status as `node`."""
@@ -214,19 +262,7 @@ class RigNode:
         return self
 
     def _warm_validator(self) -> None:
-        """Validate the active profile (or the stock default): the stability check compiles its simulation once
-        per step bucket, which takes seconds; done here, a push is answered in the time of a check."""
-        from profiles import DEFAULT_PROFILE, resolve_profile
-
-        active = self._backend.active_profile()
-        checks_step = active is not None and REGISTRY[active.kind].physical_design
-        profile = active if checks_step else resolve_profile(DEFAULT_PROFILE)
-        t0 = time.monotonic()
-        try:
-            validate(profile)
-        except UserError as e:
-            log.warning("rig %s: the active profile fails validation: %s", self.rig_id, wire.printable(e, 300))
-        log.info("rig %s: validator ready in %.1f s", self.rig_id, time.monotonic() - t0)
+        warm_validator(self.rig_id, self._backend.active_profile())
 
     def close(self) -> None:
         """Withdraw the liveliness token, stop publishing, undeclare everything (e-stop subscriber last)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 
 import numpy as np
 import pytest
@@ -44,6 +45,37 @@ def test_cli_duration_json_prints_one_summary(capsys):
     assert 0.0 < summary["command_latency_us"]["p50"] <= summary["tick_compute_us"]["p50"]
     assert summary["ticks"] > 1000 and summary["gear"] == "N"
     assert code == (3 if summary["faults"] else 0)
+
+
+def test_zenoh_rig_warms_its_validator_while_the_rig_starts(monkeypatch, capsys):
+    # the validator's warm-up (seconds: it compiles or loads the stability check's simulation) overlaps the rig's
+    # start-up instead of following it; the node then goes online without warming it a second time
+    from runtime import zenoh_rig
+
+    calls: list[str] = []
+    original_warm, original_start = zenoh_rig.warm_validator, Rig.start
+
+    def warm(rig_id, active):
+        calls.append("warm-up begins")
+        return original_warm(rig_id, active)
+
+    def start(self):
+        original_start(self)
+        calls.append("rig started")
+
+    monkeypatch.setattr(zenoh_rig, "warm_validator", warm)
+    monkeypatch.setattr(Rig, "start", start)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = argparse.ArgumentParser()
+    rig_cli.add_parser(p.add_subparsers(dest="command"), "rig")
+    args = p.parse_args(
+        ["rig", "--virtual", "--duration", "1", "--json", "--rig-id", "warm", "--listen", f"tcp/127.0.0.1:{port}"]
+    )
+    rig_cli.run(args)
+    assert calls == ["warm-up begins", "rig started"]
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["ticks"] > 0
 
 
 def test_self_test_measures_bare_loop_machine_and_runtime_and_gives_a_verdict(capsys):

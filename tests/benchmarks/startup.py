@@ -7,7 +7,11 @@ the output, so the JSON shows where the start-up goes. The machine is shared: be
 measures, in the same run, the time a bare `python -c "import jax"` takes (the floor every JAX process pays)
 and gives the start-up as a ratio to it.
 
-    python tests/benchmarks/startup.py [--rounds 1]
+    python tests/benchmarks/startup.py [--rounds 1] [--baseline DIR] [--warm-only]
+
+`--baseline DIR` (another checkout, e.g. `git worktree add --detach DIR main`) runs the same starts from DIR
+too, alternating with this tree in each round on one compilation cache, and gives this tree's figures as
+ratios to the baseline's (the machine's load changes between rounds, never within a pair of starts).
 
 Goals on the 2-core development machine: cold <= 30 s, warm <= 10 s to RUNNING; the first push acknowledged
 <= 0.2 s after the rig runs.
@@ -34,12 +38,13 @@ STAGE = re.compile(r"^\[\s*([0-9.]+) s\] (.*)$")
 GOALS_S = {"cold_running": 30.0, "warm_running": 10.0, "ack_after_running": 0.2}
 
 
-def run_demo(cache: Path, timeout_s: float = 300.0) -> dict:
-    """One demo start: wall seconds (from just before the process starts) to each stage, RUNNING, first ack."""
+def run_demo(cache: Path, timeout_s: float = 300.0, root: Path = ROOT) -> dict:
+    """One demo start from checkout `root`: wall seconds (from just before the process starts) to each stage,
+    RUNNING, first ack."""
     env = {**os.environ, "SHIFTFEEL_JAX_CACHE": str(cache), "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "author.cli", "demo", "--profiles", "fwd-midsize", "--seconds", "20"]
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     lines: queue.Queue = queue.Queue()
 
     def read() -> None:  # each line timed as it arrives (a blocking reader: no line waits in a buffer)
@@ -86,44 +91,78 @@ def import_jax_s() -> float:
     return round(time.monotonic() - t, 3)
 
 
+def summarize(rounds: list[dict], floor: float) -> dict:
+    """Medians over the rounds of one tree, with the goals met or not."""
+
+    def med(kind: str, key: str) -> float | None:
+        xs = [r[kind][key] for r in rounds if kind in r and key in r[kind]]
+        return round(statistics.median(xs), 3) if xs else None
+
+    kinds = [k for k in ("cold", "warm") if any(k in r for r in rounds)]
+    out: dict = {
+        k: {key: med(k, key) for key in ("rig_running_s", "first_ack_s", "ack_after_running_s")} for k in kinds
+    }
+    for kind in kinds:
+        running = out[kind]["rig_running_s"]
+        out[kind]["running_over_import_jax"] = round(running / floor, 2) if running else None
+    meets = {}
+    if "cold" in out:
+        meets["cold_running"] = (out["cold"]["rig_running_s"] or 1e9) <= GOALS_S["cold_running"]
+    meets["warm_running"] = (out["warm"]["rig_running_s"] or 1e9) <= GOALS_S["warm_running"]
+    meets["ack_after_running"] = (
+        max(out[k]["ack_after_running_s"] or 1e9 for k in kinds) <= GOALS_S["ack_after_running"]
+    )
+    out["meets"] = meets
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=1, help="cold and warm starts each (default 1)")
+    ap.add_argument("--baseline", type=Path, help="another checkout to compare with, alternated in each round")
+    ap.add_argument("--warm-only", action="store_true", help="fill the cache once, then time warm starts only")
     args = ap.parse_args()
-    rounds = []
+    trees = {"this": ROOT} if args.baseline is None else {"baseline": args.baseline.resolve(), "this": ROOT}
+    rounds: dict[str, list[dict]] = {name: [] for name in trees}
     baseline = []
-    for _ in range(args.rounds):
-        with tempfile.TemporaryDirectory(prefix="shiftfeel-startup-") as d:
-            cache = Path(d) / "jax"
-            baseline.append(import_jax_s())
-            cold = run_demo(cache)
-            warm = run_demo(cache)
-            baseline.append(import_jax_s())
-            rounds.append({"cold": cold, "warm": warm, "cache_entries": len(list(cache.glob("*")))})
-
-    def med(kind: str, key: str) -> float | None:
-        xs = [r[kind][key] for r in rounds if key in r[kind]]
-        return round(statistics.median(xs), 3) if xs else None
-
+    with tempfile.TemporaryDirectory(prefix="shiftfeel-startup-") as d:
+        shared = Path(d) / "shared"
+        if args.warm_only:
+            run_demo(shared)  # fills the cache both trees load from (the same programs)
+        for i in range(args.rounds):
+            order = list(trees.items()) if i % 2 == 0 else list(reversed(trees.items()))
+            for name, root in order:
+                baseline.append(import_jax_s())
+                r: dict = {}
+                if args.warm_only:
+                    r["warm"] = run_demo(shared, root=root)
+                else:
+                    cache = Path(d) / f"{name}-{i}"
+                    r["cold"] = run_demo(cache, root=root)
+                    r["warm"] = run_demo(cache, root=root)
+                    r["cache_entries"] = len(list(cache.glob("*")))
+                rounds[name].append(r)
     floor = statistics.median(baseline)
-    summary = {
-        "cold": {k: med("cold", k) for k in ("rig_running_s", "first_ack_s", "ack_after_running_s")},
-        "warm": {k: med("warm", k) for k in ("rig_running_s", "first_ack_s", "ack_after_running_s")},
-        "import_jax_s": floor,
-        "goals_s": GOALS_S,
-        "load_1min": round(os.getloadavg()[0], 2),
-        "cpus": os.cpu_count(),
-    }
-    for kind in ("cold", "warm"):
-        running = summary[kind]["rig_running_s"]
-        summary[kind]["running_over_import_jax"] = round(running / floor, 2) if running else None
-    summary["meets"] = {
-        "cold_running": (summary["cold"]["rig_running_s"] or 1e9) <= GOALS_S["cold_running"],
-        "warm_running": (summary["warm"]["rig_running_s"] or 1e9) <= GOALS_S["warm_running"],
-        "ack_after_running": max(summary[k]["ack_after_running_s"] or 1e9 for k in ("cold", "warm"))
-        <= GOALS_S["ack_after_running"],
-    }
-    summary["rounds"] = rounds
+    summary: dict = {name: summarize(rs, floor) for name, rs in rounds.items()}
+    if args.baseline is not None:
+        this, base = summary["this"], summary["baseline"]
+        summary["this_over_baseline"] = {
+            kind: {
+                key: round(this[kind][key] / base[kind][key], 3) if this[kind][key] and base[kind][key] else None
+                for key in ("rig_running_s", "first_ack_s")
+            }
+            for kind in this
+            if kind in ("cold", "warm")
+        }
+    summary.update(
+        {
+            "import_jax_s": floor,
+            "goals_s": GOALS_S,
+            "load_1min": round(os.getloadavg()[0], 2),
+            "cpus": os.cpu_count(),
+            "rounds": rounds,
+        }
+    )
     print(json.dumps(summary, indent=1))
 
 
