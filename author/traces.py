@@ -62,18 +62,21 @@ MDF_UNITS: dict[str, dict[str, float]] = {
     "knob_position_m": {"m": 1.0, "mm": 1.0e-3},
     "knob_force_N": {"N": 1.0, "kN": 1.0e3},
     "input_speed_rad_s": {"rad/s": 1.0, "rpm": _TAU / 60.0, "1/min": _TAU / 60.0},
+    "countershaft_speed_rad_s": {"rad/s": 1.0, "rpm": _TAU / 60.0, "1/min": _TAU / 60.0},
+    "feedback_age_s": {"s": 1.0, "ms": 1.0e-3},
     "vehicle_speed_m_s": {"m/s": 1.0, "km/h": 1.0 / 3.6},
 }
 
 
-def read_mdf_trace(path: str | Path, channels: dict[str, str]) -> dict[str, np.ndarray]:
+def read_mdf_trace(path: str | Path, channels: dict[str, str], optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
     """Columns of an MDF4 recording (asammdf), aligned on one time base, in SI units.
 
     `channels` maps trace columns (`knob_position_m`, `knob_force_N`, optionally `input_speed_rad_s`,
     `vehicle_speed_m_s`) to channel names in the file. Each channel is read with its own time stamps and
     converted by its unit (`MDF_UNITS`; no unit means SI); all are resampled linearly onto the time stamps of
-    the knob position channel inside the span every channel covers. Returns the columns plus `time_s`,
-    starting at 0.
+    the knob position channel inside the span every channel covers. `optional`: channels read under their own
+    names when the file has them (a rig recording's `gear`, ...); their samples may be non-finite. Returns the columns
+    plus `time_s`, starting at 0.
     """
     from asammdf import MDF
     from asammdf.blocks.utils import MdfException
@@ -89,7 +92,8 @@ def read_mdf_trace(path: str | Path, channels: dict[str, str]) -> dict[str, np.n
         raise TraceError(f"{path}: not an MDF file ({e})") from None
     read: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     with mdf:
-        for column, name in channels.items():
+        wanted = {**channels, **{n: n for n in optional if n not in channels and n in mdf.channels_db}}
+        for column, name in wanted.items():
             try:
                 signal = mdf.get(name)
             except MdfException:
@@ -102,7 +106,7 @@ def read_mdf_trace(path: str | Path, channels: dict[str, str]) -> dict[str, np.n
             v = np.asarray(signal.samples, np.float64) * scales.get(unit, 1.0)
             if t.size < 2:
                 raise TraceError(f"{path}: channel {name!r} has fewer than two samples")
-            bad = np.flatnonzero(~np.isfinite(v) | ~np.isfinite(t))
+            bad = np.flatnonzero((~np.isfinite(v) & (column in channels)) | ~np.isfinite(t))
             if bad.size:
                 raise TraceError(f"{path}: channel {name!r} has a non-finite sample at index {bad[0]}")
             step = np.diff(t)

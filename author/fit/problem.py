@@ -165,12 +165,29 @@ def _maneuver(spec: str | None, target: Target, target_sim: SimInput | None, sim
     return man, isinstance(man, PositionManeuver)
 
 
-def _trace_operating(target: Target, shift_from: str) -> dict[str, float]:
+def _trace_operating(target: Target, start: Profile, shift: str) -> dict[str, float]:
+    """Operating values a trace sets for its shift: the input and vehicle speeds at its start. A rig recording
+    has the countershaft speed instead of the input's (the input turns at it times the constant-mesh ratio), and
+    its gear column names its shift, which must be the fitted one."""
+    from physics.gears import gear_code
+    from profiles import parse_shift
+
     tr = target.trace or {}
+    shift_from, shift_to = parse_shift(shift, "--shift")
+    if "gear" in tr:
+        recorded = (int(round(tr["gear"][0])), int(round(tr["gear"][-1])))
+        if recorded != (gear_code(shift_from), gear_code(shift_to)):
+            raise LossError(
+                f"target {target.label}: the recording's last shift is gear {recorded[0]} to {recorded[1]} "
+                f"(0 = N), the fit simulates {shift} (set --shift)"
+            )
     out: dict[str, float] = {}
+    key = "operating.neutral_input_speed" if shift_from == "N" else "operating.shift_speed"
     if "input_speed_rad_s" in tr:
-        key = "operating.neutral_input_speed" if shift_from == "N" else "operating.shift_speed"
         out[key] = float(tr["input_speed_rad_s"][0])
+    elif "countershaft_speed_rad_s" in tr:
+        ratio = float(start.parameters["gearbox.constant_mesh_ratio"])
+        out[key] = float(tr["countershaft_speed_rad_s"][0]) * ratio
     if "vehicle_speed_m_s" in tr:
         out["operating.vehicle_speed"] = float(tr["vehicle_speed_m_s"][0])
     return out
@@ -254,7 +271,7 @@ def _target_setup(
     duration_s: float | None,
 ) -> TargetSetup:
     """The fitted profile's shift for one target, and the target's trace: simulated (a profile) or resampled."""
-    operating = {**_trace_operating(target, shift_from), **target.operating}
+    operating = {**_trace_operating(target, start, shift), **target.operating}
     candidate_profile = start.with_values(operating, f"target {target.label}") if operating else start
     sim = sim_input(candidate_profile, shift)
     tsim = sim_input(target.profile, shift) if target.is_profile else None

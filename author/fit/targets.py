@@ -39,6 +39,13 @@ DEFAULT_CHANNELS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
 # Columns of a rig recording (runtime telemetry: knob position and the load cell, the force the hand applies)
 # read as the trace's when the trace's own names are absent.
 RECORDER_COLUMNS = {"knob_position_m": "x_m", "knob_force_N": "load_x_N"}
+# A rig recording's columns that place its shift: the engaged gear code (0 = N), the countershaft speed (times
+# the profile's constant-mesh ratio, the input speed when the shift starts) and the age of the drive's feedback
+# at each tick (the knob position and load cell were sampled that long before the tick's time).
+RIG_SHIFT_COLUMNS = ("gear", "countershaft_speed_rad_s", "feedback_age_s")
+REST_SPEED_M_S = 1e-3  # knob speed below which the recorded knob is at rest before the shift
+PRE_ROLL_S = 0.02  # recorded time kept before the knob starts to move
+SETTLE_S = 0.15  # recorded time kept after the target gear engages
 
 
 @dataclass(frozen=True)
@@ -84,7 +91,7 @@ def read_trace(path: str, channels: dict[str, str] | None = None) -> dict[str, n
     from physics.errors import TraceError
 
     if Path(path).suffix.lower() in MDF_SUFFIXES:
-        cols = read_mdf_trace(path, channels or dict(DEFAULT_CHANNELS))
+        cols = read_mdf_trace(path, channels or dict(DEFAULT_CHANNELS), optional=(*SPEED_COLUMNS, *RIG_SHIFT_COLUMNS))
     else:
         cols = read_csv_trace(path, required=("time_s",))
         for column, alias in RECORDER_COLUMNS.items():  # a rig recording (`shiftfeel record`, `rig --log`)
@@ -104,9 +111,66 @@ def read_trace(path: str, channels: dict[str, str] | None = None) -> dict[str, n
             if name in cols and not np.all(np.isfinite(cols[name])):
                 row = int(np.argmax(~np.isfinite(cols[name]))) + 2
                 raise TraceError(f"{path}: row {row} has a non-finite {name}")
-    out = {name: np.asarray(cols[name], np.float64) for name in (*TRACE_COLUMNS, *SPEED_COLUMNS) if name in cols}
+    kept = (*TRACE_COLUMNS, *SPEED_COLUMNS, *RIG_SHIFT_COLUMNS)
+    out = {name: np.asarray(cols[name], np.float64) for name in kept if name in cols}
+    if "feedback_age_s" in out:
+        out = feedback_samples(out.pop("feedback_age_s"), out, path)
+    if "gear" in out:
+        out = last_shift(out, path)
     out["time_s"] = out["time_s"] - out["time_s"][0]
     return out
+
+
+def feedback_samples(age_s: np.ndarray, cols: dict[str, np.ndarray], path: str) -> dict[str, np.ndarray]:
+    """A rig recording's rows, one per feedback sample of the drive, at the time it was sampled.
+
+    The loop records every tick with the latest feedback; a tick that found no new frame repeats the previous
+    one (its age then is above zero), and a late frame is older than the tick. Replayed at the tick times, a
+    repeated position is a knob that stops for a millisecond and then jumps: hundreds of newtons of knob
+    inertia that the hand never felt. `age_s`: (n,) the feedback's age at each tick (inf before the first).
+    """
+    from physics.errors import TraceError
+
+    sampled = cols["time_s"] - age_s
+    finite = np.isfinite(sampled)
+    keep = np.zeros(sampled.size, bool)
+    latest = -np.inf
+    for i in np.flatnonzero(finite):
+        if sampled[i] > latest + 1e-7:  # a new frame (the age is stamped to microseconds)
+            keep[i] = True
+            latest = sampled[i]
+    if keep.sum() < 2:
+        raise TraceError(f"{path}: the recording has fewer than two feedback samples")
+    return {**{name: v[keep] for name, v in cols.items()}, "time_s": sampled[keep]}
+
+
+def last_shift(cols: dict[str, np.ndarray], path: str) -> dict[str, np.ndarray]:
+    """The last completed shift of a rig recording (its `gear` column): from `PRE_ROLL_S` before the knob starts
+    to move out of gear A (or out of neutral) to `SETTLE_S` after gear B engages. A recording holds a whole
+    session (start-up, the shifts into gear A and on), and the fit simulates one shift from rest in gear A.
+
+    `cols`: the recording's columns (n,); returns the same columns cut, `gear` from A to B.
+    """
+    from physics.errors import TraceError
+
+    t, x = cols["time_s"], cols["knob_position_m"]
+    gear = np.rint(cols["gear"]).astype(int)
+    engage = np.flatnonzero((gear[1:] != 0) & (gear[:-1] == 0)) + 1  # neutral -> a gear
+    if engage.size == 0:
+        raise TraceError(f"{path}: the recording's gear column shows no completed shift (no gear engages)")
+    b = int(engage[-1])
+    in_gear = np.flatnonzero(gear[:b] != 0)
+    leave = int(in_gear[-1]) + 1 if in_gear.size else b  # first neutral sample after gear A
+    speed = np.abs(np.gradient(x, t))
+    moving_from = leave
+    while moving_from > 0 and speed[moving_from - 1] > REST_SPEED_M_S:
+        moving_from -= 1
+    first = int(np.searchsorted(t, t[moving_from] - PRE_ROLL_S))
+    if in_gear.size:  # not before gear A engaged
+        other = np.flatnonzero(gear[:leave] != gear[leave - 1])
+        first = max(first, int(other[-1]) + 1 if other.size else 0)
+    last = int(np.searchsorted(t, t[b] + SETTLE_S, side="right"))
+    return {name: v[first:last] for name, v in cols.items()}
 
 
 def parse_target(spec: str, weight: float = 1.0, channels: dict[str, str] | None = None) -> Target:
