@@ -613,6 +613,47 @@ def test_rig_recording_csv_is_a_trace_target(tmp_path):
         read_trace(str(tmp_path / "nan.csv"))
 
 
+def test_rig_recording_is_cut_to_its_last_shift_one_row_per_feedback_sample(tmp_path):
+    """A `rig --log` CSV of a whole session (neutral, 1, N, 2) reads as its last shift only, from just before the
+    knob leaves gear 1 to after gear 2 engages; a tick that repeated stale feedback is dropped and every row sits
+    at the time its feedback was sampled; a fit of another shift names the recorded one."""
+    from author.fit.problem import build_problem
+    from author.fit.targets import Target, read_trace
+    from author.fit.transforms import resolve_free
+    from physics.errors import LossError
+    from profiles import resolve_profile
+
+    t = np.arange(0.0, 3.0, 1e-3)
+    gear = np.where(t < 0.5, 0, np.where(t < 1.5, 1, np.where(t < 2.0, 0, 2)))
+    x = np.interp(t, [0, 0.4, 0.5, 1.4, 1.45, 2.0, 2.2, 3.0], [0, 0, -0.057, -0.057, -0.05, 0.03, 0.057, 0.057])
+    age = np.zeros_like(t)
+    age[0] = np.inf  # no feedback yet
+    age[1700] = 0.6e-3  # a tick that found no new frame: the previous one, 0.6 ms old
+    x[1700] = x[1699]
+    t_tick = t.copy()
+    t_tick[1699] += 0.4e-3  # the previous tick ran 0.4 ms late: its feedback is that frame
+    rows = "\n".join(
+        f"{ti:.6f},{xi:.9g},{2.0 * xi},{gi},{460.0},{ai}" for ti, xi, gi, ai in zip(t_tick, x, gear, age, strict=True)
+    )
+    path = tmp_path / "run.csv"
+    path.write_text("time_s,x_m,load_x_N,gear,countershaft_speed_rad_s,feedback_age_s\n" + rows + "\n")
+    tr = read_trace(str(path))
+    assert tr["gear"][0] == 1 and tr["gear"][-1] == 2 and np.all(np.isin(tr["gear"], (0, 1, 2)))
+    assert tr["knob_position_m"][0] == pytest.approx(-0.057)  # at rest in gear 1
+    # from PRE_ROLL_S before the knob leaves rest (1.4 s) to SETTLE_S after gear 2 engages (2.0 s)
+    assert tr["time_s"][-1] == pytest.approx((2.0 + 0.15) - (1.4 - 0.02), abs=2e-3)
+    assert np.all(np.diff(tr["time_s"]) > 0.5e-3)
+    moving = np.abs(np.diff(tr["knob_position_m"])) > 0
+    assert moving[np.flatnonzero(moving)[0] : np.flatnonzero(moving)[-1]].all()  # no stale repeat while moving
+    start = resolve_profile("fwd-midsize")
+    target = Target("run.csv", trace=tr)
+    free = resolve_free(start.kind, ["linkage.stiffness"])
+    with pytest.raises(LossError, match="last shift is gear 1 to 2.*simulates 2-3"):
+        build_problem(start, [target], free, shift="2-3")
+    problem = build_problem(start, [target], free)
+    assert float(problem.setups[0].sim.operating["operating.shift_speed"]) == pytest.approx(460.0)
+
+
 @pytest.mark.slow
 def test_population_fit_does_not_depend_on_the_last_bits():
     """The first battery case of fwd-midsize fitted from the library start and from a start moved by 1e-12 of
