@@ -64,6 +64,7 @@ MDF_UNITS: dict[str, dict[str, float]] = {
     "input_speed_rad_s": {"rad/s": 1.0, "rpm": _TAU / 60.0, "1/min": _TAU / 60.0},
     "countershaft_speed_rad_s": {"rad/s": 1.0, "rpm": _TAU / 60.0, "1/min": _TAU / 60.0},
     "feedback_age_s": {"s": 1.0, "ms": 1.0e-3},
+    "gear": {"1": 1.0},  # a code; `shiftfeel record` writes unit "1"
     "vehicle_speed_m_s": {"m/s": 1.0, "km/h": 1.0 / 3.6},
 }
 

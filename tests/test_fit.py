@@ -654,6 +654,27 @@ def test_rig_recording_is_cut_to_its_last_shift_one_row_per_feedback_sample(tmp_
     assert float(problem.setups[0].sim.operating["operating.shift_speed"]) == pytest.approx(460.0)
 
 
+@pytest.mark.parametrize("suffix", ["csv", "mf4"])
+def test_shiftfeel_record_files_are_cut_to_their_last_shift(tmp_path, suffix):
+    """What `shiftfeel record` writes (wire telemetry: `gear` a code with unit "1" in MF4) reads as its last
+    shift, 1-2, in both formats."""
+    from author.fit.targets import read_trace
+    from author.rig_client.recording import write_telemetry
+    from profiles.wire.telemetry import empty_telemetry
+
+    t = np.arange(3000) * 1e-3
+    rec = empty_telemetry(t.size)
+    rec["seq"], rec["time_s"] = np.arange(t.size), 100.0 + t
+    rec["gear"] = np.where(t < 0.5, 0, np.where(t < 1.5, 1, np.where(t < 2.0, 0, 2)))
+    rec["x_m"] = np.interp(t, [0, 0.4, 0.5, 1.4, 2.0, 2.2, 3.0], [0, 0, -0.057, -0.057, 0.03, 0.057, 0.057])
+    rec["load_x_N"] = 2.0 * rec["x_m"]
+    write_telemetry(rec, tmp_path / f"run.{suffix}", "rig-1")
+    tr = read_trace(str(tmp_path / f"run.{suffix}"))
+    assert tr["gear"][0] == 1 and tr["gear"][-1] == 2
+    assert tr["time_s"][-1] == pytest.approx((2.0 + 0.15) - (1.4 - 0.02), abs=2e-3)
+    np.testing.assert_allclose(tr["knob_force_N"], 2.0 * tr["knob_position_m"])
+
+
 @pytest.mark.slow
 def test_population_fit_does_not_depend_on_the_last_bits():
     """The first battery case of fwd-midsize fitted from the library start and from a start moved by 1e-12 of
