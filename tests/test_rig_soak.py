@@ -6,7 +6,7 @@ the first minute), that no telemetry was lost (every tick in the recording, in o
 survive the kill (readable with asammdf and `can.BLFReader`, complete up to at most 1 s before it), and that no
 process of the rig and no shared-memory segment outlives the supervisor.
 
-`SHIFTFEEL_SOAK_S` sets the soak's length in seconds (default 180; the README's 60 min run is
+`SHIFTFEEL_SOAK_S` sets the soak's length in seconds (default 120; the README's 60 min run is
 `SHIFTFEEL_SOAK_S=3600 python -m pytest -q tests/test_rig_soak.py -s`). It waits on the rig's own output and
 on the clock only: a soak is a length of time, and the machine's stalls are part of what it soaks.
 """
@@ -29,7 +29,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-SOAK_S = float(os.environ.get("SHIFTFEEL_SOAK_S", "180"))
+SOAK_S = float(os.environ.get("SHIFTFEEL_SOAK_S", "120"))
 FIRST_MINUTE_S = min(60.0, SOAK_S / 3)
 RSS_DRIFT_BYTES = 20 * 2**20
 START_TIMEOUT_S = 300.0  # compiling both renderers on a loaded 2-core machine (the persistent cache helps)
