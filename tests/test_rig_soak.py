@@ -14,6 +14,7 @@ on the clock only: a soak is a length of time, and the machine's stalls are part
 from __future__ import annotations
 
 import glob
+import math
 import os
 import re
 import signal
@@ -35,12 +36,17 @@ RSS_DRIFT_BYTES = 20 * 2**20
 START_TIMEOUT_S = 300.0  # compiling both renderers on a loaded 2-core machine (the persistent cache helps)
 KILL_SURVIVAL_S = 1.0  # everything up to this long before the kill must be on disk
 EXIT_TIMEOUT_S = 10.0
-DRIVER = "-".join(["N"] + ["1", "2", "3", "4", "5", "4", "3", "2"] * 40 + ["1", "N"])
+SHIFT_CYCLE = ["1", "2", "3", "4", "5", "4", "3", "2"]
+CYCLE_MIN_S = 20.0  # a cycle of 8 shifts takes longer than this; the hand keeps shifting for the whole soak
+DRIVER = "-".join(["N"] + SHIFT_CYCLE * max(40, math.ceil(SOAK_S / CYCLE_MIN_S)) + ["1", "N"])
 
 
-def _rss(pid: int) -> int:
-    """Resident set size of a process, bytes."""
-    text = Path(f"/proc/{pid}/status").read_text()
+def _rss(pid: int, out: Output) -> int:
+    """Resident set size of a rig process, bytes; a process that is gone fails the soak with the rig's output."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        raise AssertionError(f"rig process {pid} ended during the soak:\n" + "".join(out.lines[-30:])) from None
     return int(re.search(r"^VmRSS:\s+(\d+) kB", text, re.M).group(1)) * 1024
 
 
@@ -113,11 +119,11 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
         samples: dict[str, list[tuple[float, int]]] = {k: [] for k in watched}
         while (elapsed := time.monotonic() - t_running) < SOAK_S:
             for name, pid in watched.items():
-                samples[name].append((elapsed, _rss(pid)))
+                samples[name].append((elapsed, _rss(pid, out)))
             assert proc.poll() is None, "the rig ended during the soak:\n" + "".join(out.lines[-20:])
             time.sleep(min(5.0, max(0.0, SOAK_S - elapsed)))
         for name, pid in watched.items():
-            samples[name].append((time.monotonic() - t_running, _rss(pid)))
+            samples[name].append((time.monotonic() - t_running, _rss(pid, out)))
         family = [pid for pid in children(proc.pid) if pid not in helpers]
         grandchildren = [c for pid in family for c in children(pid)]  # the loop's raw CAN recorder
         shm = glob.glob(f"/dev/shm/shiftfeel-rig-{proc.pid}-*")
