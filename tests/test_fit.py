@@ -397,6 +397,27 @@ def test_levenberg_marquardt_solves_rosenbrock():
     assert np.allclose(out.z, [1.0, 1.0])
 
 
+def test_evolution_strategy_follows_a_narrow_valley_and_ranks_infinite_losses_last():
+    """The population fit's global stage (`cma_minimise`) on a rotated quadratic with curvatures 1 to 1000 (a
+    stiffness traded against a ratio is such a valley) whose minimum sits next to a wall of infinite losses:
+    it ends within its step tolerance of the minimum, never on the wall, and the same seed gives the same end."""
+    from author.fit.population import CMA_TOL, cma_minimise
+
+    q, _ = np.linalg.qr(np.random.default_rng(5).standard_normal((4, 4)))
+    a = q @ np.diag([1.0, 10.0, 100.0, 1000.0]) @ q.T
+    y_min = np.array([0.3, -0.2, 0.25, 0.1])
+
+    def losses(ys):
+        d = ys - y_min
+        return np.where(ys[:, 0] < 0.31, np.einsum("ij,jk,ik->i", d, a, d), np.inf)
+
+    y, evaluations, generations = cma_minimise(losses, 4, generations=200)
+    assert np.max(np.abs(y - y_min)) < 5 * CMA_TOL
+    assert y[0] < 0.31
+    assert evaluations == 1 + 10 * generations and generations < 200
+    assert np.array_equal(cma_minimise(losses, 4, generations=200)[0], y)
+
+
 def test_ctrl_c_returns_the_best_point_so_far():
     from author.fit.optimizer import levenberg_marquardt
 

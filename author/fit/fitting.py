@@ -137,7 +137,7 @@ def run_fit(
     stages: Sequence[FitProblem] = (),
     on_iteration: Callable[[int, float, float], None] | None = None,
     method: str = "exact",
-    search: bool = True,
+    search: bool | str = True,
     **options,
 ) -> FitResult:
     """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
@@ -146,7 +146,8 @@ def run_fit(
     "population" to `population.population_lm`: smoothed Jacobians and batched candidate steps, each stage's
     time windows weighted by the fitted force's spread over the tooth phases where it starts
     (`population.spread_weighted`), the final problem weighted again at its own start; with `search` a
-    derivative-free stage (`population.global_search`) comes first. "exact": forward-mode
+    derivative-free stage comes first: seeded populations around the start (`population.global_search`), or
+    with `search="cma"` an evolution strategy (`population.cma_search`). "exact": forward-mode
     Jacobians of the whole shift (smooth trajectories only).
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
     stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
@@ -167,10 +168,13 @@ def run_fit(
     z_start, done = z0, []
     search_sets = 0
     if method == "population" and search:
-        from .population import global_search
+        from .population import cma_search, global_search
 
         first = _weighted(stages[0] if stages else problem, z0, method)
-        z_start, search_sets = global_search(first, z0)
+        if search == "cma":
+            z_start, search_sets, _ = cma_search(first, z0)
+        else:
+            z_start, search_sets = global_search(first, z0)
     for k, stage in enumerate(stages):
         before = sum(d.iterations for d in done)
         stage = _weighted(stage, z_start, method)

@@ -331,3 +331,102 @@ def _named(tr, flat: np.ndarray) -> dict[str, np.ndarray]:
         out[p.name] = flat[i] if not p.shape else flat[i : i + p.size].reshape(p.shape)
         i += p.size
     return out
+
+
+CMA_SIGMA = 0.3  # the evolution strategy's first step: this share of each value (the battery's changes: 10-40 %)
+CMA_LAMBDA = 2 * LANES  # candidates a generation (two calls of `LANES` lanes)
+CMA_GENERATIONS = 30  # at most this many generations
+CMA_TOL = 3.0e-3  # stop when the search's largest step falls below this share of the values
+
+
+def cma_search(
+    problem: FitProblem,
+    z0: np.ndarray,
+    *,
+    sigma: float = CMA_SIGMA,
+    generations: int = CMA_GENERATIONS,
+    seed: int = 0,
+) -> tuple[np.ndarray, int, int]:
+    """`(z, parameter sets, generations)`: the best point of `cma_minimise` on the user's loss, from z0.
+
+    Its coordinates are relative changes of the values (a unit is a change of e, of 1 % of the range where a
+    value is near 0), so `sigma` 0.3 looks about 30 % around the start. Each generation's `CMA_LAMBDA`
+    candidates are one vmapped population; candidates that give no shift (`feasible`) or a non-finite loss rank
+    last. The covariance learns the valleys in which the parameters trade against each other (a stiffness
+    against a ratio), which isotropic draws miss, and the ranking does not care about the roughness of the loss
+    below the step's scale. The draws are seeded, so a fit is repeatable.
+    """
+    tr = problem.transform
+    z0 = np.asarray(z0, np.float64)
+    theta = tr.theta(z0)
+    scale = np.maximum(np.abs(theta), 0.01 * (tr.upper - tr.lower)) / tr.dtheta_dz(z0)  # z per relative change
+
+    def losses(ys: np.ndarray) -> np.ndarray:
+        zs = z0[None, :] + ys * scale[None, :]
+        rs = population_residuals(problem, zs)
+        out = np.einsum("ij,ij->i", rs, rs)
+        return np.where(np.isfinite(out) & feasible(problem, zs), out, np.inf)
+
+    y, evaluations, gens = cma_minimise(losses, z0.size, sigma=sigma, generations=generations, seed=seed)
+    return z0 + y * scale, evaluations, gens
+
+
+def cma_minimise(
+    losses: Callable[[np.ndarray], np.ndarray],
+    n: int,
+    *,
+    sigma: float = CMA_SIGMA,
+    generations: int = CMA_GENERATIONS,
+    population: int = CMA_LAMBDA,
+    seed: int = 0,
+) -> tuple[np.ndarray, int, int]:
+    """`(y (n,), evaluations, generations)`: a covariance-matrix-adaptation evolution strategy (CMA-ES, Hansen's
+    (mu/mu_w, lambda) rules with cumulative step-size adaptation) minimising `losses(ys (K, n)) -> (K,)` from 0.
+
+    `losses` takes a whole generation at once (a batched population); an infinite loss ranks last. Returns the
+    best point evaluated (0 when none beats it). Stops after `generations` or when the largest step (`sigma`
+    times the covariance's largest axis) falls below `CMA_TOL`.
+    """
+    lam = population
+    mu = lam // 2
+    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+    w /= w.sum()
+    mueff = 1.0 / float(w @ w)
+    cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
+    cs = (mueff + 2) / (n + mueff + 5)
+    c1 = 2 / ((n + 1.3) ** 2 + mueff)
+    cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
+    damps = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + cs
+    chi_n = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
+    rng = np.random.default_rng(seed)
+    m, c = np.zeros(n), np.eye(n)
+    pc, ps = np.zeros(n), np.zeros(n)
+    best = np.zeros(n)
+    best_loss = float(losses(best[None, :])[0])
+    evaluations, gen = 1, 0
+    while gen < generations:
+        eigval, basis = np.linalg.eigh(c)
+        d = np.sqrt(np.maximum(eigval, 1e-20))
+        ys = m[None, :] + sigma * (rng.standard_normal((lam, n)) * d[None, :]) @ basis.T
+        f = np.asarray(losses(ys), np.float64)
+        evaluations += lam
+        gen += 1
+        order = np.argsort(f, kind="stable")
+        if not np.isfinite(f[order[mu - 1]]):  # fewer than mu candidates with a loss: look closer
+            sigma *= 0.5
+            continue
+        if f[order[0]] < best_loss:
+            best, best_loss = ys[order[0]].copy(), float(f[order[0]])
+        m_old = m
+        m = w @ ys[order[:mu]]
+        step = (m - m_old) / sigma
+        ps = (1 - cs) * ps + np.sqrt(cs * (2 - cs) * mueff) * basis @ ((basis.T @ step) / d)
+        hsig = float(np.linalg.norm(ps) / np.sqrt(1 - (1 - cs) ** (2 * gen)) / chi_n < 1.4 + 2 / (n + 1))
+        pc = (1 - cc) * pc + hsig * np.sqrt(cc * (2 - cc) * mueff) * step
+        art = (ys[order[:mu]] - m_old[None, :]) / sigma
+        c = (1 - c1 - cmu) * c + c1 * (np.outer(pc, pc) + (1 - hsig) * cc * (2 - cc) * c) + cmu * (art.T * w) @ art
+        c = 0.5 * (c + c.T)
+        sigma *= float(np.exp((cs / damps) * (np.linalg.norm(ps) / chi_n - 1)))
+        if sigma * float(np.sqrt(np.max(np.linalg.eigvalsh(c)))) < CMA_TOL:
+            break
+    return best, evaluations, gen

@@ -137,6 +137,42 @@ def case_trace(case: Case, duration_s: float = DURATION_S) -> tuple[dict[str, np
     return cols, truth
 
 
+def _case_problem(case: Case, cols: dict[str, np.ndarray], start, phases: np.ndarray | None, phase_mean: bool):
+    """The fit problem of a case: the start profile against the case's trace, over `phases` (None: the
+    profile's own tooth phase), the phases' mean force against the trace or each phase against it."""
+    from .problem import build_problem
+    from .targets import Target
+    from .transforms import resolve_free
+
+    free = resolve_free("physical", case.names)
+    return build_problem(
+        start, [Target(case.label, trace=cols)], free, phases=phases, phase_mean=phase_mean, terms=POPULATION_TERMS
+    )
+
+
+def _run_case(
+    case: Case, duration_s: float, phases: int, max_iterations: int, z_jitter: float, trace, search: bool | str = True
+):
+    """`(fit result, true values, trace columns, seconds)` of a case fitted as `fit_case` says."""
+    from physics.phases import phase_grid
+    from profiles import resolve_profile
+
+    from .fitting import run_fit
+
+    cols, truth = case_trace(case, duration_s)
+    if trace is not None:
+        cols = trace
+    start = resolve_profile(case.profile)
+    if z_jitter:
+        start = start.with_values({n: float(np.asarray(start.all_values()[n])) * (1.0 + z_jitter) for n in case.names})
+    problem = _case_problem(case, cols, start, phase_grid(phases), True)
+    t0 = time.perf_counter()
+    result = run_fit(
+        problem, stages=[problem], max_iterations=max_iterations, progress=False, method="population", search=search
+    )
+    return result, truth, cols, time.perf_counter() - t0
+
+
 def fit_case(
     case: Case,
     *,
@@ -145,37 +181,18 @@ def fit_case(
     max_iterations: int = 20,
     z_jitter: float = 0.0,
     trace: dict[str, np.ndarray] | None = None,
+    search: bool | str = True,
 ) -> CaseResult:
     """Fit the unchanged library profile to the case's trace with the population fit (`population`), as
     `shiftfeel fit TRACE.csv --start PROFILE --free ...` does. `z_jitter`: relative change of the start
-    values (a robustness check: the result must not depend on the last bits)."""
-    from physics.phases import phase_grid
-    from profiles import resolve_profile
+    values (a robustness check: the result must not depend on the last bits); `search`: `run_fit`'s."""
+    result, truth, _, seconds = _run_case(case, duration_s, phases, max_iterations, z_jitter, trace, search)
+    return _case_result(case, result, truth, seconds)
 
+
+def _case_result(case: Case, result, truth: dict[str, float], seconds: float) -> CaseResult:
     from .analysis import analyse
-    from .fitting import run_fit
-    from .problem import build_problem
-    from .targets import Target
-    from .transforms import resolve_free
 
-    cols, truth = case_trace(case, duration_s)
-    if trace is not None:
-        cols = trace
-    start = resolve_profile(case.profile)
-    if z_jitter:
-        start = start.with_values({n: float(np.asarray(start.all_values()[n])) * (1.0 + z_jitter) for n in case.names})
-    free = resolve_free("physical", case.names)
-    problem = build_problem(
-        start,
-        [Target(case.label, trace=cols)],
-        free,
-        phases=phase_grid(phases),
-        phase_mean=True,
-        terms=POPULATION_TERMS,
-    )
-    t0 = time.perf_counter()
-    result = run_fit(problem, stages=[problem], max_iterations=max_iterations, progress=False, method="population")
-    seconds = time.perf_counter() - t0
     analysis = analyse(result)
     fitted = {n: float(result.fitted_values[n]) for n in case.names}
     stderr = {p.name: float(p.stderr) for p in analysis.params}
@@ -195,6 +212,45 @@ def fit_case(
         result.lm.loss,
         list(analysis.warnings),
     )
+
+
+def diagnose_case(
+    case: Case,
+    *,
+    duration_s: float = DURATION_S,
+    phases: int = PHASES,
+    max_iterations: int = 20,
+    search: bool | str = True,
+):
+    """Why a case is or is not recovered: `(CaseResult, losses)`, `losses` the loss (N^2) at the start, at the
+    truth and at the fitted point on three objectives: `objective` (the one the fit ended on: the phases' mean
+    force, its windows weighted by the phase spread), `phase_mean` (the same unweighted) and `single` (the
+    force of the profile's own tooth phase, as the target was simulated, against the trace)."""
+    from profiles import resolve_profile
+
+    from .population import population_residuals
+
+    result, truth, cols, seconds = _run_case(case, duration_s, phases, max_iterations, 0.0, None, search)
+    start = resolve_profile(case.profile)
+    tr = result.problem.transform
+    z_truth = tr.to_z(start.with_values(truth).all_values())
+    points = np.stack([result.z0, z_truth, result.lm.z])
+    single = _case_problem(case, cols, start, None, False)
+    losses = {}
+    for name, p in (("objective", result.problem), ("phase_mean", _unweighted(result.problem)), ("single", single)):
+        rs = population_residuals(p, points)
+        losses[name] = dict(zip(("start", "truth", "fitted"), np.einsum("ij,ij->i", rs, rs).tolist(), strict=True))
+    return _case_result(case, result, truth, seconds), losses
+
+
+def _unweighted(problem):
+    """The problem with every time window's phase-spread weight back at 1."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    targets = tuple({**td, "time_wv": jnp.ones_like(td["time_wv"])} for td in problem.data["targets"])
+    return dataclasses.replace(problem, data={**problem.data, "targets": targets})
 
 
 def table(results: list[CaseResult]) -> str:

@@ -1,0 +1,57 @@
+"""Diagnosis of the recovery battery: why each case is or is not recovered (author/fit/recovery.py).
+
+For the first `--cases` cases of each `--profiles` profile (every one counted), one JSON line each: the
+per-parameter error, the stop reason, simulations, seconds, and the loss at the start, the truth and the fitted
+point on the fit's own objective (the phases' mean force, spread-weighted), the same unweighted, and the single
+tooth phase the target was simulated at (`recovery.diagnose_case`). A case whose loss at the truth is above its
+fitted loss on the fit's objective fails by the objective (its minimum is not the truth); one whose fitted loss
+is above the truth's fails by the search. `--out FILE` appends the lines to FILE as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--profiles", default="fwd-midsize,rwd-sports")
+    ap.add_argument("--cases", type=int, default=8)
+    ap.add_argument("--first", type=int, default=0, help="skip this many cases of each profile")
+    ap.add_argument("--only", default=None, help="comma-separated case labels (profile#index) to run alone")
+    ap.add_argument("--search", default="populations", choices=("populations", "cma"), help="the global stage")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+
+    from author.fit.recovery import diagnose_case, draw_cases
+
+    for profile in args.profiles.split(","):
+        for case in draw_cases(profile, args.cases)[args.first :]:
+            if args.only and case.label not in args.only.split(","):
+                continue
+            r, losses = diagnose_case(case, search="cma" if args.search == "cma" else True)
+            row = {
+                "case": case.label,
+                "maneuver": case.maneuver,
+                "recovered": r.recovered,
+                "errors": r.errors,
+                "stop_reason": r.stop_reason,
+                "simulations": r.simulations,
+                "seconds": round(r.seconds, 1),
+                "losses": losses,
+                "search": args.search,
+                "load": os.getloadavg()[0],
+            }
+            line = json.dumps(row)
+            print(line, flush=True)
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(line + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
