@@ -42,7 +42,7 @@ _EXPORTS = {
     "FaultCode": "runtime.states",
     "StateMachine": "runtime.states",
     "Rig": "runtime.supervisor",
-    "VirtualOptions": "runtime.supervisor",
+    "VirtualOptions": "runtime.virtual_rig",
     "VirtualActuatorProcess": "runtime.virtual_actuator",
     "VirtualActuatorConfig": "runtime.virtual_drive",
     "RigNode": "runtime.zenoh_rig",

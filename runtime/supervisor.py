@@ -1,8 +1,8 @@
 """The rig supervisor: the main process's `Rig`, which starts, watches and stops the 1 kHz loop process.
 
 `Rig` owns the shared-memory segment (`runtime.shm_segment`), spawns the loop process (`runtime.loop_process`)
-and, for a virtual rig, a socketcand hub and the virtual actuator (`runtime.virtual_actuator`, with its
-scripted driver hand) joined to it (`runtime.rig_processes`). It implements the `RigBackend` protocol of the
+and, for a virtual rig, its companions: a socketcand hub and the virtual actuator with its scripted driver
+hand joined to it (`runtime.virtual_rig`). It implements the `RigBackend` protocol of the
 Zenoh node (`runtime.zenoh_rig`): profiles go to the loop through `runtime.profile_mailbox`, the status and
 the summary come from `runtime.rig_report`, and every tick's signals go to `runtime.signal_recording`.
 
@@ -17,7 +17,7 @@ import multiprocessing
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,18 +25,11 @@ from physics.errors import RigError
 from profiles import Profile, wire
 from profiles.rig_state import RIG_STATES
 
-from .config import CanSettings, RigConfig, with_can
+from .config import RigConfig, with_can
 from .loop_process import loop_main
 from .profile_mailbox import ProfileMailbox
 from .rig_loop import LoopOptions
-from .rig_processes import (
-    ProcessWatch,
-    companion_cpus,
-    end_process,
-    end_without_teardown,
-    realtime_process,
-    start_hub,
-)
+from .rig_processes import ProcessWatch, end_process, end_without_teardown
 from .rig_report import gear_name, status_body, summary, to_wire, with_process_exits
 from .shm import (
     CMD_ESTOP,
@@ -51,32 +44,15 @@ from .shm import (
 from .shm_blocks import event_dict
 from .shm_segment import RigShm
 from .signal_recording import SignalRecorder, split_logs
+from .virtual_rig import VirtualCompanions, VirtualOptions
+
+if TYPE_CHECKING:
+    from .virtual_actuator import VirtualActuatorProcess
 
 log = logging.getLogger(__name__)
 
 ACK_TIMEOUT_S = 1.0
 RESET_TIMEOUT_S = 1.0
-ACTUATOR_START_TIMEOUT_S = 20.0
-VIRTUAL_CHANNEL = "can0"
-
-
-@dataclass(frozen=True)
-class VirtualOptions:
-    """A virtual rig: the virtual actuator process with an optional scripted driver hand.
-
-    - `driver`: gear sequence such as `N-1-2-3` (None: nobody touches the knob).
-    - `driver_force_N`: force limit of the hand (None: the hand's default).
-    - `human`: the hand varies force and timing (seeded by `seed`).
-    - `command_timeout_s`: the simulated drive's command watchdog. A real drive uses 10-20 ms; the virtual
-      one shares the machine with the loop, and a machine that stalls for 100 ms would trip a short one,
-      so it defaults to 0.25 s.
-    """
-
-    driver: str | None = None
-    driver_force_N: float | None = None
-    human: bool = False
-    seed: int = 0
-    command_timeout_s: float = 0.25
 
 
 class Rig:
@@ -122,10 +98,6 @@ class Rig:
         self._ctx = multiprocessing.get_context("spawn")
         self._shm: RigShm | None = None
         self._loop: multiprocessing.process.BaseProcess | None = None
-        self._hub: multiprocessing.process.BaseProcess | None = None
-        self._hub_stop = None
-        self.hub_port = 0
-        self.actuator = None  # VirtualActuatorProcess
         rig_force_N = max(cfg.shift.max_force_N, cfg.select.max_force_N)
         self._mailbox = ProfileMailbox(self.kinds, rig_force_N, ACK_TIMEOUT_S + 2.0 * cfg.safety.crossfade_s)
         self._first = profile
@@ -139,6 +111,7 @@ class Rig:
         self.actuator_final: dict[str, object] | None = None
         self.lost_records = 0
         self._processes = ProcessWatch()
+        self._virtual = None if virtual is None else VirtualCompanions(virtual, self._ctx, self._processes, cfg)
         self.loop_death = ""
         self._loop_ready = False  # the loop ticks (and so takes commands)
         self.on_event: Callable[[dict[str, object]], None] | None = None
@@ -157,12 +130,8 @@ class Rig:
         cfg = self.cfg
         self._shm = RigShm.create()
         try:
-            if self.virtual is not None:
-                self._start_hub()
-                cfg = with_can(
-                    cfg, CanSettings("socketcand", VIRTUAL_CHANNEL, None, {"host": "127.0.0.1", "port": self.hub_port})
-                )
-                self.cfg = cfg
+            if self._virtual is not None:
+                cfg = self.cfg = with_can(cfg, self._virtual.start_hub())
             log.info("rig settings: %s", cfg.to_dict())
             for kind in self.kinds:  # packers ready before a profile arrives over Zenoh (its reply is timed)
                 self._mailbox.packer(kind)
@@ -189,56 +158,27 @@ class Rig:
                 log.warning("loop real-time setting refused: %s", refused)
             names = TELEMETRY_BASE + tuple(self.info.get("signal_columns", ()))
             self._recorders = [SignalRecorder(p, names) for p in self.logs.signals]
-            if self.virtual is not None:
-                self._start_actuator()
+            if self._virtual is not None:
+                self._virtual.start_actuator(self._first)
         except BaseException:
             self.stop()
             raise
 
-    def _start_hub(self) -> None:
-        self._hub, self._hub_stop, self.hub_port = start_hub(self._ctx)
-        self._processes.watch("socketcand hub", self._hub)
-        how = realtime_process(self._hub.pid, self.cfg.loop.realtime_priority - 1, companion_cpus(self.cfg))
-        log.info("socketcand hub on 127.0.0.1:%d, %s", self.hub_port, how)
+    @property
+    def hub_port(self) -> int:
+        """The virtual rig's hub port on 127.0.0.1 (0 for a rig on a real bus)."""
+        return 0 if self._virtual is None else self._virtual.hub_port
 
-    def _start_actuator(self) -> None:
-        from .driver_hand import DriverParams, gate_positions
-        from .virtual_actuator import VirtualActuatorProcess
-        from .virtual_drive import VirtualActuatorConfig
-
-        v = self.virtual
-        assert v is not None
-        kw: dict[str, object] = {"human": v.human, "seed": v.seed}
-        if v.driver_force_N is not None:
-            kw["force_limit_N"] = v.driver_force_N
-        gate = gate_positions(self._first.gate)
-        va_cfg = VirtualActuatorConfig(
-            connect_port=self.hub_port,
-            channel=VIRTUAL_CHANNEL,
-            driver_sequence=v.driver,
-            driver=DriverParams(**kw),  # type: ignore[arg-type]
-            gate=gate,
-            seed=v.seed,
-            command_timeout_s=v.command_timeout_s,
-        )
-        self.actuator = VirtualActuatorProcess(va_cfg, self._ctx)
-        # as long as the loop waits for its first feedback: a loaded machine takes 20 s and more to start it
-        self.actuator.start(timeout_s=max(ACTUATOR_START_TIMEOUT_S, self.cfg.safety.setup_timeout_s))
-        self._processes.watch("virtual actuator", self.actuator)
-        log.info(
-            "virtual actuator %s",
-            realtime_process(self.actuator.pid, self.cfg.loop.realtime_priority - 2, companion_cpus(self.cfg)),
-        )
+    @property
+    def actuator(self) -> VirtualActuatorProcess | None:
+        """The virtual actuator's process (`runtime.virtual_actuator.VirtualActuatorProcess`), None if none runs."""
+        return None if self._virtual is None else self._virtual.actuator
 
     def restart_actuator(self) -> None:
         """Start a new virtual actuator process on the same hub (after `actuator.kill()`, for fault tests)."""
-        if self.virtual is None:
+        if self._virtual is None:
             raise RigError("not a virtual rig")
-        if self.actuator is not None and self.actuator.is_alive():
-            self.actuator.stop()
-        self._processes.forget("virtual actuator")
-        self._start_actuator()
-        self._processes.revived()
+        self._virtual.restart_actuator(self._first)
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s
@@ -271,7 +211,8 @@ class Rig:
     @property
     def pids(self) -> dict[str, int]:
         """Process ids of the rig's processes that were started (name -> pid)."""
-        procs = {"socketcand hub": self._hub, "rig loop": self._loop, "virtual actuator": self.actuator}
+        hub = None if self._virtual is None else self._virtual.hub
+        procs = {"socketcand hub": hub, "rig loop": self._loop, "virtual actuator": self.actuator}
         return {name: p.pid for name, p in procs.items() if p is not None and p.pid is not None}
 
     @property
@@ -303,14 +244,11 @@ class Rig:
         if shm is not None:
             self.poll()
             self.final_status = shm.read_status()
-        if self.actuator is not None:
-            self.actuator_final = self._actuator_snapshot()
-            self.actuator.stop()
-            self.actuator = None
-        if self._hub is not None and self._hub.pid is not None:
-            self._hub_stop.close()  # the hub reads the end of file and stops
-            end_process(self._hub, "socketcand hub", 5.0)
-            self._hub = None
+        if self._virtual is not None:
+            if self._virtual.actuator is not None:
+                self.actuator_final = self._virtual.actuator_snapshot()
+            self._virtual.stop_actuator()
+            self._virtual.stop_hub()
         for rec in self._recorders:
             rec.close()
             log.info("recorded %d ticks of signals to %s", rec.records, rec.path)
@@ -318,25 +256,6 @@ class Rig:
         if shm is not None:
             shm.close()
             self._shm = None
-
-    def _actuator_snapshot(self) -> dict[str, object] | None:
-        if self.actuator is None:
-            return None
-        try:
-            snap = self.actuator.snapshot()
-        except RuntimeError:
-            return None
-        return {
-            "shifts_completed": snap.shifts_completed,
-            "steps_done": snap.steps_done,
-            "driver_finished": snap.driver_finished,
-            "stalls": snap.stalls,
-            "lost_time_s": round(snap.lost_time_s, 4),
-            "bad_frames": snap.bad_frames,
-            "cpu_fraction": round(snap.cpu_s / max(snap.wall_s, 1e-9), 3),
-            "drive_state": snap.drive_state.name,
-            "fault_code": snap.fault_code.name,
-        }
 
     @property
     def loop_alive(self) -> bool:
