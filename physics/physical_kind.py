@@ -47,18 +47,12 @@ def hgate_step(p, gate, operating, state, lever, dt):
     changed = plane != state[PLANE]
     gear_a, gear_b = gate_mod.plane_gears(gate, plane.astype(jnp.int32))
     gear_a, gear_b = gear_a.astype(jnp.float64), gear_b.astype(jnp.float64)
-    s = ph.PlaneState.from_flat(state[: ph.STATE_SIZE])
+    s = state[: ph.STATE_SIZE]
+    s = jnp.where(_GEAR_A, gear_a, jnp.where(_GEAR_B, gear_b, s))
     # A new plane's rings start centred and at rest (they float while their sleeve is in neutral).
-    s = s._replace(
-        gear_a=gear_a,
-        gear_b=gear_b,
-        ring_angle_a=jnp.where(changed, 0.0, s.ring_angle_a),
-        ring_rate_a=jnp.where(changed, 0.0, s.ring_rate_a),
-        ring_angle_b=jnp.where(changed, 0.0, s.ring_angle_b),
-        ring_rate_b=jnp.where(changed, 0.0, s.ring_rate_b),
-    )
+    s = jnp.where(_RINGS & changed, 0.0, s)
     q = _plane_params(p, gate, plane)
-    s, hand_plane, sig = ph.step(q, gate, operating, s.to_flat(), lever, dt)
+    s, hand_plane, sig = ph.step(q, gate, operating, s, lever, dt)
     fx, fy = gate_mod.gate_hand_force(gate, x, y, vx, vy)
     hand = jnp.stack([hand_plane[0] + fx, fy])
     signals = dict(sig)
