@@ -80,3 +80,58 @@ def test_the_face_and_the_registry_load_no_jax():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split()[-1] == "False", out
+
+
+AUTHOR = PHYSICS.parent / "author"
+
+
+def _author_module(path: Path) -> tuple[str, str]:
+    """`(module name, its package)` of a file under author/."""
+    parts = path.relative_to(AUTHOR.parent).with_suffix("").parts
+    if parts[-1] == "__init__":
+        return ".".join(parts[:-1]), ".".join(parts[:-1])
+    return ".".join(parts), ".".join(parts[:-1])
+
+
+def _author_imports(tree: ast.Module, package: str, modules: set[str]) -> set[str]:
+    """The author modules a module imports anywhere (lazy imports in functions included), except under
+    `if TYPE_CHECKING:`."""
+    found: set[str] = set()
+    nodes: list[ast.AST] = [tree]
+    while nodes:
+        node = nodes.pop()
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*up, base]) if base else ".".join(up)
+            for alias in node.names:
+                sub = f"{base}.{alias.name}"
+                found.add(sub if sub in modules else base)
+        nodes.extend(ast.iter_child_nodes(node))
+    return {n for n in found if n in modules}
+
+
+def test_author_has_no_import_circles():
+    """Not even through lazy imports: a circle held together by an import inside a function is still one."""
+    paths = sorted(AUTHOR.rglob("*.py"))
+    names = {p: _author_module(p) for p in paths}
+    modules = {name for name, _ in names.values()}
+    graph = {name: _author_imports(ast.parse(p.read_text()), pkg, modules) - {name} for p, (name, pkg) in names.items()}
+    # A package's face importing its own modules is how a face works, not a circle.
+    graph = {name: {d for d in deps if not name.startswith(d + ".")} for name, deps in graph.items()}
+    done: set[str] = set()
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        if name in path:
+            raise AssertionError("import circle: " + " -> ".join((*path[path.index(name) :], name)))
+        if name in done:
+            return
+        for dep in sorted(graph.get(name, ())):
+            visit(dep, (*path, name))
+        done.add(name)
+
+    for name in sorted(graph):
+        visit(name, ())

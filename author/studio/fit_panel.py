@@ -32,7 +32,7 @@ from .plots import Overlay, loss_plot, message_html, table_html
 from .simulation import SimSettings
 
 if TYPE_CHECKING:
-    from .session import ClientSession
+    from .panel_host import PanelHost
 
 UPLOADED = "uploaded trace"
 MAX_TRACE_BYTES = 64 * 1024 * 1024
@@ -42,7 +42,7 @@ TRACE_SUFFIXES = (".csv", ".mf4", ".mdf")
 class FitPanel:
     """One client's fit and studies, in the current GUI container."""
 
-    def __init__(self, session: ClientSession):
+    def __init__(self, session: PanelHost):
         self._session = session
         self._gui = session.client.gui
         self._lock = threading.Lock()
@@ -55,7 +55,7 @@ class FitPanel:
         self._add_widgets(session)
         self._on_events()
 
-    def _add_widgets(self, session: ClientSession) -> None:
+    def _add_widgets(self, session: PanelHost) -> None:
         gui = self._gui
         names = library_names()
         gui.add_markdown(

@@ -3,7 +3,7 @@
 Scalars are sliders in display units over the range of their definition (a number box where the range
 spans decades, a dropdown for choices); tables of up to 7 values (per gear, per plane) are a slider per
 element; curves (detent and pre-sync tables) are a preview chart, the knot positions and forces as text
-rows, and a slider per knot force. Every change goes through `ClientSession.edit`; an edit the validator
+rows, and a slider per knot force. Every change goes through `PanelHost.edit`; an edit the validator
 refuses puts the control back to the profile's value.
 """
 
@@ -22,7 +22,7 @@ from .layout import LAYOUTS, TABLE_LABELS, Control, control_for, format_table, p
 from .plots import curve_preview, show_curve
 
 if TYPE_CHECKING:
-    from .session import ClientSession
+    from .panel_host import PanelHost
 
 CURVE_TITLES = {
     "linkage.outer_detent_position": ("Outer detent (knob travel)", "knob travel [mm]"),
@@ -51,7 +51,7 @@ def shift_options(profile: Profile) -> list[str]:
 class ParamsPanel:
     """The controls of one client's profile, rebuilt when the profile (or its kind) changes."""
 
-    def __init__(self, session: ClientSession, container: viser.GuiTabHandle):
+    def __init__(self, session: PanelHost, container: viser.GuiTabHandle):
         self._session = session
         self._gui = session.client.gui
         self._container = container

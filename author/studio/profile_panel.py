@@ -14,7 +14,7 @@ from profiles import MAX_PROFILE_BYTES, Profile, library_names, parse_profile, r
 from .plots import table_html
 
 if TYPE_CHECKING:
-    from .session import ClientSession
+    from .panel_host import PanelHost
 
 
 def parse_upload(upload: viser.UploadedFile) -> Profile:
@@ -37,7 +37,7 @@ def _problem(where: str, message: str):
 class ProfilePanel:
     """Which profile a client works on, and what it can do with it, in the current GUI container."""
 
-    def __init__(self, session: ClientSession):
+    def __init__(self, session: PanelHost):
         self._session = session
         gui = session.client.gui
         self.info = gui.add_html("")

@@ -21,7 +21,7 @@ from .plots import message_html, table_html
 from .worker import LatestWorker
 
 if TYPE_CHECKING:
-    from .session import ClientSession
+    from .panel_host import PanelHost
 
 ALL_RIGS = "*"
 NO_RIG = "(no rig online)"
@@ -31,7 +31,7 @@ TIMEOUT_S = 2.0
 class RigsPanel:
     """One client's view of the rigs, in the current GUI container."""
 
-    def __init__(self, session: ClientSession):
+    def __init__(self, session: PanelHost):
         self._session = session
         self._link = session.studio.link
         self._seen_version = -1
@@ -64,10 +64,10 @@ class RigsPanel:
         self.replies = gui.add_html("")
         name = f"client-{session.client.client_id}"
         self._push_worker: LatestWorker[tuple[str, Profile]] = LatestWorker(
-            f"{name}-push", self._do_push, session._internal_error
+            f"{name}-push", self._do_push, session.internal_error
         )
         self._tweak_worker: LatestWorker[str] = LatestWorker(
-            f"{name}-tweak", self._do_tweak, session._internal_error, debounce_s=0.05
+            f"{name}-tweak", self._do_tweak, session.internal_error, debounce_s=0.05
         )
 
         @self.push.on_click

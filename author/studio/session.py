@@ -13,7 +13,7 @@ import html
 import threading
 import time
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import viser
@@ -21,15 +21,17 @@ import viser
 from physics.errors import ProfileError, UserError
 from profiles import Profile, resolve_profile, stiff_features
 
+from .fit_panel import FitPanel
+from .panel_host import StudioHost
 from .params_panel import ParamsPanel
 from .plots import LivePlot, Overlay, ShiftPlots, message_html, ordered_metrics, table_html
+from .profile_panel import ProfilePanel
+from .rigs_panel import RigsPanel
 from .scene import GateScene
+from .simulate_panel import SimulatePanel
 from .simulation import PATH_STEP_S, SimResult, SimSettings, run_simulation, shape_key
 from .state import EditorState, Snapshot, flat_values
 from .worker import LatestWorker
-
-if TYPE_CHECKING:
-    from .app import Studio
 
 TICK_S = 1.0 / 30.0
 """Period of a session's animation tick (3D replay, live lever), s; plots and tables refresh every third."""
@@ -38,7 +40,7 @@ TICK_S = 1.0 / 30.0
 class ClientSession:
     """The studio as one browser client sees it. Built on connect, closed on disconnect."""
 
-    def __init__(self, studio: Studio, client: viser.ClientHandle, profile: Profile, source: str):
+    def __init__(self, studio: StudioHost, client: viser.ClientHandle, profile: Profile, source: str):
         self.studio = studio
         self.client = client
         self.state = EditorState(profile, source)
@@ -51,10 +53,10 @@ class ClientSession:
         self._replay: tuple[np.ndarray, float, float] | None = None  # path, start (monotonic s), speed
         name = f"client-{client.client_id}"
         self._sim_worker: LatestWorker[Snapshot] = LatestWorker(
-            f"{name}-simulate", self._simulate, self._internal_error, debounce_s=studio.debounce_s
+            f"{name}-simulate", self._simulate, self.internal_error, debounce_s=studio.debounce_s
         )
         self._compare_worker: LatestWorker[tuple[Profile, str, SimSettings]] = LatestWorker(
-            f"{name}-compare", self._simulate_compare, self._internal_error
+            f"{name}-compare", self._simulate_compare, self.internal_error
         )
         self._build()
         self._ticker = threading.Thread(target=self._tick_loop, name=f"{name}-tick", daemon=True)
@@ -64,11 +66,6 @@ class ClientSession:
     # ------------------------------------------------------------------ GUI
 
     def _build(self) -> None:
-        from .fit_panel import FitPanel
-        from .profile_panel import ProfilePanel
-        from .rigs_panel import RigsPanel
-        from .simulate_panel import SimulatePanel
-
         gui = self.client.gui
         profile = self.state.profile
         with self._ui_lock, self.client.atomic():
@@ -106,7 +103,8 @@ class ClientSession:
         body = "\n".join(lines[:6]) + (f"\n(and {len(lines) - 6} more)" if len(lines) > 6 else "")
         self.notify(title, body, color="red", seconds=10.0)
 
-    def _internal_error(self, error: BaseException) -> None:
+    def internal_error(self, error: BaseException) -> None:
+        """Show an error of the studio itself (a background worker's failure), until closed."""
         self.notify(
             "Internal error", f"{type(error).__name__}: {error} (see the studio's log)", color="red", seconds=None
         )

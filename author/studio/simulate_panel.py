@@ -14,7 +14,7 @@ from .plots import message_html
 from .simulation import MANEUVERS, MAX_PHASES
 
 if TYPE_CHECKING:
-    from .session import ClientSession
+    from .panel_host import PanelHost
 
 OWN_SHIFT = "profile's shift"
 
@@ -22,7 +22,7 @@ OWN_SHIFT = "profile's shift"
 class SimulatePanel:
     """Settings of one client's simulations and the replay controls, in the current GUI container."""
 
-    def __init__(self, session: ClientSession):
+    def __init__(self, session: PanelHost):
         self._session = session
         gui = session.client.gui
         profile = session.state.profile
