@@ -41,7 +41,6 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     )
     p.add_argument(
         "--profile",
-        default=DEFAULT_PROFILE,
         metavar="P",
         help=f"profile file or library name (default {DEFAULT_PROFILE})",
     )
@@ -56,7 +55,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     virt.add_argument("--driver", metavar="SEQUENCE", help="scripted hand's gear sequence, like N-1-2-3-4-5-4-3")
     virt.add_argument("--driver-force", type=float, metavar="N", help="force limit of the hand, N")
     virt.add_argument("--human", action="store_true", help="the hand varies force and timing (seeded)")
-    virt.add_argument("--seed", type=int, default=0, help="seed of the hand and the load-cell noise")
+    virt.add_argument("--seed", type=int, help="seed of the hand and the load-cell noise (default 0)")
     run_g = p.add_argument_group("run")
     run_g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     run_g.add_argument(
@@ -99,13 +98,53 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
     return out
 
 
+# the options a self-test does not use (it runs its own bare loop and virtual rig with the loop settings of
+# --config and --rate-hz): (flag, attribute)
+_NOT_WITH_SELF_TEST = (
+    ("--profile", "profile"),
+    ("--driver", "driver"),
+    ("--driver-force", "driver_force"),
+    ("--human", "human"),
+    ("--seed", "seed"),
+    ("--duration", "duration"),
+    ("--log", "log"),
+    ("--rig-id", "rig_id"),
+    ("--listen", "listen"),
+    ("--connect", "connect"),
+    ("--zenoh-config", "zenoh_config"),
+)
+
+
+def _check_option_pairs(args: argparse.Namespace) -> None:
+    """An option that applies only with another is a usage error naming both."""
+    from physics.errors import UsageError
+
+    if args.self_test:
+        unused = [flag for flag, key in _NOT_WITH_SELF_TEST if getattr(args, key) not in (None, False, [])]
+        if unused:
+            raise UsageError(
+                f"{', '.join(unused)}: not used by --self-test (it measures a bare loop and its own virtual rig "
+                "with the loop settings of --config and --rate-hz)"
+            )
+    elif args.seconds is not None:
+        raise UsageError("--seconds applies to --self-test (the time of each measurement); a rig runs --duration S")
+    if args.seed is not None and not args.virtual:
+        raise UsageError("--seed applies to --virtual (the scripted hand and the load-cell noise): add --virtual")
+
+
 def run(args: argparse.Namespace) -> int:
-    from physics.errors import UserError
-    from profiles import resolve_profile
+    from physics.errors import DriverError, UsageError, UserError
+    from profiles import DEFAULT_PROFILE, resolve_profile, wire
 
     from .config import load_config
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    _check_option_pairs(args)
+    if args.rig_id is not None:
+        try:
+            wire.check_rig_id(args.rig_id)
+        except UserError as e:
+            raise UsageError(f"--rig-id: {e}") from None
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
     if args.virtual and any(getattr(args, k) is not None for k in ("can_interface", "can_channel", "can_bitrate")):
@@ -126,7 +165,14 @@ def run(args: argparse.Namespace) -> int:
         return 0 if report["holds_rate"] else 3
     from profiles.stability import validate
 
-    profile = resolve_profile(args.profile)
+    profile = resolve_profile(args.profile or DEFAULT_PROFILE)
+    if args.driver:  # before the validation, which may compile for seconds
+        from .driver_hand import gate_positions, parse_sequence
+
+        try:
+            parse_sequence(args.driver, gate_positions(profile.gate))
+        except DriverError as e:
+            raise UsageError(f"--driver: {e}") from None
     validate(profile)  # as `shiftfeel validate` and as every profile the rig receives over Zenoh
     return _run_rig(args, cfg, profile)
 
@@ -136,11 +182,8 @@ def _run_rig(args: argparse.Namespace, cfg, profile) -> int:
 
     virtual = None
     if args.virtual:
-        virtual = VirtualOptions(driver=args.driver, driver_force_N=args.driver_force, human=args.human, seed=args.seed)
-        if args.driver:
-            from .driver_hand import gate_positions, parse_sequence
-
-            parse_sequence(args.driver, gate_positions(profile.gate))
+        seed = 0 if args.seed is None else args.seed
+        virtual = VirtualOptions(driver=args.driver, driver_force_N=args.driver_force, human=args.human, seed=seed)
     stop = threading.Event()
     reason = ["duration reached"]
 

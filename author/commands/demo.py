@@ -73,7 +73,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds {args.seconds:g}: must be a positive number of seconds")
-    wire.check_rig_id(args.rig_id)
+    try:
+        wire.check_rig_id(args.rig_id)
+    except UserError as e:
+        raise UsageError(f"--rig-id: {e}") from None
     names = [n.strip() for n in args.profiles.split(",") if n.strip()]
     if not names:
         raise UsageError("--profiles: give at least one profile, like fwd-midsize,crisp-sport")
