@@ -26,15 +26,16 @@ import time
 from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
-
-import can
-import cantools
-from cantools.database.can.message import Message as DbcMessage
-from cantools.database.can.signal import Signal
+from typing import TYPE_CHECKING
 
 from physics.errors import ProtocolError
 from runtime.dbc import DEFAULT_DBC_PATH, load_dbc
 from runtime.interfaces import BadFrameCounts, DriveStatus
+from runtime.python_can import can, cantools
+
+if TYPE_CHECKING:
+    from cantools.database.can.message import Message as DbcMessage
+    from cantools.database.can.signal import Signal
 
 HOST = "Host"
 DRIVE = "Drive"

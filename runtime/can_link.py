@@ -31,7 +31,6 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from types import TracebackType
 
-import can
 import numpy as np
 
 from physics.errors import BusOpenError, LinkError, RecordingError
@@ -45,6 +44,7 @@ from runtime.can_codec import (
 )
 from runtime.dbc import DEFAULT_DBC_PATH
 from runtime.interfaces import AxisCommand, BadFrameCounts, DriveStatus, Feedback
+from runtime.python_can import can
 
 log = logging.getLogger(__name__)
 

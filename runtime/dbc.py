@@ -10,9 +10,12 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools
-from cantools.database.can.database import Database
+from runtime.python_can import cantools
+
+if TYPE_CHECKING:
+    from cantools.database.can.database import Database
 
 DEFAULT_DBC_PATH = Path(__file__).with_name("actuator.dbc")
 

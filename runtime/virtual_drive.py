@@ -23,8 +23,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import can
-
 from physics.errors import LinkError, UserError
 from profiles import GEAR_NAMES
 from runtime.can_codec import COMMAND_SET, DRIVE, FEEDBACK_SET, ActuatorCodec, DriveFault, DriveMode
@@ -32,6 +30,7 @@ from runtime.can_link import error_line
 from runtime.drive_plant import SELECT_PLANT, SHIFT_PLANT, AxisPlant, EndStops, PlantAxis, force_loop_gain, integrate
 from runtime.driver_hand import DriverHand, DriverParams, gate_positions, parse_sequence
 from runtime.interfaces import AxisCommand, DriveStatus
+from runtime.python_can import can
 
 log = logging.getLogger(__name__)
 

@@ -498,3 +498,18 @@ def test_ready_and_stop_flags_cross_the_process_boundary(rig) -> None:
     process.kill()  # dead at any instruction: asking it to stop must not block (an Event could)
     process.status.request_stop()
     assert process.stop() is not None
+
+
+def test_the_rig_processes_import_python_can_without_asammdf_and_asammdf_still_loads() -> None:
+    # python-can's MF4 module pulls in asammdf, pandas and canmatrix (2 s and more of each rig process's start);
+    # the rig never uses it, while its signal recorder imports asammdf itself
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, runtime.virtual_actuator, runtime.loop_process, runtime.supervisor; "
+        "print(sorted(m for m in ('asammdf', 'pandas') if m in sys.modules)); "
+        "import asammdf; print(asammdf.MDF.__name__)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.split() == ["[]", "MDF"], out.stdout + out.stderr
