@@ -341,6 +341,20 @@ def test_roles_have_loopback_defaults():
     assert args.prefix == "lab"
 
 
+def test_a_rig_session_maps_no_shared_memory_of_its_peers(tmp_path):
+    # a rig keeps every peer's shared-memory segment mapped after the peer leaves (eclipse-zenoh 1.10): it turns
+    # the transport off, even against a file that turns it on; an author keeps Zenoh's default
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    wire.add_zenoh_arguments(parser)
+    (tmp_path / "shm.json5").write_text("{transport: {shared_memory: {enabled: true}}}")
+    for argv in ([], ["--zenoh-config", str(tmp_path / "shm.json5")]):
+        args = parser.parse_args(argv)
+        assert _json(wire.config_from_args(args, "rig"), "transport/shared_memory/enabled") is False, argv
+        assert _json(wire.config_from_args(args, "author"), "transport/shared_memory/enabled") is True, argv
+
+
 def test_config_file_paths_are_relative_to_the_file(tmp_path):
     (tmp_path / "users.txt").write_text("author:pw\n")
     f = tmp_path / "rig.json5"

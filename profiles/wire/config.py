@@ -81,6 +81,7 @@ def zenoh_config(
     default_connect: Sequence[str] = (),
     default_listen: Sequence[str] = (),
     max_message_bytes: int | None = None,
+    shared_memory: bool | None = None,
 ) -> zenoh.Config:
     """A Zenoh configuration for shiftfeel: peer mode, multicast scouting off, explicit endpoints.
 
@@ -94,6 +95,10 @@ def zenoh_config(
       Without them a node listens nowhere (Zenoh's default would be every interface).
     - `max_message_bytes`: largest message the session delivers; larger ones are dropped on arrival
       (a rig: `MAX_RIG_MESSAGE_BYTES`). None keeps Zenoh's (or the file's) limit, 1 GiB by default.
+    - `shared_memory`: False turns Zenoh's shared-memory transport off, whatever the file says (a rig: a peer on
+      the same machine then sends over its link, and the rig maps none of the peer's segments, which
+      eclipse-zenoh 1.10 keeps mapped after the peer has gone; docs/decisions.md). None keeps Zenoh's (or the
+      file's) setting, on by default.
 
     Raises `UserError` (one line) for a missing or malformed file or endpoint.
     """
@@ -117,6 +122,8 @@ def zenoh_config(
             config.insert_json5("mode", json.dumps("peer"))
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("timestamping/enabled", "true")  # the status cache (advanced publisher) needs it
+        if shared_memory is not None:
+            config.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
         if max_message_bytes is not None:
             # Zenoh's own bound on a reassembled message; it lets some through, so the filter below as well.
             config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
@@ -208,7 +215,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace, role: str) -> zenoh.Config:
     """The configuration from `add_zenoh_arguments` options; `role` `"author"` connects to
-    `DEFAULT_ENDPOINT` by default, `"rig"` listens on it by default."""
+    `DEFAULT_ENDPOINT` by default, `"rig"` listens on it by default, with the size limit of a rig's session
+    and without shared memory (both bound what client sessions can leave in a long-running rig)."""
     if role not in ("author", "rig"):
         raise ValueError(f"role must be 'author' or 'rig', got {role!r}")
     default = [DEFAULT_ENDPOINT]
@@ -219,4 +227,5 @@ def config_from_args(args: argparse.Namespace, role: str) -> zenoh.Config:
         default_connect=default if role == "author" else (),
         default_listen=default if role == "rig" else (),
         max_message_bytes=MAX_RIG_MESSAGE_BYTES if role == "rig" else None,
+        shared_memory=False if role == "rig" else None,
     )
