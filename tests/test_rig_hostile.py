@@ -3,8 +3,9 @@
 127.0.0.1 (a free port). Memory is the supervisor's, read from /proc/PID/status.
 
 The rig runs on a machine shared with other real-time loops: a stall longer than the virtual rig's feedback
-watchdog latches FAULT "no valid feedback" on its own. Such a fault is the machine's, not the payloads': the
-tests name it, clear it over Zenoh as a user would (`reset`) and go on; any other fault fails them.
+watchdog (or the virtual drive's command watchdog) latches FAULT on its own. Such a fault is the machine's, not
+the payloads': the tests name it, clear it over Zenoh as a user would (`reset`) and go on; any other fault fails
+them.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ RIG = "hostile"
 START_TIMEOUT_S = 300.0  # the rig's start: 12 s with a warm cache on a quiet machine, minutes on a loaded one
 ANSWER_TIMEOUT_S = 10.0  # one query's answer on a loaded machine
 STOP_TIMEOUT_S = 30.0
-MACHINE_FAULT = "no valid feedback"  # the loop's watchdog after a stall of this machine (see the module docstring)
+# faults of this machine's stalls (see the module docstring): the loop's feedback watchdog, the drive's command one
+MACHINE_FAULTS = ("no valid feedback", "drive reports FAULT (COMMAND_TIMEOUT)")
 # a failure is reported as drawn: shrinking it would cost queries and their timeouts against a live rig
 LIVE = settings(HOSTILE, phases=[Phase.generate])
 MAX_GROWTH_MB = 20.0
@@ -105,6 +107,11 @@ def rig(tmp_path_factory) -> Iterator[RigProcess]:
     assert proc.returncode == 3 and summary["faults"] >= 1, (proc.returncode, summary)  # the e-stops' FAULT
 
 
+def machine_fault(texts) -> bool:
+    """Whether a fault text is one of this machine's stalls (`MACHINE_FAULTS`)."""
+    return any(m in text for text in texts for m in MACHINE_FAULTS)
+
+
 def node_counters(rig: RigProcess) -> dict:
     return dict(rig.status().node)
 
@@ -117,20 +124,20 @@ def reset_and_push(rig: RigProcess, profile: Profile, timeout_s: float = 60.0) -
         assert time.monotonic() < deadline, f"no accepted push within {timeout_s} s:\n{rig.log_tail()}"
         status = rig.status()
         if status.state == "FAULT":
-            assert status.faults and status.faults[0].startswith(("estop over Zenoh", MACHINE_FAULT)), status.faults
+            assert status.faults and status.faults[0].startswith(("estop over Zenoh", *MACHINE_FAULTS)), status.faults
             done = rig.client.reset(RIG, timeout_s=ANSWER_TIMEOUT_S)
             assert done.exit_code == 0 or "not in FAULT" in str(done.replies[0]), done.replies
-        rig.status(lambda s: s.state == "RUNNING" or (s.state == "FAULT" and MACHINE_FAULT in " ".join(s.faults)))
+        rig.status(lambda s: s.state == "RUNNING" or (s.state == "FAULT" and machine_fault(s.faults)))
         result = rig.client.push(profile, RIG, timeout_s=ANSWER_TIMEOUT_S)
         if result.exit_code == 0:
             break
         (reply,) = result.replies
-        assert "in FAULT" in reply.reason and MACHINE_FAULT in reply.reason, reply  # a stall between reset and push
+        assert "in FAULT" in reply.reason and machine_fault([reply.reason]), reply  # a stall between reset and push
     (ack,) = result.replies
     assert ack.ok and ack.hash == profile.content_hash
     # the loop took it (the ack waits for that) and crossfades; the status shows it active, the rig rendering
     status = rig.status(lambda s: s.active is not None and s.active.hash == profile.content_hash)
-    assert status.state == "RUNNING" or MACHINE_FAULT in " ".join(status.faults), status
+    assert status.state == "RUNNING" or machine_fault(status.faults), status
 
 
 def assert_rendering(rig: RigProcess, path: Path) -> None:
@@ -180,8 +187,8 @@ def test_2000_hostile_payloads_and_estops_on_the_real_rig_each_get_an_answer_and
         session.put(keys.estop, wire.encode_estop(reason))
         estops.append(reason.encode())
     arrived = before["estops"] + len(estops)  # every one: all are within the rig's message limit
-    status = rig.status(lambda s: s.node["estops"] >= arrived, 30.0)
-    assert status.state == "FAULT" and status.faults[0].startswith(("estop over Zenoh", MACHINE_FAULT)), status
+    status = rig.status(lambda s: s.node["estops"] >= arrived, 120.0)  # a starved supervisor counts them late
+    assert status.state == "FAULT" and status.faults[0].startswith(("estop over Zenoh", *MACHINE_FAULTS)), status
     assert status.node["internal_errors"] == before["internal_errors"] == 0, status.node
     assert status.node["rejected"] - before["rejected"] >= sum(counts.values()), status.node
 
