@@ -148,6 +148,7 @@ def assert_rendering(rig: RigProcess, path: Path) -> None:
     assert np.any(state == wire.RIG_STATES.index("RUNNING")), np.unique(state)
 
 
+@pytest.mark.timeout(900)  # the module's rig starts in the first test's time: minutes on a loaded machine
 def test_2000_hostile_payloads_and_estops_on_the_real_rig_each_get_an_answer_and_cost_no_memory(rig, tmp_path):
     keys = wire.Keys(RIG)
     session = rig.client._session
@@ -196,6 +197,7 @@ def test_2000_hostile_payloads_and_estops_on_the_real_rig_each_get_an_answer_and
     assert_rendering(rig, tmp_path / "after.csv")
 
 
+@pytest.mark.timeout(900)  # the module's rig starts in the first test's time: minutes on a loaded machine
 def test_40_client_sessions_with_large_payloads_leave_no_memory_in_the_rig(rig, tmp_path):
     keys = wire.Keys(RIG)
     big, below = b"x" * BIG, b"{" + b" " * BELOW + b"}"

@@ -19,15 +19,12 @@ import numpy as np
 import pytest
 import zenoh
 from hostile_payloads import (
-    ALL_PROFILE_PAYLOADS,
-    ESTOP_PAYLOADS,
     HOSTILE,
     PARAMS_PAYLOADS,
     PROFILE_PAYLOADS,
     query_raw,
 )
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 import profiles
 from author import cli
@@ -826,53 +823,6 @@ def test_a_rig_without_authentication_says_so():
 def _rss_mb() -> float:
     with open("/proc/self/status") as f:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024.0
-
-
-@pytest.mark.slow
-def test_2000_hostile_payloads_each_get_an_answer_and_cost_no_memory(client, backend, node, tmp_path):
-    backend.reset()
-    good = make_profile()
-    assert client.push(good, RIG).exit_code == 0
-    keys = wire.Keys(RIG)
-    counts = {"profile": 0, "params": 0, "estop": 0}
-    estops_before = node.counters.estops
-    rss: list[float] = []
-
-    @settings(HOSTILE, max_examples=2000)
-    @given(
-        st.one_of(
-            ALL_PROFILE_PAYLOADS.map(lambda c: ("profile", c)),
-            PARAMS_PAYLOADS.map(lambda c: ("params", c)),
-            ESTOP_PAYLOADS.map(lambda p: ("estop", (p, None))),
-        )
-    )
-    def hostile(case):
-        op, (payload, field) = case
-        if op == "estop":
-            client._session.put(keys.estop, payload)
-        else:
-            replies = query_raw(client._session, getattr(keys, op), payload, timeout_s=10.0)
-            # one answer; on a loaded machine Zenoh's own end of the query may come late, after the answer
-            answers = [r for r in replies if r != "timeout"]
-            assert len(answers) == 1 and not answers[0].ok, (op, payload[:200], replies)
-            if field is not None:
-                assert field in (answers[0].field or ""), (field, answers[0])
-        counts[op] += 1
-        if sum(counts.values()) in (300, 1990):  # after the first compiles and allocations, and at the end
-            rss.append(_rss_mb())
-
-    hostile()
-    assert sum(counts.values()) >= 2000 and min(counts.values()) >= 100, counts
-    deadline = time.monotonic() + 10.0
-    while node.counters.estops < estops_before + counts["estop"]:  # every e-stop arrived (a subscriber: no reply)
-        assert time.monotonic() < deadline, (node.counters.estops - estops_before, counts["estop"])
-        time.sleep(0.01)  # polling a counter, bounded above
-    assert len(rss) == 2 and rss[1] - rss[0] <= 20.0, f"memory grew from {rss[0]:.1f} to {rss[1]:.1f} MB"
-    assert node.counters.internal_errors == 0
-    backend.reset()  # clears the e-stops' FAULT of this in-memory rig; it still renders what it is sent
-    assert client.push(good, RIG).exit_code == 0 and backend.active_profile().content_hash == good.content_hash
-    summary = client.record(RIG, 0.2, tmp_path / "after.csv")
-    assert summary.records > 0 and summary.lost == 0
 
 
 def test_messages_over_the_rigs_limit_never_reach_its_callbacks(client, rig, node):
