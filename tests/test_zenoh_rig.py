@@ -820,11 +820,6 @@ def test_a_rig_without_authentication_says_so():
         assert wire.open_rig_warning(wire.zenoh_config(config_file=CONFIG_DIR / name)) is None, name
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024.0
-
-
 def test_messages_over_the_rigs_limit_never_reach_its_callbacks(client, rig, node):
     keys = wire.Keys(RIG)
     before = (node.counters.estops, node.counters.rejected, node.counters.accepted)
