@@ -76,6 +76,11 @@ def _connect_config(endpoint: str) -> zenoh.Config:
     return config
 
 
+# as `shiftfeel estop` sends them: a put that may be dropped under congestion (Zenoh's default) is lost on a
+# loaded machine, and the test counts every e-stop
+ESTOP_PUT = {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.REAL_TIME, "express": True}
+
+
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory) -> Iterator[RigProcess]:
     """`shiftfeel rig --virtual` on a free port, RUNNING; SIGINT at the end, and its summary checked."""
@@ -180,12 +185,12 @@ def test_2000_hostile_payloads_and_estops_on_the_real_rig_each_get_an_answer_and
     @settings(LIVE, max_examples=300)
     @given(ESTOP_PAYLOADS)
     def estop(payload):
-        session.put(keys.estop, payload)
+        session.put(keys.estop, payload, **ESTOP_PUT)
         estops.append(payload)
 
     estop()
     for reason in ("bell\x07esc\x1b[2Jend", "x" * (wire.MAX_ESTOP_BYTES + 1)):
-        session.put(keys.estop, wire.encode_estop(reason))
+        session.put(keys.estop, wire.encode_estop(reason), **ESTOP_PUT)
         estops.append(reason.encode())
     arrived = before["estops"] + len(estops)  # every one: all are within the rig's message limit
     status = rig.status(lambda s: s.node["estops"] >= arrived, 120.0)  # a starved supervisor counts them late
