@@ -156,20 +156,23 @@ def test_soak_memory_flat_no_telemetry_loss_and_recordings_survive_a_kill_of_the
     with MDF(mf4) as m:
         ticks = m.get("tick").samples
         t_s = m.get("t_s").samples
+    frames = list(can.BLFReader(str(blf)))
+    first_tick, last_t = (ticks[0], t_s[-1]) if len(ticks) else (np.nan, np.nan)
+    last_frame = frames[-1].timestamp if frames else np.nan
+    with capsys.disabled():  # the figures first: a soak is too long to run again for them
+        mb = {k: tuple(round(v / 2**20, 1) for v in d) for k, d in drift.items()}
+        print(
+            f"\nsoak {SOAK_S:.0f} s: RSS MB (after the first minute, max after it, end): {mb}; "
+            f"{len(ticks)} ticks recorded (first {first_tick:.0f}, gaps {np.count_nonzero(np.diff(ticks) != 1)}), "
+            f"the last {t_kill - last_t:.3f} s before the kill; "
+            f"{len(frames)} CAN frames, the last {t_kill_wall - last_frame:.3f} s before the kill"
+        )
     assert len(ticks) > 0.5 * SOAK_S * 1000, len(ticks)
     assert np.all(np.diff(ticks) == 1), f"telemetry lost: {np.count_nonzero(np.diff(ticks) != 1)} gaps"
     assert not [line for line in out.lines if "signal recording lost" in line]
     assert t_s[-1] >= t_kill - KILL_SURVIVAL_S, (t_kill - t_s[-1], "s of signals lost before the kill")
-    frames = list(can.BLFReader(str(blf)))
     ids = {f.arbitration_id for f in frames}
     assert {0x101, 0x102, 0x103, 0x181, 0x182} <= ids
     assert frames[-1].timestamp >= t_kill_wall - KILL_SURVIVAL_S, t_kill_wall - frames[-1].timestamp
-    with capsys.disabled():
-        mb = {k: tuple(round(v / 2**20, 1) for v in d) for k, d in drift.items()}
-        print(
-            f"\nsoak {SOAK_S:.0f} s: RSS MB (after the first minute, max after it, end): {mb}; "
-            f"{len(ticks)} ticks recorded, the last {t_kill - t_s[-1]:.3f} s before the kill; "
-            f"{len(frames)} CAN frames, the last {t_kill_wall - frames[-1].timestamp:.3f} s before the kill"
-        )
     for name, (first, peak, _) in drift.items():
         assert peak - first <= RSS_DRIFT_BYTES, (name, "grew", (peak - first) / 2**20, "MB after the first minute")
