@@ -50,8 +50,8 @@ def _graph(top_level: bool) -> dict[str, set[str]]:
     return graph
 
 
-def test_physics_has_no_import_circles():
-    graph = _graph(top_level=True)
+def assert_no_circles(graph: dict[str, set[str]]) -> None:
+    """Depth-first search of a module -> imported modules graph; raises naming the first circle found."""
     done: set[str] = set()
 
     def visit(name: str, path: tuple[str, ...]) -> None:
@@ -63,8 +63,13 @@ def test_physics_has_no_import_circles():
             visit(dep, (*path, name))
         done.add(name)
 
-    for name in graph:
+    for name in sorted(graph):
         visit(name, ())
+
+
+def test_physics_has_no_import_circles():
+    graph = _graph(top_level=True)
+    assert_no_circles(graph)
 
 
 def test_physics_imports_nothing_above_it():
@@ -122,16 +127,4 @@ def test_author_has_no_import_circles():
     graph = {name: _author_imports(ast.parse(p.read_text()), pkg, modules) - {name} for p, (name, pkg) in names.items()}
     # A package's face importing its own modules is how a face works, not a circle.
     graph = {name: {d for d in deps if not name.startswith(d + ".")} for name, deps in graph.items()}
-    done: set[str] = set()
-
-    def visit(name: str, path: tuple[str, ...]) -> None:
-        if name in path:
-            raise AssertionError("import circle: " + " -> ".join((*path[path.index(name) :], name)))
-        if name in done:
-            return
-        for dep in sorted(graph.get(name, ())):
-            visit(dep, (*path, name))
-        done.add(name)
-
-    for name in sorted(graph):
-        visit(name, ())
+    assert_no_circles(graph)
