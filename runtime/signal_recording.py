@@ -1,20 +1,25 @@
 """The run's signal recordings: every telemetry column of every tick, streamed to `.mf4` or `.csv`.
 
 `split_logs` sorts the `--log` files by suffix (signals here, raw CAN to the loop's `CanRecorder`);
-`SignalRecorder` writes what the supervisor polls from the telemetry ring, on disk when each call returns;
-`Mf4Stream` is the growing, always readable MDF4 file under it.
+`RecordingPump` drains the telemetry ring into them on a thread of its own; `SignalRecorder` writes each batch,
+on disk when each call returns; `Mf4Stream` is the growing, always readable MDF4 file under it.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import struct
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from physics.errors import RigError
+
+log = logging.getLogger("shiftfeel.rig")
 
 SIGNAL_SUFFIXES = (".mf4", ".csv")
 RAW_CAN_SUFFIXES = (".blf", ".asc", ".trc", ".log")
@@ -152,8 +157,8 @@ def _align8(n: int) -> int:
 
 class SignalRecorder:
     """Every telemetry column of every tick to `.mf4` (`Mf4Stream`) or `.csv`, streamed: each `add` is on disk
-    when it returns (the supervisor calls it every poll, a few 10 ms), so a kill -9 of any rig process loses at
-    most the records of the last poll interval, and memory stays flat however long the rig runs.
+    when it returns (`RecordingPump` calls it every 20 ms), so a kill -9 of any rig process loses at most the
+    records of the last interval, and memory stays flat however long the rig runs.
 
     Time is seconds since the first record; the rig's monotonic time is kept in column `t_s`.
     """
@@ -204,3 +209,66 @@ class SignalRecorder:
 
             with MDF(version="4.10") as mdf:
                 mdf.save(self.path, overwrite=True)
+
+
+# (records, next cursor, records lost to overwriting) from a cursor, as `runtime.seqlock.SeqRing.read`
+RingReader = Callable[[int, int], tuple[np.ndarray, int, int]]
+
+
+class RecordingPump:
+    """Moves the telemetry ring's records to `recorders` every `period_s` on a thread of its own, from the
+    loop's first tick on: a supervisor busy elsewhere (starting the actuator, answering Zenoh) never lets the
+    ring (8.2 s at 1 kHz) overwrite records before they are written. `lost` counts those it did overwrite."""
+
+    BATCH = 4096  # records per read: bounded work per call, whatever the backlog
+
+    def __init__(self, read: RingReader, recorders: list[SignalRecorder], period_s: float = 0.02):
+        self.recorders = recorders
+        self.lost = 0
+        self._read = read
+        self._cursor = 0
+        self._period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rig-signal-recorder", daemon=True)
+        self._error: BaseException | None = None
+
+    def start(self) -> RecordingPump:
+        if self.recorders:
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.wait(self._period_s):
+                self.drain()
+        except BaseException as e:  # a full disk, say: the rig goes on, close() reports it
+            self._error = e
+            log.error("signal recording stopped: %s", e)
+
+    def drain(self) -> int:
+        """Write every record not yet written; how many it wrote."""
+        written = 0
+        while True:
+            recs, self._cursor, lost = self._read(self._cursor, self.BATCH)
+            if lost:
+                self.lost += lost
+                log.warning("signal recording lost %d ticks (the ring was overwritten)", lost)
+            if len(recs) == 0:
+                return written
+            for r in self.recorders:
+                r.add(recs["data"][:, : len(r.names)])
+            written += len(recs)
+
+    def close(self) -> None:
+        """Stop the thread, write what is left (call it once the loop has stopped) and close the files."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        try:
+            if self._error is None and self.recorders:
+                self.drain()
+        finally:
+            for rec in self.recorders:
+                rec.close()
+                log.info("recorded %d ticks of signals to %s", rec.records, rec.path)
+            self.recorders = []

@@ -43,7 +43,7 @@ from .shm import (
 )
 from .shm_blocks import event_dict
 from .shm_segment import RigShm
-from .signal_recording import SignalRecorder, split_logs
+from .signal_recording import RecordingPump, SignalRecorder, split_logs
 from .virtual_rig import VirtualCompanions, VirtualOptions
 
 if TYPE_CHECKING:
@@ -103,13 +103,13 @@ class Rig:
         self._first = profile
         self._event_cursor = 0
         self._tel_cursor = 0
-        self._rec_cursor = 0
         self._events: list[dict[str, object]] = []
-        self._recorders: list[SignalRecorder] = []
+        self._recording: RecordingPump | None = None
         self.info: dict[str, object] = {}
         self.final_status: dict[str, object] | None = None
         self.actuator_final: dict[str, object] | None = None
         self.lost_records = 0
+        self.recording_lost = 0  # ticks the signal recording lost to the ring (after `stop()`)
         self._processes = ProcessWatch()
         self._virtual = None if virtual is None else VirtualCompanions(virtual, self._ctx, self._processes, cfg)
         self.loop_death = ""
@@ -157,7 +157,8 @@ class Rig:
             for refused in rt.get("refused", []):
                 log.warning("loop real-time setting refused: %s", refused)
             names = TELEMETRY_BASE + tuple(self.info.get("signal_columns", ()))
-            self._recorders = [SignalRecorder(p, names) for p in self.logs.signals]
+            recorders = [SignalRecorder(p, names) for p in self.logs.signals]
+            self._recording = RecordingPump(self._shm.telemetry.read, recorders).start()
             if self._virtual is not None:
                 self._virtual.start_actuator(self._first)
         except BaseException:
@@ -249,10 +250,10 @@ class Rig:
                 self.actuator_final = self._virtual.actuator_snapshot()
             self._virtual.stop_actuator()
             self._virtual.stop_hub()
-        for rec in self._recorders:
-            rec.close()
-            log.info("recorded %d ticks of signals to %s", rec.records, rec.path)
-        self._recorders = []
+        if self._recording is not None:
+            self._recording.close()
+            self.recording_lost = self._recording.lost
+            self._recording = None
         if shm is not None:
             shm.close()
             self._shm = None
@@ -371,8 +372,8 @@ class Rig:
         return {n: len(TELEMETRY_BASE) + i for i, n in enumerate(cols)}
 
     def poll(self) -> None:
-        """Notice dead processes, move new telemetry to the recorders and new events to `events` (call every
-        few 10 ms: a death is a FAULT within one call's interval)."""
+        """Notice dead processes and move new events to `events` (call every few 10 ms: a death is a FAULT within
+        one call's interval). The signal recording runs on its own (`RecordingPump`)."""
         if self._shm is None:
             return
         if self._processes.watching:
@@ -388,15 +389,6 @@ class Rig:
             self._events.append(ev)
             if self.on_event is not None:
                 self.on_event(ev)
-        if self._recorders:
-            while True:
-                recs, self._rec_cursor, lost = self._shm.telemetry.read(self._rec_cursor, max_records=4096)
-                if lost:
-                    log.warning("signal recording lost %d ticks (the ring was overwritten)", lost)
-                if len(recs) == 0:
-                    break
-                for r in self._recorders:
-                    r.add(recs["data"][:, : len(r.names)])
 
     @property
     def events(self) -> list[dict[str, object]]:
@@ -422,6 +414,8 @@ class Rig:
             raise RigError("no status to summarise")
         out = summary(st, self._events, self.info.get("realtime", {}))
         with_process_exits(out, self._processes.exits, self.process_fault, bool(self.loop_death))
+        if self.logs.signals:
+            out["recording_lost_ticks"] = self.recording_lost
         if self.actuator_final:
             out["driver"] = self.actuator_final
         return out

@@ -126,6 +126,24 @@ def test_signals_and_raw_can_are_recorded(tmp_path):
         assert f" {frame_id} " in text or f" {frame_id}x " in text, frame_id
 
 
+def test_signals_are_recorded_from_the_first_tick_while_the_supervisor_never_polls(tmp_path):
+    # the recording drains the telemetry ring on a thread of its own: a supervisor busy for longer than the ring
+    # holds (8.2 s; a loaded machine's actuator start-up takes that) loses no tick of it
+    signals = tmp_path / "signals.csv"
+    cfg = load_config(None, VIRTUAL_SAFETY)
+    rig = Rig(cfg, resolve_profile("fwd-midsize"), virtual=VirtualOptions(), logs=[str(signals)], kinds=("physical",))
+    with rig:
+        ring = rig.shm.telemetry.capacity
+        deadline = time.monotonic() + 120.0
+        while rig.shm.read_status()["ticks"] < ring + 1000:  # the shared status only: no poll()
+            assert time.monotonic() < deadline, "the loop did not tick past the ring within 120 s"
+            time.sleep(0.05)
+    data = np.genfromtxt(signals, delimiter=",", names=True)
+    assert len(data) >= ring + 1000
+    assert data["tick"][0] <= 1 and np.all(np.diff(data["tick"]) == 1)
+    assert rig.summary()["recording_lost_ticks"] == 0
+
+
 CLI_EXIT_BOUND_S = 2.0  # issue 14: the rig shuts down the rest and exits within 2 s of a process's death
 LOADED_MARGIN = 1.5  # a machine with both cores busy stretches every stage (docs/performance.md, "Runtime")
 
