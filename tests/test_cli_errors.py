@@ -7,11 +7,15 @@ that needs another) exit 2, an invalid profile or missing profile file 2, other 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from author import cli
+
+MEASURED = str(Path(__file__).resolve().parents[1] / "examples" / "measured.csv")  # the README's synthetic trace
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +95,14 @@ def _cases(d) -> list[tuple[list[str], int, str]]:
          "--push-force applies to --maneuver force"),
         (["fit", "crisp-sport", "--start", "fwd-midsize", "--push-force", "90", "--out", str(d / "f.json")], 2,
          "--push-force applies to --maneuver force"),
+        (["fit", MEASURED, "--start", "fwd-midsize", "--channels", "force=F", "--out", str(d / "f.json")], 2,
+         "--channels names MF4 channels: it applies to MF4 trace targets only"),
+        (["fit", MEASURED, "--start", "fwd-midsize", "--no-align", "--out", str(d / "f.json")], 2,
+         "--no-align skips the metric stage of profile targets with --method exact (--method population here)"),
+        (["fit", MEASURED, "--start", "fwd-midsize", "--method", "exact", "--no-align", "--out", str(d / "f.json")],
+         2, "(no target is a profile here)"),
+        (["fit", MEASURED, "--start", "fwd-midsize", "--terms", "time=1,sync_time_s=1", "--out", str(d / "f.json")],
+         2, "--terms sync_time_s: --method population fits the force terms time, travel, impulse only"),
         # the Zenoh side: bad values are refused before a session opens
         (["push", missing, "--rig", "r1"], 2, "no such file"),
         (["push", "fwd-midsize", "--rig", "r1", "--timeout", "0"], 2, "--timeout 0"),

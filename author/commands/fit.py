@@ -11,9 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from physics import REGISTRY
-from physics.errors import UserError
+from physics.errors import UsageError, UserError
 
 FIT_MANEUVER_HELP = (
     "robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "
@@ -133,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     if extra:
         raise UserError(f"--refine {extra[0]}: only terms of --terms can be reweighted ({', '.join(terms)})")
     targets = parse_targets(args.targets, args.weights, args.channels)
+    _check_pairs(args, start, targets)
 
     import numpy as np
 
@@ -186,22 +188,50 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _chosen_method(args: argparse.Namespace, start, targets) -> str:
+    """`--method`, or its default: the population fit for a physical start fitted to traces only, else exact."""
+    if args.method is not None:
+        return args.method
+    physical_design = REGISTRY[start.kind].physical_design
+    return "population" if physical_design and not any(t.is_profile for t in targets) else "exact"
+
+
+def _check_pairs(args: argparse.Namespace, start, targets) -> None:
+    """Options that only apply with other options or targets, refused when they would be ignored."""
+    from author.fit.targets import MDF_SUFFIXES
+
+    if args.channels is not None and not any(
+        Path(t.label.split("@")[0]).suffix.lower() in MDF_SUFFIXES for t in targets
+    ):
+        raise UsageError("--channels names MF4 channels: it applies to MF4 trace targets only (none given)")
+    population = _chosen_method(args, start, targets) == "population"
+    if args.no_align and (population or not any(t.is_profile for t in targets)):
+        why = "--method population" if population else "no target is a profile"
+        raise UsageError(f"--no-align skips the metric stage of profile targets with --method exact ({why} here)")
+    if population and args.terms is not None:
+        from author.fit import parse_terms
+
+        kept = ("time", "travel", "impulse")
+        other = [k for k, w in parse_terms(args.terms).items() if w > 0 and k not in kept]
+        if other:
+            raise UsageError(
+                f"--terms {other[0]}: --method population fits the force terms {', '.join(kept)} only "
+                "(metric terms need --method exact)"
+            )
+
+
 def _method(args: argparse.Namespace, start, targets, terms: dict[str, float]):
     """`(method, phases, terms)`: `--method` or its default for the start and the targets (the population fit for
     a physical start fitted to traces only), the tooth phases (P,) or None, and the terms that method takes."""
     from physics.phases import phase_grid
 
-    method = args.method
-    if method is None:
-        physical_design = REGISTRY[start.kind].physical_design
-        method = "population" if physical_design and not any(t.is_profile for t in targets) else "exact"
+    method = _chosen_method(args, start, targets)
     if method == "population":
         from author.fit.recovery import PHASES, POPULATION_TERMS
 
         phases = phase_grid(args.phases or PHASES)
-        terms = {k: w for k, w in terms.items() if k in ("time", "impulse", "travel")} or {"time": 1.0}
-        if args.terms is None:
-            terms = dict(POPULATION_TERMS)
+        kept = {k: w for k, w in terms.items() if k in ("time", "impulse", "travel")}  # metric terms left here weigh 0
+        terms = dict(POPULATION_TERMS) if args.terms is None else kept or {"time": 1.0}
     else:
         phases = phase_grid(args.phases) if args.phases else None
     return method, phases, terms
