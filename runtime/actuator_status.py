@@ -55,7 +55,7 @@ class ActuatorSnapshot:
 
 
 class SharedStatus:
-    """Status of the actuator process in shared memory, plus its `ready` and `stop` flags.
+    """Status of the actuator process in shared memory, plus its `go`, `ready` and `stop` flags.
 
     Create it in the parent with the context that spawns the process and pass it as a process argument.
     One writer (the actuator process), any number of readers; a sequence lock makes `snapshot()` consistent.
@@ -69,7 +69,7 @@ class SharedStatus:
 
     def __init__(self, ctx: multiprocessing.context.BaseContext):
         self._array = ctx.RawArray("d", len(_FIELDS))
-        self._flags = ctx.RawArray("b", 2)  # ready, stop: single bytes, written by one side each
+        self._flags = ctx.RawArray("b", 3)  # ready, stop, go: single bytes, written by one side each
 
     @property
     def ready(self) -> bool:
@@ -78,6 +78,14 @@ class SharedStatus:
 
     def set_ready(self) -> None:
         self._flags[0] = 1
+
+    @property
+    def go(self) -> bool:
+        """The parent lets the spawned process open its bus and run (its imports are done before)."""
+        return bool(self._flags[2])
+
+    def let_go(self) -> None:
+        self._flags[2] = 1
 
     @property
     def stop_requested(self) -> bool:

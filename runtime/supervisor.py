@@ -150,6 +150,8 @@ class Rig:
             )
             self._loop.start()
             self._processes.watch("rig loop", self._loop)
+            if self._virtual is not None:
+                self._virtual.spawn_actuator(self._first)  # imports while the loop loads its renderers
             self._wait_ready()
             self.info = self._shm.read_info() or {}
             rt = self.info.get("realtime", {})

@@ -34,6 +34,8 @@ from runtime.rt_loop import die_with_parent
 from runtime.socketcand_hub import SocketcandHub
 from runtime.virtual_drive import VirtualActuator, VirtualActuatorConfig
 
+GO_POLL_S = 0.005  # how often a spawned, waiting process looks for its `go` (s)
+
 
 def run(
     config: VirtualActuatorConfig,
@@ -105,6 +107,10 @@ def process_main(config: VirtualActuatorConfig, status: SharedStatus, parent_pid
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if parent_pid:
         die_with_parent(parent_pid, signal.SIGKILL)
+    while not status.go:  # spawned early: imported, waiting for the parent's `start()`
+        if status.stop_requested or (parent_pid and os.getppid() != parent_pid):
+            return
+        time.sleep(GO_POLL_S)
     try:
         run(config, status, stop_signals=(signal.SIGTERM,), parent_pid=parent_pid)
     except (UserError, LinkError) as exc:
@@ -115,8 +121,9 @@ def process_main(config: VirtualActuatorConfig, status: SharedStatus, parent_pid
 class VirtualActuatorProcess:
     """The actuator in its own process, seen from the parent.
 
-    `start()` spawns it and waits (bounded) until its bus is open; `port` is then the hub's port,
-    `snapshot()` reads its status, `stop()` ends it cleanly (then terminates, then kills, each bounded).
+    `spawn()` starts the process, which imports its modules (seconds) and waits; `start()` spawns it if need
+    be, lets it open its bus and waits (bounded) until it has; `port` is then the hub's port, `snapshot()` reads
+    its status, `stop()` ends it cleanly (then terminates, then kills, each bounded).
     """
 
     def __init__(self, config: VirtualActuatorConfig, ctx: multiprocessing.context.BaseContext | None = None):
@@ -131,8 +138,14 @@ class VirtualActuatorProcess:
         )
         self.port = 0
 
+    def spawn(self) -> None:
+        """Start the process without letting it run: its imports overlap the caller's other start-up work."""
+        if self._process.pid is None:
+            self._process.start()
+
     def start(self, timeout_s: float = 20.0) -> int:
-        self._process.start()
+        self.spawn()
+        self.status.let_go()
         deadline = time.monotonic() + timeout_s
         while not self.status.ready:
             self._process.join(0.02)  # returns at once when the process ends

@@ -2,7 +2,8 @@
 actuator (the simulated drive with its scripted driver hand) on it.
 
 `Rig` (`runtime.supervisor`) starts them around its loop process when it is virtual: the hub before the loop
-(the loop's CAN settings point at it), the actuator once the loop runs. Both are watched by the rig's
+(the loop's CAN settings point at it), the actuator's process beside the loop's (its imports overlap the loop's
+start-up) and on its bus once the loop runs. Both are watched by the rig's
 `ProcessWatch` (a death is a FAULT) and run on the CPUs the loop does not use, below its real-time priority.
 """
 
@@ -69,8 +70,9 @@ class VirtualCompanions:
         log.info("socketcand hub on 127.0.0.1:%d, %s", self.hub_port, how)
         return CanSettings("socketcand", VIRTUAL_CHANNEL, None, {"host": "127.0.0.1", "port": self.hub_port})
 
-    def start_actuator(self, profile: Profile) -> None:
-        """Start the virtual actuator on the hub, its hand driving the gate of `profile`; returns once it runs."""
+    def spawn_actuator(self, profile: Profile) -> None:
+        """Spawn the virtual actuator's process for the gate of `profile`: it imports its modules (seconds) while
+        the loop loads its renderers, and opens its bus at `start_actuator`."""
         from .driver_hand import DriverParams, gate_positions
         from .virtual_actuator import VirtualActuatorProcess
         from .virtual_drive import VirtualActuatorConfig
@@ -89,6 +91,13 @@ class VirtualCompanions:
             command_timeout_s=v.command_timeout_s,
         )
         self.actuator = VirtualActuatorProcess(va_cfg, self._ctx)
+        self.actuator.spawn()
+
+    def start_actuator(self, profile: Profile) -> None:
+        """Start the virtual actuator on the hub (spawned by `spawn_actuator`, or now), its hand driving the gate
+        of `profile`; returns once it runs."""
+        if self.actuator is None:
+            self.spawn_actuator(profile)
         # as long as the loop waits for its first feedback: a loaded machine takes 20 s and more to start it
         self.actuator.start(timeout_s=max(ACTUATOR_START_TIMEOUT_S, self._cfg.safety.setup_timeout_s))
         self._processes.watch("virtual actuator", self.actuator)
@@ -101,6 +110,7 @@ class VirtualCompanions:
         """A new virtual actuator on the same hub (after `actuator.kill()`, for fault tests)."""
         if self.actuator is not None and self.actuator.is_alive():
             self.actuator.stop()
+        self.actuator = None
         self._processes.forget("virtual actuator")
         self.start_actuator(profile)
         self._processes.revived()

@@ -338,6 +338,20 @@ def test_process_that_cannot_start_says_so() -> None:
             process.start(timeout_s=WAIT_S)
 
 
+def test_a_spawned_process_opens_its_bus_only_once_started() -> None:
+    # the rig spawns the actuator beside its loop (its imports overlap the loop's start-up) and lets it open its
+    # bus once the loop runs: one spawned and stopped never touches the (here blocked) port, one started does
+    with SocketBlocker() as port:
+        waiting = VirtualActuatorProcess(VirtualActuatorConfig(port=port))
+        waiting.spawn()
+        assert waiting.is_alive() and not waiting.status.ready
+        assert waiting.stop(timeout_s=WAIT_S) == 0
+        failing = VirtualActuatorProcess(VirtualActuatorConfig(port=port))
+        failing.spawn()
+        with pytest.raises(VirtualActuatorError, match="exited with code 2"):
+            failing.start(timeout_s=WAIT_S)
+
+
 class SocketBlocker:
     """A port on 127.0.0.1 held by a listening socket, so a second listener fails."""
 
