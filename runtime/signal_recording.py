@@ -218,7 +218,8 @@ RingReader = Callable[[int, int], tuple[np.ndarray, int, int]]
 class RecordingPump:
     """Moves the telemetry ring's records to `recorders` every `period_s` on a thread of its own, from the
     loop's first tick on: a supervisor busy elsewhere (starting the actuator, answering Zenoh) never lets the
-    ring (8.2 s at 1 kHz) overwrite records before they are written. `lost` counts those it did overwrite."""
+    ring (8.2 s at 1 kHz) overwrite records before they are written. `lost` counts those it did overwrite;
+    `error` says why the recording stopped early ("" while it runs)."""
 
     BATCH = 4096  # records per read: bounded work per call, whatever the backlog
 
@@ -230,7 +231,7 @@ class RecordingPump:
         self._period_s = period_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rig-signal-recorder", daemon=True)
-        self._error: BaseException | None = None
+        self.error = ""
 
     def start(self) -> RecordingPump:
         if self.recorders:
@@ -238,12 +239,20 @@ class RecordingPump:
         return self
 
     def _run(self) -> None:
+        while not self._stop.wait(self._period_s) and self._drain_or_stop():
+            pass
+
+    def _drain_or_stop(self) -> bool:
+        """`drain()`; False once the recording has stopped on an error (a full disk, say: the rig goes on and
+        its summary says so)."""
+        if self.error:
+            return False
         try:
-            while not self._stop.wait(self._period_s):
-                self.drain()
-        except BaseException as e:  # a full disk, say: the rig goes on, close() reports it
-            self._error = e
+            self.drain()
+        except (OSError, RigError) as e:
+            self.error = str(e)
             log.error("signal recording stopped: %s", e)
+        return not self.error
 
     def drain(self) -> int:
         """Write every record not yet written; how many it wrote."""
@@ -264,11 +273,14 @@ class RecordingPump:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join()
-        try:
-            if self._error is None and self.recorders:
-                self.drain()
-        finally:
-            for rec in self.recorders:
+        if self.recorders:
+            self._drain_or_stop()
+        for rec in self.recorders:
+            try:
                 rec.close()
+            except OSError as e:
+                self.error = self.error or str(e)
+                log.error("signal recording %s not closed: %s", rec.path, e)
+            else:
                 log.info("recorded %d ticks of signals to %s", rec.records, rec.path)
-            self.recorders = []
+        self.recorders = []

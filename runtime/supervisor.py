@@ -110,6 +110,7 @@ class Rig:
         self.actuator_final: dict[str, object] | None = None
         self.lost_records = 0
         self.recording_lost = 0  # ticks the signal recording lost to the ring (after `stop()`)
+        self.recording_error = ""  # why it stopped early, if it did
         self._processes = ProcessWatch()
         self._virtual = None if virtual is None else VirtualCompanions(virtual, self._ctx, self._processes, cfg)
         self.loop_death = ""
@@ -254,7 +255,7 @@ class Rig:
             self._virtual.stop_hub()
         if self._recording is not None:
             self._recording.close()
-            self.recording_lost = self._recording.lost
+            self.recording_lost, self.recording_error = self._recording.lost, self._recording.error
             self._recording = None
         if shm is not None:
             shm.close()
@@ -418,6 +419,8 @@ class Rig:
         with_process_exits(out, self._processes.exits, self.process_fault, bool(self.loop_death))
         if self.logs.signals:
             out["recording_lost_ticks"] = self.recording_lost
+            if self.recording_error:
+                out["recording_error"] = self.recording_error
         if self.actuator_final:
             out["driver"] = self.actuator_final
         return out

@@ -15,8 +15,9 @@ from profiles import resolve_profile, wire
 from runtime import rig_cli
 from runtime.config import EXAMPLE_CONFIG, load_config
 from runtime.rig_report import to_wire
-from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS, TELEMETRY_WIDTH
-from runtime.signal_recording import SignalRecorder, split_logs, unit_of
+from runtime.shm import TELEMETRY_BASE, TELEMETRY_COLUMNS, TELEMETRY_SLOT_DTYPE, TELEMETRY_WIDTH
+from runtime.shm_segment import RigShm
+from runtime.signal_recording import RecordingPump, SignalRecorder, split_logs, unit_of
 from runtime.supervisor import Rig
 
 
@@ -124,6 +125,47 @@ def test_signal_recorder_writes_every_column(tmp_path, suffix):
             sig = mdf.get("x_m")
             assert len(sig.samples) == 15 and sig.unit == "m"
             assert mdf.get("sleeve_position_m").samples[0] == 7.5
+
+
+@pytest.fixture
+def small_ring():
+    """A real shared-memory segment whose telemetry ring holds 64 records; `write(n)` appends n rows."""
+    shm = RigShm.create(telemetry_capacity=64)
+    rec = np.zeros(1, TELEMETRY_SLOT_DTYPE)
+
+    def write(rows: np.ndarray) -> None:
+        for row in rows:
+            rec["data"][0] = row
+            shm.telemetry.write(rec)
+
+    yield shm.telemetry, write
+    shm.close()
+    shm.unlink()
+
+
+def test_recording_pump_writes_every_record_and_counts_those_the_ring_overwrote(tmp_path, small_ring):
+    ring, write = small_ring
+    rows = _rows(150)
+    rows[:, TELEMETRY_COLUMNS["tick"]] = np.arange(150)
+    path = tmp_path / "rec.csv"
+    pump = RecordingPump(ring.read, [SignalRecorder(path, TELEMETRY_BASE)])
+    write(rows[:50])
+    assert pump.drain() == 50 and pump.lost == 0
+    write(rows[50:])  # 100 records into 64 slots: the first 36 of them are gone
+    assert pump.drain() == 64 and pump.lost == 36
+    pump.close()
+    ticks = np.genfromtxt(path, delimiter=",", names=True)["tick"]
+    assert list(ticks) == list(range(50)) + list(range(86, 150))
+
+
+def test_a_recording_that_cannot_be_written_stops_and_says_why(tmp_path, small_ring):
+    ring, write = small_ring
+    full = tmp_path / "full.mf4"
+    full.symlink_to("/dev/full")  # every write: no space left on the device
+    pump = RecordingPump(ring.read, [SignalRecorder(full, TELEMETRY_BASE)])
+    write(_rows(10))
+    pump.close()  # the last drain meets the full disk: recorded as the error, never raised
+    assert "No space left on device" in pump.error
 
 
 def test_telemetry_to_wire_records():
