@@ -418,6 +418,32 @@ def test_evolution_strategy_follows_a_narrow_valley_and_ranks_infinite_losses_la
     assert np.array_equal(cma_minimise(losses, 4, generations=200)[0], y)
 
 
+def test_multistart_points_hold_the_start_cover_the_box_and_are_seeded():
+    """The multi-start stage's batch (`population.multistart_points`): the start itself first, then a Latin
+    hypercube over each free value times 1 +- `MULTISTART_BOX` (one point in each slice of every value), inside
+    the ranges; the same seed gives the same points, another seed others."""
+    from types import SimpleNamespace
+
+    from author.fit.population import MULTISTART_BOX, MULTISTART_COUNT, multistart_points
+    from author.fit.transforms import Transform, resolve_free
+
+    names = ["linkage.stiffness", "linkage.backlash", "sync.cone_mu", "linkage.ratio"]
+    tr = Transform.of(resolve_free("physical", names))
+    start = resolve_profile("fwd-midsize").all_values()
+    z0 = tr.to_z({n: start[n] for n in names})
+    problem = SimpleNamespace(transform=tr)
+    zs = multistart_points(problem, z0)
+    assert zs.shape == (MULTISTART_COUNT, len(names))
+    assert np.array_equal(zs[0], z0)
+    ratios = np.array([tr.theta(z) for z in zs[1:]]) / tr.theta(z0)[None, :]
+    assert np.all(np.abs(ratios - 1.0) <= MULTISTART_BOX * (1 + 1e-9))
+    slices = np.floor((ratios - (1.0 - MULTISTART_BOX)) / (2 * MULTISTART_BOX) * (MULTISTART_COUNT - 1))
+    for j in range(len(names)):  # one point in each slice of every value
+        assert sorted(slices[:, j].astype(int)) == list(range(MULTISTART_COUNT - 1)), names[j]
+    assert np.array_equal(multistart_points(problem, z0), zs)
+    assert not np.allclose(multistart_points(problem, z0, seed=1)[1:], zs[1:])
+
+
 def test_ctrl_c_returns_the_best_point_so_far():
     from author.fit.optimizer import levenberg_marquardt
 
@@ -709,6 +735,43 @@ def test_population_fit_does_not_depend_on_the_last_bits():
     for name in case.names:
         assert b.fitted[name] == pytest.approx(a.fitted[name], rel=0.005), name
     assert a.simulations > 0 and math.isfinite(a.loss)
+
+
+@pytest.mark.slow
+def test_multistart_fit_keeps_the_run_of_lowest_loss():
+    """`run_fit(search="multistart")` on a fwd-midsize battery case (the battery's compiled simulation, one step
+    a stage): it runs from the library start and from the best `MULTISTART_RUNS - 1` others of its batch, and
+    returns the end of lowest loss on its own final (phase-spread weighted) objective."""
+    from author.fit import build_problem, run_fit
+    from author.fit.population import MULTISTART_RUNS, population_residuals
+    from author.fit.recovery import DURATION_S, PHASES, POPULATION_TERMS, case_trace, draw_cases
+    from author.fit.targets import Target
+    from author.fit.transforms import resolve_free
+    from physics.phases import phase_grid
+
+    case = draw_cases("fwd-midsize", 6)[5]
+    cols, _ = case_trace(case, DURATION_S)
+    free = resolve_free("physical", case.names)
+    start = resolve_profile(case.profile)
+    problem = build_problem(
+        start,
+        [Target(case.label, trace=cols)],
+        free,
+        phases=phase_grid(PHASES),
+        phase_mean=True,
+        terms=POPULATION_TERMS,
+    )
+    result = run_fit(
+        problem, stages=[problem], max_iterations=1, progress=False, method="population", search="multistart"
+    )
+    ends = result.lm.run_ends
+    assert len(ends) == MULTISTART_RUNS and all(math.isfinite(loss) for _, loss in ends)
+    k = int(np.argmin([loss for _, loss in ends]))
+    assert np.array_equal(result.lm.z, ends[k][0]) and result.lm.loss == ends[k][1]
+    assert len({loss for _, loss in ends}) > 1  # the runs end apart: the choice is a real one
+    r = population_residuals(result.problem, result.lm.z[None, :])[0]
+    assert float(r @ r) == pytest.approx(result.lm.loss, rel=1e-6)  # on the objective the fit reports
+    assert result.simulations > MULTISTART_RUNS * problem.shifts_per_evaluation
 
 
 @pytest.mark.slow

@@ -147,7 +147,9 @@ def run_fit(
     time windows weighted by the fitted force's spread over the tooth phases where it starts
     (`population.spread_weighted`), the final problem weighted again at its own start; with `search` a
     derivative-free stage comes first: seeded populations around the start (`population.global_search`), or
-    with `search="cma"` an evolution strategy (`population.cma_search`). "exact": forward-mode
+    with `search="cma"` an evolution strategy (`population.cma_search`), or with `search="multistart"` the
+    whole population fit from several starts (`population.multistart_search`), keeping the lowest end on
+    `problem`'s own loss. "exact": forward-mode
     Jacobians of the whole shift (smooth trajectories only).
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
     stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
@@ -165,16 +167,49 @@ def run_fit(
     """
     z0 = problem.transform.to_z(problem.start.all_values())
     t0 = time.perf_counter()
-    z_start, done = z0, []
+    if method == "population" and search == "multistart":
+        problem, lm = _multistart(problem, z0, stages, max_iterations, progress, on_iteration, options)
+    else:
+        problem, lm = _fit_from(
+            problem, z0, z0, stages, max_iterations, progress, on_iteration, method, search, options
+        )
+    seconds = time.perf_counter() - t0
+    if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
+        r, jac = _residuals_and_jacobian(problem, lm.z, method)
+    else:
+        r, jac = lm.residuals, lm.jacobian
+    start_values = {p.name: np.asarray(problem.start.all_values()[p.name], np.float64) for p in problem.transform.free}
+    fitted = problem.values(lm.z)
+    labels = ", ".join(s.target.label for s in problem.setups)
+    profile = fitted_profile(problem.start, problem, fitted, labels)
+    return FitResult(problem, lm, z0, start_values, fitted, profile, seconds, jac, r)
+
+
+def _fit_from(
+    problem: FitProblem,
+    z0: np.ndarray,
+    z_first: np.ndarray,
+    stages: Sequence[FitProblem],
+    max_iterations: int,
+    progress: bool,
+    on_iteration: Callable[[int, float, float], None] | None,
+    method: str,
+    search: bool | str,
+    options: dict,
+) -> tuple[FitProblem, LMResult]:
+    """`run_fit`'s stages from `z_first` (z0: the start profile's point): the global stage where asked, each
+    stage, the final problem and the population fit's polish. Returns the final (weighted) problem and the
+    merged record, its parameter sets all the stages' and searches'."""
+    z_start, done = z_first, []
     search_sets = 0
     if method == "population" and search:
         from .population import cma_search, global_search
 
-        first = _weighted(stages[0] if stages else problem, z0, method)
+        first = _weighted(stages[0] if stages else problem, z_first, method)
         if search == "cma":
-            z_start, search_sets, _ = cma_search(first, z0)
+            z_start, search_sets, _ = cma_search(first, z_first)
         else:
-            z_start, search_sets = global_search(first, z0)
+            z_start, search_sets = global_search(first, z_first)
     for k, stage in enumerate(stages):
         before = sum(d.iterations for d in done)
         stage = _weighted(stage, z_start, method)
@@ -202,16 +237,46 @@ def run_fit(
         lm = _merge(done, lm, float(r0 @ r0))
     if search_sets:
         lm.parameter_sets += search_sets
-    seconds = time.perf_counter() - t0
-    if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
-        r, jac = _residuals_and_jacobian(problem, lm.z, method)
-    else:
-        r, jac = lm.residuals, lm.jacobian
-    start_values = {p.name: np.asarray(problem.start.all_values()[p.name], np.float64) for p in problem.transform.free}
-    fitted = problem.values(lm.z)
-    labels = ", ".join(s.target.label for s in problem.setups)
-    profile = fitted_profile(problem.start, problem, fitted, labels)
-    return FitResult(problem, lm, z0, start_values, fitted, profile, seconds, jac, r)
+    return problem, lm
+
+
+def _multistart(
+    problem: FitProblem,
+    z0: np.ndarray,
+    stages: Sequence[FitProblem],
+    max_iterations: int,
+    progress: bool,
+    on_iteration: Callable[[int, float, float], None] | None,
+    options: dict,
+) -> tuple[FitProblem, LMResult]:
+    """The population fit from several starts (`population.multistart_search`): the stages with their seeded
+    populations (`_fit_from`) from the start profile and from the best others of a batch of starting points,
+    keeping the run whose end has the lowest loss on its own final objective (the phase-spread weighted loss
+    the fit reports; unweighted, the phase mean's minimum lies off the truth where the phases disagree:
+    docs/performance.md, "Why recovery cases fail"). The parameter sets of every run and of the batch are
+    counted."""
+    from .population import multistart_search
+
+    first = _weighted(stages[0] if stages else problem, z0, "population")
+    starts, points, _ = multistart_search(first, z0)
+    sets = len(points)
+    best: tuple[FitProblem, LMResult] | None = None
+    ends = []
+    for z_first in starts:
+        final, lm = _fit_from(
+            problem, z0, z_first, stages, max_iterations, progress, on_iteration, "population", True, options
+        )
+        sets += lm.parameter_sets
+        ends.append((lm.z, lm.loss))
+        if best is None or lm.loss < best[1].loss:
+            best = (final, lm)
+        if lm.interrupted:
+            break
+    assert best is not None
+    final, lm = best
+    lm.parameter_sets = sets
+    lm.run_ends = tuple(ends)
+    return final, lm
 
 
 def _numbered_on(

@@ -53,6 +53,8 @@ class LMResult:
     stage_iterations: tuple[int, ...] = ()  # of `iterations`, those of each stage before this fit (fitting.run_fit)
     secant_updates: int = 0  # Jacobians that were Broyden updates instead of evaluations
     parameter_sets: int = 0  # population fits: parameter sets simulated in all (Jacobians' difference points too)
+    # multi-start fits: each run's end (z (n,), its loss on its own final objective, N^2), the start's run first
+    run_ends: tuple[tuple[np.ndarray, float], ...] = ()
 
 
 def _damped_step(jac: np.ndarray, r: np.ndarray, lam: float, scale: np.ndarray) -> np.ndarray:

@@ -430,3 +430,41 @@ def cma_minimise(
         if sigma * float(np.sqrt(np.max(np.linalg.eigvalsh(c)))) < CMA_TOL:
             break
     return best, evaluations, gen
+
+
+MULTISTART_COUNT = 15  # starting points of the multi-start stage, the library start among them (3 calls of LANES)
+MULTISTART_BOX = 0.45  # their box: each free value within this share of the start's (the battery's 10-40 %)
+MULTISTART_RUNS = 3  # the fit's stages run from the start and from the best of the others, this many in all
+
+
+def multistart_points(
+    problem: FitProblem, z0: np.ndarray, *, count: int = MULTISTART_COUNT, box: float = MULTISTART_BOX, seed: int = 0
+) -> np.ndarray:
+    """Starting points (count, n) in z: z0 first, then `count - 1` of a seeded Latin hypercube over the box of
+    each free value times `1 +- box` (of `box` times 5 % of its range where the value is near 0), inside the
+    ranges. A hypercube puts one point in each of `count - 1` slices of every value, so the box is covered
+    along each parameter however few the points are."""
+    from scipy.stats import qmc
+
+    tr = problem.transform
+    z0 = np.asarray(z0, np.float64)
+    theta = tr.theta(z0)
+    lo, hi = tr.lower, tr.upper
+    half = np.where(np.abs(theta) < 1e-12, box * 0.05 * (hi - lo), box * np.abs(theta))
+    u = qmc.LatinHypercube(d=z0.size, rng=np.random.default_rng(seed)).random(count - 1)
+    draws = np.clip(theta[None, :] + (2.0 * u - 1.0) * half[None, :], lo + 1e-6 * (hi - lo), hi - 1e-6 * (hi - lo))
+    zs = [tr.to_z(tr.values(np.zeros(z0.size)) | _named(tr, d)) for d in draws]
+    return np.stack([z0, *zs])
+
+
+def multistart_search(
+    problem: FitProblem, z0: np.ndarray, *, runs: int = MULTISTART_RUNS, seed: int = 0, **options
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(starts (runs, n), points (K, n), losses (K,))`: `multistart_points` evaluated on `problem` in one
+    batched population; the starts are z0 and the `runs - 1` others of lowest loss (finite and `feasible`)."""
+    zs = multistart_points(problem, z0, seed=seed, **options)
+    rs = population_residuals(problem, zs)
+    losses = np.einsum("ij,ij->i", rs, rs)
+    losses = np.where(np.isfinite(losses) & feasible(problem, zs), losses, np.inf)
+    order = [int(k) for k in np.argsort(losses[1:], kind="stable") + 1 if np.isfinite(losses[k])]
+    return zs[[0, *order[: runs - 1]]], zs, losses

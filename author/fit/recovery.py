@@ -75,6 +75,8 @@ class CaseResult:
     seconds: float = 0.0
     loss: float = math.nan
     warnings: list[str] = field(default_factory=list)
+    # `search="multistart"`: each run's loss on its own objective and errors, the library start's run first
+    runs: list[dict] = field(default_factory=list)
 
 
 def _valid_geometry(values: dict[str, float]) -> bool:
@@ -211,6 +213,10 @@ def _case_result(case: Case, result, truth: dict[str, float], seconds: float) ->
         seconds,
         result.lm.loss,
         list(analysis.warnings),
+        [
+            {"loss": loss, "errors": {n: float(result.problem.values(z)[n]) / truth[n] - 1.0 for n in case.names}}
+            for z, loss in result.lm.run_ends
+        ],
     )
 
 

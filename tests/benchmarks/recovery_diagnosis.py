@@ -22,7 +22,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", type=int, default=8)
     ap.add_argument("--first", type=int, default=0, help="skip this many cases of each profile")
     ap.add_argument("--only", default=None, help="comma-separated case labels (profile#index) to run alone")
-    ap.add_argument("--search", default="populations", choices=("populations", "cma"), help="the global stage")
+    ap.add_argument(
+        "--search", default="populations", choices=("populations", "cma", "multistart"), help="the global stage"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -32,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         for case in draw_cases(profile, args.cases)[args.first :]:
             if args.only and case.label not in args.only.split(","):
                 continue
-            r, losses = diagnose_case(case, search="cma" if args.search == "cma" else True)
+            r, losses = diagnose_case(case, search=True if args.search == "populations" else args.search)
             row = {
                 "case": case.label,
                 "maneuver": case.maneuver,
@@ -43,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                 "seconds": round(r.seconds, 1),
                 "losses": losses,
                 "search": args.search,
+                "runs": r.runs,
                 "load": os.getloadavg()[0],
             }
             line = json.dumps(row)
