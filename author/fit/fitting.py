@@ -148,9 +148,9 @@ def run_fit(
     (`population.spread_weighted`), the final problem weighted again at its own start; with `search` a
     derivative-free stage comes first: seeded populations around the start (`population.global_search`), or
     with `search="cma"` an evolution strategy (`population.cma_search`), or with `search="multistart"` the
-    whole population fit from several starts (`population.multistart_search`), keeping the lowest end on
-    `problem`'s own loss. "exact": forward-mode
-    Jacobians of the whole shift (smooth trajectories only).
+    whole population fit from several starts (`population.multistart_search`), keeping the run whose end has
+    the lowest loss on its own final (spread-weighted) objective. "exact": forward-mode Jacobians of the whole
+    shift (smooth trajectories only).
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
     stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
     `stages`: problems on the same free parameters minimised in turn (each from where the one before ended,
