@@ -103,6 +103,8 @@ def _cases(d) -> list[tuple[list[str], int, str]]:
          2, "(no target is a profile here)"),
         (["fit", MEASURED, "--start", "fwd-midsize", "--terms", "time=1,sync_time_s=1", "--out", str(d / "f.json")],
          2, "--terms sync_time_s: --method population fits the force terms time, travel, impulse only"),
+        (["fit", "crisp-sport", "--start", "fwd-midsize", "--multistart", "--out", str(d / "f.json")], 2,
+         "--multistart applies to --method population only"),
         # the Zenoh side: bad values are refused before a session opens
         (["push", missing, "--rig", "r1"], 2, "no such file"),
         (["push", "fwd-midsize", "--rig", "r1", "--timeout", "0"], 2, "--timeout 0"),

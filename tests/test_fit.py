@@ -775,6 +775,25 @@ def test_multistart_fit_keeps_the_run_of_lowest_loss():
 
 
 @pytest.mark.slow
+def test_cli_multistart_reports_every_run_and_keeps_the_lowest(tmp_path, capsys):
+    """`shiftfeel fit run.csv --start fwd-midsize --multistart`: the runs' final losses in the JSON and the text,
+    the lowest of them the fit's."""
+    from author.fit.population import MULTISTART_RUNS
+    from author.fit.recovery import case_trace, draw_cases
+
+    case = draw_cases("fwd-midsize", 6)[5]
+    cols, _ = case_trace(case)
+    rows = "\n".join(f"{t:.6f},{x:.9g},{f:.9g}" for t, x, f in zip(*cols.values(), strict=True))
+    (tmp_path / "run.csv").write_text("time_s,x_m,load_x_N\n" + rows + "\n")
+    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names), "--multistart"]
+    argv += ["--max-iterations", "1", "--no-progress", "--out", str(tmp_path / "fitted.json")]
+    assert _cli([*argv, "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    losses = data["multistart_losses"]
+    assert len(losses) == MULTISTART_RUNS and data["final_loss"] == min(losses)
+
+
+@pytest.mark.slow
 def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_path, capsys):
     """`shiftfeel fit run.csv --start fwd-midsize --free ...` on a rig-recorder style CSV (x_m, load_x_N): the
     population method by default, a valid fitted design, a lower loss, numbers that hold together."""

@@ -95,6 +95,13 @@ def add_parser(sub, name: str) -> None:
         "by their spread (holds on a chattering ring; default for a physical start fitted to traces); exact: "
         "forward-mode Jacobians of the whole shift (smooth trajectories; default otherwise)",
     )
+    p.add_argument(
+        "--multistart",
+        action="store_true",
+        help="with --method population: run the whole fit from the start and from the 2 best of 14 seeded points "
+        "spread over +-45 %% of each free value, keep the run that ends lowest (2-7x the time; it finds some far "
+        "minima the single fit stops in)",
+    )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -171,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
         stages=stages,
         max_step=args.max_step,
         method=method,
+        search="multistart" if args.multistart else True,
     )
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())
@@ -205,6 +213,8 @@ def _check_pairs(args: argparse.Namespace, start, targets) -> None:
     ):
         raise UsageError("--channels names MF4 channels: it applies to MF4 trace targets only (none given)")
     population = _chosen_method(args, start, targets) == "population"
+    if args.multistart and not population:
+        raise UsageError("--multistart applies to --method population only (the method here is exact)")
     if args.no_align and (population or not any(t.is_profile for t in targets)):
         why = "--method population" if population else "no target is a profile"
         raise UsageError(f"--no-align skips the metric stage of profile targets with --method exact ({why} here)")

@@ -53,6 +53,7 @@ def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
             "warnings": analysis.warnings,
             "unidentified": analysis.unidentified,
             "out_of_reach": analysis.out_of_reach,
+            "multistart_losses": [loss for _, loss in lm.run_ends] or None,
         }
     )
 
@@ -78,6 +79,9 @@ def format_text(result: FitResult, analysis: Analysis) -> str:
         "",
         f"  {'parameter':<34} {'start':>12} {'fitted':>12} {'stderr':>10} {'lower':>10} {'upper':>10}  unit",
     ]
+    if lm.run_ends:
+        losses = ", ".join(f"{loss:.4g}" for _, loss in lm.run_ends)
+        lines.insert(3, f"  multi-start: {len(lm.run_ends)} runs ended at loss {losses} N^2; the lowest is kept")
     for p in analysis.params:
         if isinstance(p.fitted, list):
             lines.append(f"  {p.name:<34} {'':>12} {'':>12} {'':>10} {p.lower:>10.4g} {p.upper:>10.4g}  {p.unit}")
