@@ -12,9 +12,10 @@ sends `< open CH >` (answer `< ok >`) and `< rawmode >` (answer `< ok >`); then 
 digits per byte, no spaces). IDs of 3 hex digits are standard, 8 are extended. Malformed requests are
 counted in `protocol_errors` and ignored (python-can cannot parse a `< error ... >` reply in rawmode).
 
-A client gets frames from its rawmode `< ok >` on. python-can's client reads that `< ok >` with a single
-`recv()` and fails its handshake when frames follow in the same read (possible when it joins a busy bus and
-is descheduled at that moment); `runtime.can_link.open_bus` retries the handshake for that case.
+A client gets every frame from its rawmode `< ok >` on. python-can's client reads that `< ok >` with a single
+`recv()` and fails its handshake when frames follow in the same read (a client joining a busy bus and
+descheduled at that moment), so the hub holds a new client's frames back until it sends its first frame or
+`RAW_HOLD_S` has passed, then sends them all in order; `runtime.can_link.open_bus` also retries the handshake.
 
 One thread, non-blocking sockets and a selector. A client that stops reading gets its frames dropped (counted
 in `frames_dropped`) once `max_backlog_bytes` are waiting for it, as a CAN controller with a full receive
@@ -36,10 +37,11 @@ from types import TracebackType
 log = logging.getLogger(__name__)
 
 _MAX_REQUEST = 256  # bytes of one request without its closing '>' before the client is dropped
+RAW_HOLD_S = 0.25  # longest a new rawmode client's frames are held back after its `< ok >` (s)
 
 
 class _Client:
-    __slots__ = ("sock", "peer", "state", "channel", "inbuf", "outbuf", "writing")
+    __slots__ = ("sock", "peer", "state", "channel", "inbuf", "outbuf", "writing", "held", "hold_until")
 
     def __init__(self, sock: socket.socket, peer: str):
         self.sock = sock
@@ -49,6 +51,8 @@ class _Client:
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.writing = False  # registered for EVENT_WRITE
+        self.held = bytearray()  # frames for it held back after its rawmode `< ok >`
+        self.hold_until = 0.0  # monotonic time the hold ends (0: no hold)
 
 
 class SocketcandHub:
@@ -143,7 +147,10 @@ class SocketcandHub:
     def _run(self) -> None:
         selector = self._selector
         while not self._stopping:
-            for key, mask in selector.select():
+            holds = [c.hold_until for c in self._clients.values() if c.hold_until]
+            timeout = max(min(holds) - time.monotonic(), 0.0) if holds else None
+            self._release_holds()
+            for key, mask in selector.select(timeout):
                 if key.data == "wake":
                     return
                 if key.data == "listener":
@@ -156,6 +163,18 @@ class SocketcandHub:
                     self._flush(client)
                 if mask & selectors.EVENT_READ and client.sock in self._clients:
                     self._read(client)
+
+    def _release_holds(self) -> None:
+        now = time.monotonic()
+        for client in list(self._clients.values()):
+            if client.hold_until and now >= client.hold_until:
+                self._release(client)
+                self._flush(client)
+
+    def _release(self, client: _Client) -> None:
+        client.outbuf += client.held
+        client.held.clear()
+        client.hold_until = 0.0
 
     def _accept(self) -> None:
         try:
@@ -220,6 +239,9 @@ class SocketcandHub:
     def _handle(self, client: _Client, words: list[bytes], touched: set[_Client]) -> None:
         if client.state == "raw":
             if words and words[0] == b"send":
+                if client.hold_until:  # it has read its `< ok >`: what was held back may follow
+                    self._release(client)
+                    touched.add(client)
                 self._relay(client, words, touched)
                 return
         elif client.state == "hello" and len(words) == 2 and words[0] == b"open":
@@ -230,6 +252,7 @@ class SocketcandHub:
             return
         elif client.state == "open" and words == [b"rawmode"]:
             client.state = "raw"
+            client.hold_until = time.monotonic() + RAW_HOLD_S
             self._queue(client, b"< ok >")
             touched.add(client)
             return
@@ -253,8 +276,11 @@ class SocketcandHub:
         for other in self._clients.values():
             if other is sender or other.state != "raw" or other.channel != sender.channel:
                 continue
-            if len(other.outbuf) + len(frame) > self._max_backlog:
+            if len(other.outbuf) + len(other.held) + len(frame) > self._max_backlog:
                 self.frames_dropped += 1
+                continue
+            if other.hold_until:
+                other.held += frame
                 continue
             other.outbuf += frame
             touched.add(other)

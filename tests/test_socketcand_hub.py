@@ -107,6 +107,34 @@ def test_stop_closes_clients_and_the_port() -> None:
         open_bus("socketcand", "can0", None, host="127.0.0.1", port=port)
 
 
+def test_a_client_joining_a_busy_bus_reads_its_ok_alone_and_then_every_frame(hub: SocketcandHub) -> None:
+    # python-can's client reads the rawmode `< ok >` with one recv(): a client descheduled after asking for
+    # rawmode (here for 50 ms) while another floods the bus must still read the `< ok >` alone
+    from runtime.socketcand_hub import RAW_HOLD_S
+
+    with _client(hub) as a, socket.create_connection(("127.0.0.1", hub.port), timeout=RECV_TIMEOUT_S) as b:
+        assert b.recv(64) == b"< hi >"
+        b.sendall(b"< open can0 >")
+        assert b.recv(64) == b"< ok >"
+        b.sendall(b"< rawmode >")
+        start = time.monotonic()
+        for i in range(50):
+            a.send(_frame(i))
+        time.sleep(0.05)  # the descheduled client, not a synchronisation
+        assert b.recv(256) == b"< ok >"
+        assert time.monotonic() - start < RAW_HOLD_S  # read within the hold: the frames are still held back
+        b.sendall(b"< send 123 1 ff >")  # its first frame: the held ones follow, in order, none lost
+        text = b""
+        while text.count(b"< frame") < 50:
+            chunk = b.recv(65536)
+            assert chunk, "the hub closed the connection"
+            text += chunk
+        frames = [f.split() for f in text.split(b"< frame")[1:]]  # ID SECONDS.USECS HEXBYTES >
+        assert [int.from_bytes(bytes.fromhex(f[2].decode())[:4], "little") for f in frames] == list(range(50))
+        (heard,) = _receive(a, 1)
+        assert heard.arbitration_id == 0x123 and bytes(heard.data) == b"\xff"
+
+
 def test_open_bus_retries_a_handshake_that_read_frames_with_its_ok() -> None:
     """A server that glues a frame to the first client's rawmode `< ok >`, as a busy hub can."""
     listener = socket.create_server(("127.0.0.1", 0))
