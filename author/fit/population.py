@@ -12,9 +12,13 @@ So the Jacobian here is a central difference over `REL_STEP` of each value (a se
 which the loss is smooth: the gradient of the loss smoothed over that width, as randomized smoothing takes it),
 and every simulation a fit needs is batched: the 2n difference points of a Jacobian are one population, the
 candidate steps of an iteration (Levenberg-Marquardt steps at `len(STEP_DAMPINGS)` dampings around the
-current one) another. Each population runs as `jax.vmap` lanes of one compiled function per target structure
-(`LANES` lanes a call, the calls spread over the CPUs), so a fit compiles once whatever its free parameters
-and whichever physical profile it starts from. A candidate is taken only when it lowers the user's loss (the
+current one) another. A population of a lane-last kind (the physical one: `physics.lanes`) runs its B points
+times P tooth phases as shifts of one lane-last program (`_lane_chunk`: the lane the trailing axis of every
+array, no `jax.vmap`; `lane_points` points a program of at least `physics.batch.program_lanes` lanes, so a
+point's residuals do not depend on the population it is in), which reduces its recorded columns to the
+residuals inside; other kinds run as `jax.vmap` lanes (`LANES` points a call). Either way the calls spread over
+the CPUs, and one compiled function per target structure serves a fit whatever its free parameters and
+whichever profile of the kind it starts from. A candidate is taken only when it lowers the user's loss (the
 residuals as they are, not a smoothed stand-in); the fit ends where no candidate does, or where the decrease
 falls below `ftol`. `chaos_floor` measures, at the end, how far a relative change of `CHAOS_PROBE` moves the
 residuals: the part of the loss no parameter can explain, which the report compares with the residuals.
@@ -30,15 +34,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physics import REGISTRY
+from physics import REGISTRY, model_kind
+from physics.batch import BATCH_COMPILER_OPTIONS, CPU_CHUNK, program_lanes
 
 from .jacobian import thread_pool
 from .optimizer import LMResult
 from .problem import FitProblem
-from .residuals import TargetLayout, target_residuals
-from .simulation import JACOBIAN_COMPILER_OPTIONS
+from .residuals import TargetLayout, columns_residuals, target_residuals
+from .simulation import JACOBIAN_COMPILER_OPTIONS, lane_columns
 
-LANES = 5  # simulations per compiled call (vmap lanes); the calls of a population run on the CPUs at once
+LANES = 5  # points per compiled call of the vmapped path; the calls of a population run on the CPUs at once
+LANE_LAST = True  # populations of a lane-last kind run as lane-last programs (`population_residuals`)
 REL_STEP = 0.01  # central-difference step: this share of each value (of 1 % of its range near 0)
 STEP_DAMPINGS = (1.0e-3, 1.0e-2, 1.0e-1, 1.0, 10.0)  # dampings tried each iteration, times the current one
 CHAOS_PROBE = 1.0e-9  # relative change of every free value for the chaos floor
@@ -49,6 +55,42 @@ MAX_FAILED = 2  # iterations in a row without a lower loss (damping raised 100x 
 def _lanes(tl: TargetLayout, td, params, gate):
     """Residuals (B, m_t) of one target for B model value sets (every leaf of `params`, `gate` has B first)."""
     return jax.vmap(lambda p, g: target_residuals(tl, td, p, g))(params, gate)
+
+
+def lane_points(phases: int) -> int:
+    """Points of a population a lane-last program holds: as many as fill `CPU_CHUNK` lanes with their `phases`
+    tooth phases each (at least 1)."""
+    return max(1, CPU_CHUNK // max(1, phases))
+
+
+@partial(jax.jit, static_argnames=("tl", "lanes"), compiler_options=BATCH_COMPILER_OPTIONS)
+def _lane_chunk(tl: TargetLayout, td, params, gate, lanes: int):
+    """Residuals (q, m_t) of one target for q model value sets (every leaf of `params` has q first, `gate` is
+    shared): the q x P shifts (P the tooth phases of `td`) run as one lane-last program of `lanes` lanes (the
+    last shift repeated to fill it), and each point's recorded columns become its residuals in the program."""
+    phases = td["phases"]
+    q, p = jax.tree.leaves(params)[0].shape[0], phases.shape[0]
+    idx = jnp.minimum(jnp.arange(lanes), q * p - 1)  # lane -> shift; shift s is point s // P at phase s % P
+
+    def last(x):  # a leaf per point (q, ...) -> per lane, lane-last (..., lanes)
+        return jnp.moveaxis(jnp.repeat(x, p, axis=0, total_repeat_length=q * p)[idx], 0, -1)
+
+    op = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (lanes,)) for k, v in td["operating"].items()}
+    op["operating.tooth_phase"] = jnp.tile(phases, q)[idx]
+    setup = jnp.broadcast_to(jnp.asarray(td["setup"], jnp.float64)[:, None], (jnp.shape(td["setup"])[0], lanes))
+    cols = lane_columns(
+        tl.kind, jax.tree.map(last, params), gate, op, setup, td["maneuver"], tl.n_steps, td["dt"], tl.position
+    )
+    per_point = {k: v[: q * p].reshape(q, p, -1) for k, v in cols.items()}
+    return jax.vmap(lambda c, pr: columns_residuals(tl, td, c, pr, gate))(per_point, params)
+
+
+def lane_last_path(problem: FitProblem) -> bool:
+    """Whether `population_residuals` runs the problem's populations lane-last: every target of a lane-last
+    kind, and no free value in the gate (a lane-last program shares its gate)."""
+    return all(model_kind(tl.kind).lane_last for tl in problem.layout.targets) and all(
+        p.section != "gate" for p in problem.transform.free
+    )
 
 
 @cache
@@ -63,12 +105,17 @@ def _target_data(td: dict) -> dict:
     return {k: v for k, v in td.items() if k not in ("params", "gate")}
 
 
-def population_residuals(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
-    """Residuals (B, m) of the problem at B points `zs` (B, n), in batched calls of `LANES` lanes."""
+def population_residuals(problem: FitProblem, zs: np.ndarray, *, lane_last: bool | None = None) -> np.ndarray:
+    """Residuals (B, m) of the problem at B points `zs` (B, n): lane-last programs of `lane_points` points
+    (`lane_last`, default `LANE_LAST`, where `lane_last_path` allows it) or vmapped calls of `LANES` points."""
     zs = np.atleast_2d(np.asarray(zs, np.float64))
     b = zs.shape[0]
-    calls = -(-b // LANES)
-    padded = np.concatenate([zs, np.repeat(zs[-1:], calls * LANES - b, axis=0)])
+    lane_last = (LANE_LAST if lane_last is None else lane_last) and lane_last_path(problem)
+    per_call = LANES
+    if lane_last:
+        per_call = lane_points(max(len(s.phases) for s in problem.setups))
+    calls = -(-b // per_call)
+    padded = np.concatenate([zs, np.repeat(zs[-1:], calls * per_call - b, axis=0)])
     values = [problem.transform.values(z) for z in padded]
     out = []
     sections = {p.name: p.section for p in problem.transform.free}
@@ -78,15 +125,11 @@ def population_residuals(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
 
         def stacked(lanes: range, base: dict, section: str) -> dict:
             return {
-                k: jnp.asarray(
-                    np.stack(
-                        [
-                            np.asarray(values[i][k], np.float64).reshape(np.shape(v))
-                            if sections.get(k) == section
-                            else v
-                            for i in lanes
-                        ]
-                    )
+                k: np.stack(
+                    [
+                        np.asarray(values[i][k], np.float64).reshape(np.shape(v)) if sections.get(k) == section else v
+                        for i in lanes
+                    ]
                 )
                 for k, v in base.items()
             }
@@ -94,17 +137,21 @@ def population_residuals(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
         data = _target_data(td)
 
         def call(c: int, tl=tl, data=data, base_p=base_p, base_g=base_g) -> np.ndarray:
-            lanes = range(c * LANES, (c + 1) * LANES)
-            return np.asarray(_lanes(tl, data, stacked(lanes, base_p, "parameters"), stacked(lanes, base_g, "gate")))
+            points = range(c * per_call, (c + 1) * per_call)
+            params = stacked(points, base_p, "parameters")
+            if lane_last:
+                size = program_lanes(per_call * len(data["phases"]))
+                return np.asarray(_lane_chunk(tl, data, params, base_g, size))
+            return np.asarray(_lanes(tl, data, params, stacked(points, base_g, "gate")))
 
-        first = tl not in _compiled
+        first = (tl, lane_last) not in _compiled
         head = [call(0)] if first or calls == 1 else []
         rest = list(range(len(head), calls))
         if len(rest) > 1 and _cpus() > 1:
             tail = list(thread_pool(min(_cpus(), len(rest))).map(call, rest))
         else:
             tail = [call(c) for c in rest]
-        _compiled.add(tl)
+        _compiled.add((tl, lane_last))
         out.append(np.concatenate(head + tail, axis=0)[:b])
     return np.concatenate(out, axis=1)
 

@@ -110,7 +110,12 @@ def simulation_args(tl, td, params, gate) -> tuple:
 
 def target_residuals(tl: TargetLayout, td, params, gate):
     """One target's residuals (see the module docstring) for the model values `params`, `gate`: (m_t,)."""
-    cols = phase_columns(*simulation_args(tl, td, params, gate))
+    return columns_residuals(tl, td, phase_columns(*simulation_args(tl, td, params, gate)), params, gate)
+
+
+def columns_residuals(tl: TargetLayout, td, cols, params, gate):
+    """One target's residuals (m_t,) from its simulated columns `cols` (`author.fit.simulation.COLUMNS`, each
+    (P, n_steps), one row per tooth phase of `td["phases"]`) at the model values `params`, `gate`."""
     parts = []
     if tl.phase_mean:  # the phases' mean force (a smoothed trace) against the target's first phase
         d = jnp.mean(window_mean(cols["force"], tl.stride), axis=0) - td["time_target"][0]

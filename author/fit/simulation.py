@@ -56,6 +56,17 @@ def phase_columns(kind, params, gate, operating, setup, maneuver, phases, n_step
     return jax.vmap(one)(phases)
 
 
+def lane_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position):
+    """`shift_columns` of a lane-last batch (`physics.lanes`; the kind's `lane_last`): every leaf of `params`,
+    `operating` and `setup` (SETUP_SIZE, lanes) with the lane as its trailing axis, `gate` and `maneuver` shared
+    (a robot starts, per lane, where that lane's knob rests). Each column (lanes, n_steps), without `jax.vmap`."""
+    lanes = jnp.shape(setup)[-1]
+    if position:  # the knob's motion, per lane: the step reads the knob as a per-lane scalar
+        maneuver = tuple(jnp.broadcast_to(jnp.asarray(a)[:, None], (jnp.shape(a)[0], lanes)) for a in maneuver)
+    cols = shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position)
+    return {k: v.T for k, v in cols.items()}
+
+
 def columns_metrics(kind, params, gate, cols, dt):
     """Smooth metrics (`physics.smooth_metrics`) of columns with a leading phase axis: each metric (P,)."""
     knob_end = model_kind(kind).knob_end(params, gate)
