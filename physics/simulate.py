@@ -167,9 +167,13 @@ def run_shift_loop(kind, params, gate, operating, setup_arr, maneuver, n_steps, 
     """One shift of `n_steps` model steps in `lax.scan`: `(metrics, rows, final state)`.
 
     `setup_arr` is `setup_arrays(...)` (SETUP_SIZE,); `maneuver` a Force/RobotManeuver, or with `position` the
-    arrays of `position_arrays`; with `record`, `rows` is `(columns (n_steps, 4 + signals), states (n_steps, S))`.
+    arrays of `position_arrays`; with `record`, `rows` is `(columns (n_steps, 4 + signals), states (n_steps, S))`:
+    the knob's position, speed and force, the mechanism's force, then every signal of the kind (`record` True) or
+    the signals named in `record` (a tuple of names; the others are not computed where nothing else needs them).
     """
     model: ModelKind = model_kind(kind)
+    signals = model.signal_names if record is True else tuple(record or ())
+    recording = record is True or isinstance(record, tuple)  # () records the knob and mechanism columns alone
     setup = SetupArrays.from_flat(setup_arr)
     state0 = model.initial_state(params, gate, operating, setup)
     prepared = model.prepare(params)
@@ -197,8 +201,8 @@ def run_shift_loop(kind, params, gate, operating, setup_arr, maneuver, n_steps, 
             acc, t, dt, xk, knob_force, sig["phase"], sig["slip_speed_rad_s"], sig["dog_axial_force_N"]
         )
         out = None
-        if record:
-            out = (jnp.stack([xk, vk, knob_force, mech] + [sig[name] for name in model.signal_names]), state)
+        if recording:
+            out = (jnp.stack([xk, vk, knob_force, mech] + [sig[name] for name in signals]), state)
         return (state_next, xk_next, vk_next, acc), out
 
     init = (state0, knob0, jnp.zeros_like(knob0), acc0)

@@ -40,7 +40,7 @@ from physics.batch import BATCH_COMPILER_OPTIONS, CPU_CHUNK, program_lanes
 from .jacobian import thread_pool
 from .optimizer import LMResult
 from .problem import FitProblem
-from .residuals import TargetLayout, columns_residuals, target_residuals
+from .residuals import TargetLayout, columns_residuals, residual_columns, target_residuals
 from .simulation import JACOBIAN_COMPILER_OPTIONS, lane_columns
 
 LANES = 5  # points per compiled call of the vmapped path; the calls of a population run on the CPUs at once
@@ -67,7 +67,8 @@ def lane_points(phases: int) -> int:
 def _lane_chunk(tl: TargetLayout, td, params, gate, lanes: int):
     """Residuals (q, m_t) of one target for q model value sets (every leaf of `params` has q first, `gate` is
     shared): the q x P shifts (P the tooth phases of `td`) run as one lane-last program of `lanes` lanes (the
-    last shift repeated to fill it), and each point's recorded columns become its residuals in the program."""
+    last shift repeated to fill it), and each point's recorded columns (only those its residuals read) become its
+    residuals in the program."""
     phases = td["phases"]
     q, p = jax.tree.leaves(params)[0].shape[0], phases.shape[0]
     idx = jnp.minimum(jnp.arange(lanes), q * p - 1)  # lane -> shift; shift s is point s // P at phase s % P
@@ -78,9 +79,9 @@ def _lane_chunk(tl: TargetLayout, td, params, gate, lanes: int):
     op = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (lanes,)) for k, v in td["operating"].items()}
     op["operating.tooth_phase"] = jnp.tile(phases, q)[idx]
     setup = jnp.broadcast_to(jnp.asarray(td["setup"], jnp.float64)[:, None], (jnp.shape(td["setup"])[0], lanes))
-    cols = lane_columns(
-        tl.kind, jax.tree.map(last, params), gate, op, setup, td["maneuver"], tl.n_steps, td["dt"], tl.position
-    )
+    p_lanes = jax.tree.map(last, params)
+    man = td["maneuver"]
+    cols = lane_columns(tl.kind, p_lanes, gate, op, setup, man, tl.n_steps, td["dt"], tl.position, residual_columns(tl))
     per_point = {k: v[: q * p].reshape(q, p, -1) for k, v in cols.items()}
     return jax.vmap(lambda c, pr: columns_residuals(tl, td, c, pr, gate))(per_point, params)
 

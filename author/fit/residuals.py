@@ -108,6 +108,11 @@ def simulation_args(tl, td, params, gate) -> tuple:
     )
 
 
+def residual_columns(tl: TargetLayout) -> tuple[str, ...]:
+    """The trace columns (`author.fit.simulation.COLUMNS`) that `columns_residuals` reads for a target."""
+    return ("x", "force", "slip", "ring") if tl.metrics else ("x", "force")
+
+
 def target_residuals(tl: TargetLayout, td, params, gate):
     """One target's residuals (see the module docstring) for the model values `params`, `gate`: (m_t,)."""
     return columns_residuals(tl, td, phase_columns(*simulation_args(tl, td, params, gate)), params, gate)

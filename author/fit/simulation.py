@@ -30,19 +30,21 @@ _SIGNALS = {"slip": "slip_speed_rad_s", "ring": "ring_axial_force_N", "dog": "do
 JACOBIAN_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
-def shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position):
-    """One shift's trace columns (`COLUMNS`, each (n_steps,)): knob position m, knob force N, slip rad/s,
-    ring and dog axial forces N, phase code. `maneuver`: a manoeuvre pytree, or `(x, v, a)` arrays when
-    `position` (the knob follows them)."""
+def shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position, columns=COLUMNS):
+    """One shift's trace columns (`columns` of `COLUMNS`, each (n_steps,)): knob position m, knob force N, slip
+    rad/s, ring and dog axial forces N, phase code. `maneuver`: a manoeuvre pytree, or `(x, v, a)` arrays when
+    `position` (the knob follows them). Only the signals among `columns` are recorded."""
     model = model_kind(kind)
     if isinstance(maneuver, RobotManeuver):
         maneuver = dataclasses.replace(maneuver, start_m=model.knob_start(params, gate, setup))
-    _, (rows, _), _ = run_shift_loop(kind, params, gate, operating, setup, maneuver, n_steps, dt, True, position, 1)
-    names = model.signal_names
+    keys = [k for k in _SIGNALS if k in columns]
+    record = True if len(keys) == len(_SIGNALS) else tuple(_SIGNALS[k] for k in keys)
+    _, (rows, _), _ = run_shift_loop(kind, params, gate, operating, setup, maneuver, n_steps, dt, record, position, 1)
+    names = model.signal_names if record is True else record
     out = {"x": rows[:, 0], "force": rows[:, 2]}
-    for key, signal in _SIGNALS.items():
-        out[key] = rows[:, 4 + names.index(signal)]
-    return out
+    for key in keys:
+        out[key] = rows[:, 4 + names.index(_SIGNALS[key])]
+    return {k: v for k, v in out.items() if k in columns}
 
 
 def phase_columns(kind, params, gate, operating, setup, maneuver, phases, n_steps, dt, position):
@@ -56,14 +58,14 @@ def phase_columns(kind, params, gate, operating, setup, maneuver, phases, n_step
     return jax.vmap(one)(phases)
 
 
-def lane_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position):
+def lane_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position, columns=COLUMNS):
     """`shift_columns` of a lane-last batch (`physics.lanes`; the kind's `lane_last`): every leaf of `params`,
     `operating` and `setup` (SETUP_SIZE, lanes) with the lane as its trailing axis, `gate` and `maneuver` shared
     (a robot starts, per lane, where that lane's knob rests). Each column (lanes, n_steps), without `jax.vmap`."""
     lanes = jnp.shape(setup)[-1]
     if position:  # the knob's motion, per lane: the step reads the knob as a per-lane scalar
         maneuver = tuple(jnp.broadcast_to(jnp.asarray(a)[:, None], (jnp.shape(a)[0], lanes)) for a in maneuver)
-    cols = shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position)
+    cols = shift_columns(kind, params, gate, operating, setup, maneuver, n_steps, dt, position, columns)
     return {k: v.T for k, v in cols.items()}
 
 
