@@ -343,7 +343,10 @@ def apply_realtime(
     - `priority`: SCHED_FIFO priority 1..99; 0 leaves the scheduler alone. Keep it below the kernel's
       interrupt threads (50 on PREEMPT_RT) unless the rig computer is dedicated; the kernel's RT throttling
       (`/proc/sys/kernel/sched_rt_runtime_us`) still leaves 5 % of each CPU to others.
-    - `lock_memory`: `mlockall(MCL_CURRENT | MCL_FUTURE)`, so no page fault stalls a tick.
+    - `lock_memory`: `mlockall(MCL_CURRENT | MCL_FUTURE)`, so no page fault stalls a tick. It runs before the
+      switch to SCHED_FIFO: it faults in the whole address space (a loop with JAX loaded: hundreds of MB, 0.2 s
+      and more of kernel time), and at SCHED_FIFO that time is taken from every other real-time loop pinned
+      to the same CPU at the same priority (a second rig's loop starved past its drive's command watchdog).
     - `cpu`: pin the thread to this CPU (an index in the allowed set); None leaves it unpinned.
     - `all_threads`: scheduler and CPU for every thread of the process, not only the caller: the loop waits
       for the XLA runtime's worker threads during a renderer tick, and a worker at normal priority on a busy
@@ -360,6 +363,15 @@ def apply_realtime(
         report.refused.append("timer slack: prctl(PR_SET_TIMERSLACK) not available")
     tids = [int(t) for t in os.listdir("/proc/self/task")] if all_threads else [0]
     which = f" ({len(tids)} threads)" if all_threads else ""
+    if lock_memory:  # before SCHED_FIFO (see the docstring)
+        if libc is None:
+            report.refused.append("mlockall: libc not found")
+        elif libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            report.applied.append("mlockall(MCL_CURRENT | MCL_FUTURE)")
+        else:
+            err = ctypes.get_errno()
+            why = "not permitted or above RLIMIT_MEMLOCK" if err in (errno.EPERM, errno.ENOMEM) else os.strerror(err)
+            report.refused.append(f"mlockall: {why}")
     if priority > 0:
         try:
             for tid in tids:
@@ -369,15 +381,6 @@ def apply_realtime(
             report.refused.append("SCHED_FIFO: not permitted (needs CAP_SYS_NICE or an rtprio limit)")
         except OSError as e:
             report.refused.append(f"SCHED_FIFO priority {priority}: {e.strerror}")
-    if lock_memory:
-        if libc is None:
-            report.refused.append("mlockall: libc not found")
-        elif libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
-            report.applied.append("mlockall(MCL_CURRENT | MCL_FUTURE)")
-        else:
-            err = ctypes.get_errno()
-            why = "not permitted or above RLIMIT_MEMLOCK" if err in (errno.EPERM, errno.ENOMEM) else os.strerror(err)
-            report.refused.append(f"mlockall: {why}")
     if wakeup_latency_us >= 0:
         why = _hold_cpu_latency(wakeup_latency_us)
         if why is None:

@@ -253,3 +253,48 @@ def test_wakeup_latency_request_is_held_while_the_process_lives_or_refused_with_
 def test_period_must_be_positive():
     with pytest.raises(ValueError, match="period_s"):
         Scheduler(0.0)
+
+
+_LOCK_ORDER_CHILD = """
+import json, os
+from runtime import rt_loop
+real = rt_loop._libc()
+seen = []
+
+class Libc:  # the real libc; its mlockall notes the caller's scheduling policy first
+    def __getattr__(self, name):
+        return getattr(real, name)
+
+    def mlockall(self, flags):
+        seen.append(os.sched_getscheduler(0))
+        return real.mlockall(flags)
+
+rt_loop._libc = lambda: Libc()
+report = rt_loop.apply_realtime(1, True, None)
+print(json.dumps({**report.as_dict(), "fifo_at_mlockall": seen == [os.SCHED_FIFO], "calls": len(seen)}))
+"""
+
+
+def test_memory_is_locked_before_the_loop_takes_sched_fifo():
+    """In a child process (SCHED_FIFO priority 1 and a locked memory for a moment): `mlockall` faults in the whole
+    address space, 0.2 s and more of kernel time for a loop with JAX loaded; at SCHED_FIFO that is taken from
+    every other real-time loop on the CPU (another rig's loop starved past its drive's 0.25 s command watchdog:
+    "drive reports FAULT (COMMAND_TIMEOUT)"). So it runs while the process is still at its normal policy."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run(
+        [sys.executable, "-c", _LOCK_ORDER_CHILD],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+        check=True,
+    ).stdout
+    got = json.loads(out)
+    assert got["calls"] == 1, got
+    if "SCHED_FIFO priority 1" not in got["applied"]:
+        pytest.skip(f"SCHED_FIFO is not permitted here, so the order cannot show: {got['refused']}")
+    assert not got["fifo_at_mlockall"], got
