@@ -61,7 +61,7 @@ def _record(out, profile, stall_s: float = 0.0) -> tuple:
         deadline = time.monotonic() + 90.0
         while not rig.actuator.snapshot().driver_finished:
             if stall_s > 0 and rig.actuator.snapshot().steps_done >= 1:
-                stall(rig.pids()["rig loop"], stall_s)
+                stall(rig.pids["rig loop"], stall_s)
                 stall_s = 0.0
             rig.poll()
             st = rig.read_status()
