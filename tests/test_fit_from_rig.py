@@ -10,7 +10,7 @@ friction acts in; passing the model's force through the drive's force loop (`dem
 0.66 ms) lowers that loss by 1.4-1.7 % only. So the fit moves the cone friction to shift the engagement's misfit
 in time. Measured (docs/performance.md, "Fitting back from a rig recording"): from ten recordings of this test's
 profile the stiffness came back within 6.5 % of the truth (25 % off at the start), the cone friction 1-24 % low
-(16.7 % low at the start); from five recorded beside busy loops and other work (load 4-19) the stiffness within
+(16.7 % low at the start); from six recorded beside busy loops and other work (load 4-19) the stiffness within
 7.5 %, the cone friction from 26.2 % low to 0.2 % high. So the stiffness is checked within 12 %; the cone friction
 only within 35 % (a bound on where the fit may throw it, not a recovery). The fit must end below its start on its own final objective.
 
