@@ -22,7 +22,29 @@ the comparison uses the force metrics of the blocking phase (phase 4 of both kin
 - `sync_time_s`: duration of the blocking phase;
 - `mean_sync_force_N`: their ratio, the force the hand holds against the blocker;
 - `peak_sync_force_N`: the largest force while blocking, as the largest mean over 5 ms (`PEAK_WINDOW_SAMPLES`
-  records, both sides alike), so that one or two ticks do not make the peak.
+  records, both sides alike), so that one or two ticks do not make the peak, taken once the knob has arrived
+  at the blocker: from `ARRIVAL_S` after the blocking phase starts to its end, over the same records on both
+  sides (the phase signals of the two sides agree record for record: the replay ticks the rig's model).
+
+**The knob's arrival at the blocker** is a momentum exchange of a few milliseconds between the lever and the
+blocking wall. The model samples it at the ticks (the wall's force at a tick, partly penetrated at arrival
+speed, against an inertia term from 1 ms velocity samples) as a spike of one to four ticks of up to 1.5
+times the hand's final push, whose size depends on the arrival speed and on where the impact falls inside a
+tick; the load cell, behind the lever's inertia and the hand's compliance, shows none of it. Measured over
+six demos (docs/performance.md), the largest 5 ms mean within the first 14 ms of blocking reached 0.82 of the
+push's peak on the model's side: a faster arrival, or one that the loop missed, makes it the compared peak.
+The peak therefore starts after `ARRIVAL_S` (10 ms: twice the window, past every spike measured); the
+impulse, time and mean keep the whole blocking phase (the spike's impulse is a few per cent of a sync's).
+
+**Missed periods.** A synchronization whose arrival the loop missed a period in (from
+`PEAK_WINDOW_SAMPLES` records before the blocking phase to `ARRIVAL_S` after its start: the lever then
+hit the wall under a command rendered before it, and the model caught up on interpolated positions) is left
+out of the means and counted (`left_out_syncs`, `missed_period_at_arrival`); a missed period is a record
+whose deadline (`time_s` less `lateness_us`) is more than one period after the previous one's, or that ran
+other than one model tick. Missed periods later in the blocking phase keep the synchronization: the rig held
+its wall locally and both sides render the catch-up alike (measured within 1.4 % with a 55 ms stall inside
+the blocking phase). The demo waits for at least one synchronization the comparison keeps
+(`rig_synchronizations`).
 
 **The drive's force bandwidth.** The load cell measures the hand, and the drive's force loop sees it through
 the load cell, read once per feedback period (1 ms) and held, and acts through the motor's first-order
@@ -63,6 +85,9 @@ BLOCKING_PHASE = 4
 SETTLE_S = 0.25  # the rig's default crossfade (0.2 s) and a margin
 MIN_SYNC_S = 0.02
 PEAK_WINDOW_SAMPLES = 5  # the peak sync force of the comparison: the largest 5 ms mean (1 kHz records)
+ARRIVAL_S = 0.010  # the knob's impact at the blocker, left out of the peak on both sides (spikes seen: 1-4 ms)
+MISSED_AT_ARRIVAL = "missed_period_at_arrival"  # why a synchronization is left out: a key of `left_out_syncs`
+TELEMETRY_LOST = "telemetry_lost"  # ... and the other reason
 
 
 def activation_index(records: np.ndarray, kind: str) -> int | None:
@@ -147,8 +172,8 @@ def replay_ticks(renderer, packed: np.ndarray, lever: np.ndarray, model_ticks: n
 
 def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.ndarray) -> list[dict[str, float]]:
     """Per synchronization (a run of blocking-phase samples of at least `MIN_SYNC_S` that ends inside the
-    trace and starts at least `SETTLE_S` after its start): its `start_s`, `end_s` and `REPORTED_METRICS`.
-    Arrays (n,), SI."""
+    trace and starts at least `SETTLE_S` after its start): its `start_s`, `end_s`, the record index of its
+    start `start_index` and `REPORTED_METRICS` (the peak from `ARRIVAL_S` after the start). Arrays (n,), SI."""
     blocking = np.rint(phase) == BLOCKING_PHASE
     edges = np.diff(np.concatenate([[0], blocking.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
@@ -160,17 +185,36 @@ def blocking_metrics(t: np.ndarray, x: np.ndarray, force: np.ndarray, phase: np.
         towards = np.sign(np.mean(x[a:b]))
         f = force[a:b] * towards
         impulse, duration = float(np.sum(f * dt[a:b])), float(t[b] - t[a])
+        arrived = int(np.searchsorted(t[a:b], t[a] + ARRIVAL_S - 1e-9))  # first record ARRIVAL_S on
         out.append(
             {
                 "start_s": float(t[a]),
                 "end_s": float(t[b]),
+                "start_index": int(a),
                 "sync_impulse_Ns": impulse,
                 "sync_time_s": duration,
                 "mean_sync_force_N": impulse / duration,
-                "peak_sync_force_N": windowed_peak(f, PEAK_WINDOW_SAMPLES),
+                "peak_sync_force_N": windowed_peak(f[arrived:], PEAK_WINDOW_SAMPLES),
             }
         )
     return out
+
+
+def missed_periods(records: np.ndarray, period_s: float) -> np.ndarray:
+    """(n,) bool: the loop missed a period just before this record (its deadline, `time_s` less `lateness_us`,
+    more than one `period_s` after the previous record's) or ran other than one model tick in it."""
+    deadline = records["time_s"] - 1e-6 * records["lateness_us"].astype(np.float64)
+    elapsed = np.rint(np.diff(deadline, prepend=deadline[:1] - period_s) / period_s)
+    return (elapsed > 1) | (records["model_ticks"] != 1)
+
+
+def missed_at_arrival(t: np.ndarray, missed: np.ndarray, start_index: int) -> bool:
+    """Whether a missed period (`missed_periods`, (n,)) falls into a synchronization's arrival: from
+    `PEAK_WINDOW_SAMPLES` records before its first blocking record `start_index` to `ARRIVAL_S` after it (the
+    first record at or past that time included: its flag is about the time before it)."""
+    lo = max(start_index - PEAK_WINDOW_SAMPLES, 0)
+    hi = int(np.searchsorted(t, t[start_index] + ARRIVAL_S - 1e-9))
+    return bool(np.any(missed[lo : hi + 1]))
 
 
 def windowed_peak(force: np.ndarray, window: int) -> float:
@@ -186,11 +230,35 @@ def rig_blocking_metrics(records: np.ndarray) -> list[dict[str, float]]:
     return blocking_metrics(records["time_s"], records["x_m"], records["load_x_N"], records["phase"].astype(np.float64))
 
 
-def rig_synchronizations(records: np.ndarray, kind: str) -> int:
-    """Synchronizations the rig completed in a turn's telemetry (`wire.TELEMETRY_DTYPE`, from the push on), as
-    `compare` counts them: from the first tick of the profile's kind."""
+def first_lost_index(records: np.ndarray) -> int:
+    """Index of the first record that follows a lost one (a gap in `seq`), or len(records) when none was lost."""
+    gaps = np.flatnonzero(np.diff(records["seq"].astype(np.int64)) != 1)
+    return int(gaps[0]) + 1 if len(gaps) else len(records)
+
+
+def turn_start(records: np.ndarray, kind: str) -> tuple[int | None, bool]:
+    """The first record of a turn's profile (`activation_index`) and whether records were lost just before it
+    (then the true first tick may be among them and the replay cannot start where the rig's model did)."""
     start = activation_index(records, kind)
-    return 0 if start is None else len(rig_blocking_metrics(records[start:]))
+    lost = start is not None and start > 0 and int(records["seq"][start]) != int(records["seq"][start - 1]) + 1
+    return start, lost
+
+
+def rig_synchronizations(records: np.ndarray, kind: str, period_s: float) -> int:
+    """Synchronizations the comparison keeps in a turn's telemetry (`wire.TELEMETRY_DTYPE`, from the push on,
+    records every `period_s`), as `compare` counts them: from the first tick of the profile's kind, those
+    before the first lost record and without a missed period at their arrival (`missed_at_arrival`)."""
+    start, lost_before = turn_start(records, kind)
+    if start is None or lost_before:
+        return 0
+    turn = records[start:]
+    missed = missed_periods(turn, period_s)
+    t = turn["time_s"]
+    lost = first_lost_index(turn)
+    lost_at = float(t[lost]) if lost < len(turn) else np.inf
+    return sum(
+        not missed_at_arrival(t, missed, e["start_index"]) and e["end_s"] < lost_at for e in rig_blocking_metrics(turn)
+    )
 
 
 def pair(rig: list[dict[str, float]], offline: list[dict[str, float]]) -> list[tuple[dict, dict]]:
@@ -232,26 +300,55 @@ def max_rel_error(rig: dict[str, float | None], offline: dict[str, float | None]
     return float(max(errors))
 
 
-def compare(renderer, profile: Profile, records: np.ndarray) -> dict[str, object]:
+def compare(renderer, profile: Profile, records: np.ndarray, lost_before: bool = False) -> dict[str, object]:
     """Rig metrics (load cell, rig phase) and offline metrics (replay), averaged over the paired
     synchronizations of one profile's turn, with the count of unpaired ones on either side.
 
-    `records`: the turn's telemetry (`wire.TELEMETRY_DTYPE`) from the profile's first tick on.
+    `records`: the turn's telemetry (`wire.TELEMETRY_DTYPE`) from the profile's first tick on, one record per
+    tick of `renderer.tick_s`; `lost_before`: records were lost just before the first (`turn_start`).
     """
-    t = records["time_s"]
-    x = records["x_m"]
     rep = replay(renderer, profile, records)
+    return compare_forces(records, rep.knob_force_x_N, rep.phase, renderer.tick_s, lost_before)
+
+
+def compare_forces(
+    records: np.ndarray,
+    offline_force_N: np.ndarray,
+    offline_phase: np.ndarray,
+    period_s: float,
+    lost_before: bool = False,
+) -> dict[str, object]:
+    """`compare` once the offline side is known: (n,) offline knob force (N) and phase per record of `records`
+    (a turn's telemetry, one record per `period_s`). The pairs are averaged but those left out and counted
+    (`left_out_syncs`): a missed period at the arrival (`missed_at_arrival`, either side's start), or a
+    synchronization that ends after the first lost record (`first_lost_index`; all of them when `lost_before`):
+    the replay skips the lost ticks the rig's model ran, so its state differs from there on."""
+    t = records["time_s"]
     on_rig = rig_blocking_metrics(records)
-    offline = blocking_metrics(t, x, rep.knob_force_x_N, rep.phase)
+    offline = blocking_metrics(t, records["x_m"], offline_force_N, offline_phase)
+    missed = missed_periods(records, period_s)
+    lost = 0 if lost_before else first_lost_index(records)
+    lost_at = float(t[lost]) if lost < len(t) else np.inf
     pairs = pair(on_rig, offline)
-    rig_m = mean_metrics([a for a, _ in pairs])
-    off_m = mean_metrics([b for _, b in pairs])
+    replayed = [(a, b) for a, b in pairs if max(a["end_s"], b["end_s"]) < lost_at]
+    kept = [
+        (a, b)
+        for a, b in replayed
+        if not (missed_at_arrival(t, missed, a["start_index"]) or missed_at_arrival(t, missed, b["start_index"]))
+    ]
+    n_lost = len(pairs) - len(replayed)
+    rig_m = mean_metrics([a for a, _ in kept])
+    off_m = mean_metrics([b for _, b in kept])
     err = max_rel_error(rig_m, off_m)
     return {
         "rig_metrics": _rounded(rig_m),
         "offline_metrics": _rounded(off_m),
         "rel_error": rel_errors(rig_m, off_m),
-        "unpaired": {"rig": len(on_rig) - len(pairs), "offline": len(offline) - len(pairs)},
+        "unpaired": {  # after the first lost record the two sides differ by construction: not counted there
+            "rig": sum(bool(e["end_s"] < lost_at) for e in on_rig) - len(replayed),
+            "offline": sum(bool(e["end_s"] < lost_at) for e in offline) - len(replayed),
+        },
+        "left_out_syncs": {MISSED_AT_ARRIVAL: len(replayed) - len(kept), TELEMETRY_LOST: n_lost},
         "max_rel_error": None if err is None else round(err, 5),
     }
 
@@ -270,12 +367,12 @@ def compare_turns(turns: list[tuple[Profile, float, float]], records: np.ndarray
         after = records[(records["time_s"] >= sent) & (records["time_s"] < stop)]
         stopped = np.flatnonzero(after["state"] != running)  # the rig's shutdown ends the last turn
         after = after[: stopped[0]] if len(stopped) else after
-        start = activation_index(after, profile.kind)
+        start, lost_before = turn_start(after, profile.kind)
         entry = {"name": profile.id, "kind": profile.kind, "acknowledged": True, "ack_ms": round(ack_s * 1e3, 2)}
         if start is None:
             entry.update({"rig_metrics": {}, "offline_metrics": {}, "max_rel_error": None})
         else:
-            entry.update(compare(renderers[profile.kind], profile, after[start:]))
+            entry.update(compare(renderers[profile.kind], profile, after[start:], lost_before))
             entry["activation_ms"] = round((float(after["time_s"][start]) - sent) * 1e3, 2)
         out.append(entry)
     return out
@@ -292,7 +389,11 @@ def explanation(bandwidth_Hz: float | None = None) -> dict[str, object]:
         f"            passed through the drive's force loop (motor {bandwidth:g} Hz, load cell held 1 ms: first",
         f"            order, {tau_ms:.2f} ms) as the load cell sees it",
         "difference: |rig - offline| / offline per metric; the largest of the four is the profile's figure",
+        f"peak:       the largest 5 ms mean from {ARRIVAL_S * 1e3:g} ms after the knob arrives at the blocker (its",
+        "            impact, which the model samples at its ticks and the load cell does not feel, is left out)",
         f"left out:   {LEFT_OUT}",
+        "            and, counted per profile, a synchronization in whose arrival the loop missed a period",
+        "            and those after a lost telemetry record (the replay cannot run the ticks it lacks)",
     ]
     return {
         "rig": "load cell during the scripted hand's shifts",
@@ -301,6 +402,11 @@ def explanation(bandwidth_Hz: float | None = None) -> dict[str, object]:
         "left_out": LEFT_OUT,
         "drive_bandwidth_Hz": bandwidth,
         "drive_filter_tau_s": round(tau_ms * 1e-3, 6),
+        "peak_after_arrival_s": ARRIVAL_S,
+        "left_out_syncs": {
+            MISSED_AT_ARRIVAL: "the loop missed a period while the knob arrived at the blocker",
+            TELEMETRY_LOST: "it ended after a telemetry record was lost: the replay's model state differs from there",
+        },
         "text": text,
     }
 

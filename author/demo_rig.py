@@ -311,7 +311,7 @@ class DemoRun:
         while time.monotonic() < latest and not self._faulted():
             with self.lock:
                 chunks = self.chunks[first_chunk:]
-            if chunks and rig_synchronizations(np.concatenate(chunks), kind):
+            if chunks and rig_synchronizations(np.concatenate(chunks), kind, TELEMETRY_PERIOD_S):
                 return True
             self._wait_until(min(latest, time.monotonic() + SYNC_CHECK_S))
         return False

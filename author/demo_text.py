@@ -58,11 +58,17 @@ def summary_text(s: dict) -> str:
             if unpaired.get("rig") or unpaired.get("offline")
             else ""
         )
+        left = p.get("left_out_syncs", {})
+        why = {
+            "missed_period_at_arrival": "a missed period as the knob arrived at the blocker",
+            "telemetry_lost": "after lost telemetry",
+        }
+        left_text = "".join(f"; {n} left out ({why.get(k, k)})" for k, n in left.items() if n)
         syncs = _count(p["rig_metrics"].get("syncs", 0), "synchronization")
         largest = "-" if err is None else f"{100 * err:.1f} %"
         lines.append(
             f"{p['name']} ({p['kind']}): push acknowledged in {p['ack_ms']:.0f} ms; "
-            f"{syncs} compared, largest difference {largest}{one_side}"
+            f"{syncs} compared{left_text}, largest difference {largest}{one_side}"
         )
         if err is None:
             lines.append(
@@ -95,7 +101,7 @@ def rig_lines(s: dict) -> list[str]:
     if s.get("telemetry_lost"):
         lines.append(
             f"telemetry lost: {s['telemetry_lost']} records this process did not receive in time (a busy "
-            "machine); the comparison uses the rest"
+            "machine); a turn's synchronizations after its first lost record are left out of the comparison"
         )
     missed = s.get("missed_deadline_fraction")
     if missed is None:
@@ -106,7 +112,8 @@ def rig_lines(s: dict) -> list[str]:
     lines.append(text + ":")
     lines.append("  periods in which this machine did not run the rig's loop in time (other work on its CPUs). The")
     lines.append("  loop then advances the model by the elapsed periods in one tick and the offline replay does the")
-    lines.append("  same, so the comparison stays like for like; the hand felt a coarser force in those periods.")
+    lines.append("  same, so the comparison stays like for like (a synchronization whose arrival at the blocker")
+    lines.append("  a missed period touched is left out); the hand felt a coarser force in those periods.")
     if missed > 0.01:
         lines.append("  Above 1 % the feel is rough: a real rig wants a dedicated core (`shiftfeel rig --self-test`")
         lines.append("  says whether a machine holds the rate).")

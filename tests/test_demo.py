@@ -139,3 +139,69 @@ def test_a_one_tick_spike_does_not_make_the_compared_peak():
     force[420] = 150.0
     (m,) = blocking_metrics(t, np.full(1000, 0.03), force, phase)
     assert m["peak_sync_force_N"] == pytest.approx(70.0)
+
+
+def _turn_records(n: int = 2000) -> np.ndarray:
+    """A synthetic turn of telemetry: one record per 1 ms, the knob at the target's side, nothing missed."""
+    from profiles.wire import empty_telemetry
+
+    rec = empty_telemetry(n)
+    rec["seq"] = np.arange(n) + 100
+    rec["time_s"] = 50.0 + np.arange(n) * 1e-3
+    rec["x_m"] = 0.03
+    rec["model_ticks"] = 1
+    rec["phase"] = 2
+    return rec
+
+
+def _synchronization(rec: np.ndarray, start: int, n: int = 120) -> np.ndarray:
+    """Blocking from record `start` for `n` records: the hand's push rises from 10 to 95 N on both sides; the
+    model's side has the knob's impact at the blocker, a spike of three ticks (as replays of the demo show)."""
+    rec["phase"][start : start + n] = 4
+    push = np.linspace(10.0, 95.0, n)
+    rec["load_x_N"][start : start + n] = push
+    offline = push.copy()
+    offline[1:4] += [90.0, 140.0, 110.0]
+    return offline
+
+
+def test_the_knobs_impact_at_the_blocker_and_a_missed_arrival_do_not_make_the_compared_peak():
+    from author.demo_compare import MISSED_AT_ARRIVAL, TELEMETRY_LOST, compare_forces
+
+    rec = _turn_records()
+    offline = rec["load_x_N"].copy()
+    offline[400:520] = _synchronization(rec, 400)
+    offline[1000:1120] = _synchronization(rec, 1000)
+    offline[1000:1004] += 60.0  # the loop stalled at this arrival: the knob hit the wall on a stale command
+    rec["time_s"][1001:] += 0.05
+    rec["model_ticks"][1001] = 4
+    # an impact that falls later in its first ticks (where it falls inside a tick moves it)
+    offline[1500:1620] = _synchronization(rec, 1500)
+    offline[1500:1510] = np.roll(offline[1500:1510], 3)
+    got = compare_forces(rec, offline, rec["phase"].astype(np.float64), 1e-3)
+    assert got["rig_metrics"]["syncs"] == 2 and got["left_out_syncs"] == {MISSED_AT_ARRIVAL: 1, TELEMETRY_LOST: 0}
+    # the peak: the last 5 ms of the push on both sides (the old peak took the 5 ms of the impact, 150 N and more)
+    assert got["rel_error"]["peak_sync_force_N"] == pytest.approx(0.0, abs=1e-9)
+    assert got["offline_metrics"]["peak_sync_force_N"] == pytest.approx(np.mean(np.linspace(10, 95, 120)[-5:]))
+    assert got["max_rel_error"] < 0.10  # the spike's impulse is a few per cent of the synchronization's
+
+
+def test_synchronizations_after_lost_telemetry_are_left_out_and_counted():
+    from author.demo_compare import MISSED_AT_ARRIVAL, TELEMETRY_LOST, compare_forces, rig_synchronizations
+
+    rec = _turn_records()
+    offline = rec["load_x_N"].copy()
+    offline[400:520] = _synchronization(rec, 400)
+    offline[1000:1120] = _synchronization(rec, 1000)
+    offline[1000:1120] *= 2.5  # the replay's model state differs after the lost records (its wall holds longer)
+    kept = np.ones(len(rec), bool)
+    kept[700:900] = False  # 200 records the author's subscriber never received
+    rec, offline = rec[kept], offline[kept]
+    got = compare_forces(rec, offline, rec["phase"].astype(np.float64), 1e-3)
+    assert got["rig_metrics"]["syncs"] == 1 and got["left_out_syncs"] == {MISSED_AT_ARRIVAL: 0, TELEMETRY_LOST: 1}
+    assert got["rel_error"]["peak_sync_force_N"] == pytest.approx(0.0, abs=1e-9) and got["max_rel_error"] < 0.10
+    # the demo waits for a synchronization the comparison keeps: the rig's records say how many there are
+    rec["sleeve_m"] = np.nan  # behavioural records
+    assert rig_synchronizations(rec, "behavioural", 1e-3) == 1
+    lost_before = compare_forces(rec, offline, rec["phase"].astype(np.float64), 1e-3, lost_before=True)
+    assert lost_before["max_rel_error"] is None and lost_before["left_out_syncs"][TELEMETRY_LOST] == 2
