@@ -165,6 +165,17 @@ def _synchronization(rec: np.ndarray, start: int, n: int = 120) -> np.ndarray:
     return offline
 
 
+def test_the_peak_of_both_sides_starts_after_the_knobs_impact_at_the_blocker():
+    rec = _turn_records()
+    offline = rec["load_x_N"].copy()
+    offline[1000:1120] = _synchronization(rec, 1000)
+    offline[1000:1004] += 60.0  # a faster arrival: the impact's 5 ms mean is 127 N, above the push's 94 N
+    t, x, phase = rec["time_s"], rec["x_m"], rec["phase"].astype(np.float64)
+    ((rig,), (off,)) = blocking_metrics(t, x, rec["load_x_N"], phase), blocking_metrics(t, x, offline, phase)
+    assert off["peak_sync_force_N"] == pytest.approx(rig["peak_sync_force_N"]) == pytest.approx(93.57, abs=0.01)
+    assert off["sync_impulse_Ns"] > rig["sync_impulse_Ns"] + 0.5  # the impulse keeps the whole phase
+
+
 def test_the_knobs_impact_at_the_blocker_and_a_missed_arrival_do_not_make_the_compared_peak():
     from author.demo_compare import MISSED_AT_ARRIVAL, TELEMETRY_LOST, compare_forces
 
