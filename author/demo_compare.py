@@ -30,11 +30,11 @@ the comparison uses the force metrics of the blocking phase (phase 4 of both kin
 blocking wall. The model samples it at the ticks (the wall's force at a tick, partly penetrated at arrival
 speed, against an inertia term from 1 ms velocity samples) as a spike of one to four ticks of up to 1.5
 times the hand's final push, whose size depends on the arrival speed and on where the impact falls inside a
-tick; the load cell, behind the lever's inertia and the hand's compliance, shows none of it. Measured over
-six demos (docs/performance.md), the largest 5 ms mean within the first 14 ms of blocking reached 0.82 of the
-push's peak on the model's side: a faster arrival, or one that the loop missed, makes it the compared peak.
-The peak therefore starts after `ARRIVAL_S` (10 ms: twice the window, past every spike measured); the
-impulse, time and mean keep the whole blocking phase (the spike's impulse is a few per cent of a sync's).
+tick; the load cell, behind the lever's inertia and the hand's compliance, shows none of it. Its largest 5 ms
+mean within the first 14 ms of blocking reaches most of the push's peak on the model's side, and more with
+a faster arrival or one the loop missed (docs/performance.md, the demo's comparison). The peak therefore
+starts `ARRIVAL_S` (10 ms: twice the window, past every spike measured) after the blocking phase does; the
+impulse, time and mean keep the whole phase (the spike's impulse is a few per cent of a synchronization's).
 
 **Missed periods.** A synchronization whose arrival the loop missed a period in (from
 `PEAK_WINDOW_SAMPLES` records before the blocking phase to `ARRIVAL_S` after its start: the lever then
@@ -46,6 +46,12 @@ its wall locally and both sides render the catch-up alike (measured within 1.4 %
 the blocking phase). The demo waits for at least one synchronization the comparison keeps
 (`rig_synchronizations`).
 
+**Lost telemetry.** The replay can only tick the records it has: after a record the author did not receive
+(a gap in `seq`; Zenoh drops telemetry under congestion rather than stall the rig), its model has skipped
+ticks the rig's ran and its state differs (a wall that holds longer, a synchronization the rig never had).
+A synchronization that ends after a turn's first lost record (all of them when records were lost just
+before the turn's first tick) is left out and counted (`left_out_syncs`, `telemetry_lost`).
+
 **The drive's force bandwidth.** The load cell measures the hand, and the drive's force loop sees it through
 the load cell, read once per feedback period (1 ms) and held, and acts through the motor's first-order
 bandwidth (`runtime.AxisPlant.bandwidth_Hz`). The model's knob force, sampled at the ticks,
@@ -53,8 +59,8 @@ has at the chamfer impact a spike of one or two ticks (the mechanism's force at 
 term estimated from 1 ms velocity samples) that the lever never transmits to the hand. The offline force is
 therefore passed through the same loop before any metric is taken (`drive_force_filter`: first order, the
 hold's mean delay of half a period plus the motor's time constant; unit gain, so a window's impulse changes
-only by the force it delays across the window's ends). The filter keeps 78 % of a one-tick spike; the 5 ms
-peak takes the rest of it out of the comparison.
+only by the force it delays across the window's ends). The filter keeps 78 % of a one-tick spike, the 5 ms
+window most of the rest; the knob's arrival at the blocker, longer than a tick, is left out of the peak.
 
 The rig's force is its load cell (the hand's force on the knob, `load_x_N`); the model's is its knob force:
 the mechanism's force at each recorded state plus the knob's mass (which the drive renders) times the recorded
