@@ -28,7 +28,7 @@ RIG_LIFETIME_S = 900.0  # the scripted hand's sequence lasts this long past the 
 # itself (the hand has finished) should this process die without stopping it
 MIN_TURN_S = 3.0  # a turn must hold at least one shift from neutral (the hand takes about 1.5 s per step)
 QUIET_S = 4.0  # longest time the start-up goes without a line of output
-PUSH_TIMEOUT_S = 5.0  # several times the slowest ack measured on a loaded machine (docs/performance.md)
+PUSH_TIMEOUT_S = 20.0  # three times the slowest ack measured on a loaded machine (6.4 s at load 9: docs/performance.md)
 OVERTIME_FRACTION = 0.5  # the presentation may run this share of --seconds longer for turns without a
 # synchronization (a slow hand on a loaded machine): the demo then completes with a comparison per profile
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 100, "period_increase_factor": 1.5}
