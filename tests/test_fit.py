@@ -444,6 +444,44 @@ def test_multistart_points_hold_the_start_cover_the_box_and_are_seeded():
     assert not np.allclose(multistart_points(problem, z0, seed=1)[1:], zs[1:])
 
 
+def test_screen_points_fill_the_box_and_are_seeded():
+    """The basin stage's screen (`basins.screen_points`): `SCREEN_PER_DIM` points per free value rounded up to a
+    power of 2, each value within its start times 1 +- `SCREEN_BOX`, the box's units in [-1, 1] and spread over
+    it (every half of every value holds points); the same seed gives the same points, another seed others."""
+    from types import SimpleNamespace
+
+    from author.fit.basins import SCREEN_BOX, SCREEN_PER_DIM, screen_points
+    from author.fit.transforms import Transform, resolve_free
+
+    names = ["linkage.stiffness", "linkage.backlash", "sync.cone_mu"]
+    tr = Transform.of(resolve_free("physical", names))
+    start = resolve_profile("fwd-midsize").all_values()
+    z0 = tr.to_z({n: start[n] for n in names})
+    problem = SimpleNamespace(transform=tr)
+    zs, u = screen_points(problem, z0)
+    assert zs.shape == u.shape == (128, len(names)) and SCREEN_PER_DIM * len(names) <= 128
+    ratios = np.array([tr.theta(z) for z in zs]) / tr.theta(z0)[None, :]
+    assert np.all(np.abs(ratios - 1.0) <= SCREEN_BOX * (1 + 1e-9))
+    assert np.allclose(u, (ratios - 1.0) / SCREEN_BOX)
+    for j in range(len(names)):
+        assert np.sum(u[:, j] < 0) == np.sum(u[:, j] > 0) == 64, names[j]  # a Sobol set's balance
+    assert np.array_equal(screen_points(problem, z0)[0], zs)
+    assert not np.allclose(screen_points(problem, z0, seed=1)[0], zs)
+
+
+def test_distinct_basins_skip_points_near_a_better_one():
+    """`basins.distinct_basins`: the lowest point first, then the next lowest that lies farther than the radius
+    from each one picked; points without a finite loss never."""
+    from author.fit.basins import distinct_basins
+
+    u = np.array([[0.0, 0.0], [0.1, 0.0], [0.9, 0.9], [-0.8, 0.5], [0.85, 0.95], [0.5, -0.9]])
+    losses = np.array([1.0, 0.5, 2.0, np.inf, 1.5, 3.0])
+    assert distinct_basins(u, losses, 3, radius=0.25) == [1, 4, 5]  # 0 is near 1, 2 near 4, 3 has no loss
+    assert distinct_basins(u, losses, 10, radius=0.25) == [1, 4, 5]
+    assert distinct_basins(u, losses, 10, radius=0.01) == [1, 0, 4, 2, 5]
+    assert distinct_basins(u, losses, 1) == [1]
+
+
 def test_ctrl_c_returns_the_best_point_so_far():
     from author.fit.optimizer import levenberg_marquardt
 
@@ -820,6 +858,37 @@ def test_multistart_fit_keeps_the_run_of_lowest_loss():
     r = population_residuals(result.problem, result.lm.z[None, :])[0]
     assert float(r @ r) == pytest.approx(result.lm.loss, rel=1e-6)  # on the objective the fit reports
     assert result.simulations > MULTISTART_RUNS * problem.shifts_per_evaluation
+
+
+@pytest.mark.slow
+def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end():
+    """`run_fit(search="basins")` on a fwd-midsize battery case (the battery's compiled simulation, one step a
+    stage): the library start's run first and whole (its end is the fit without a global stage to the last
+    digit), then runs from distinct screened basins; the fit returns the end of lowest loss on its own final
+    objective, abandoned runs (infinite loss) never, and counts the screen's simulations."""
+    from author.fit import run_fit
+    from author.fit.basins import BASIN_RUNS, SCREEN_PER_DIM
+    from author.fit.population import population_residuals
+    from author.fit.recovery import DURATION_S, PHASES, case_problem, case_trace, draw_cases
+    from physics.phases import phase_grid
+
+    case = draw_cases("fwd-midsize", 6)[5]
+    cols, _ = case_trace(case, DURATION_S)
+    problem = case_problem(case, cols, resolve_profile(case.profile), phase_grid(PHASES), True)
+    kw = dict(stages=[problem], max_iterations=1, progress=False, method="population")
+    single = run_fit(problem, **kw)
+    result = run_fit(problem, search="basins", **kw)
+    ends = result.lm.run_ends
+    assert 2 <= len(ends) <= 1 + BASIN_RUNS
+    assert np.array_equal(ends[0][0], single.lm.z) and ends[0][1] == single.lm.loss
+    finite = [loss for _, loss in ends if math.isfinite(loss)]
+    assert result.lm.loss == min(finite) <= single.lm.loss
+    k = [loss for _, loss in ends].index(result.lm.loss)
+    assert np.array_equal(result.lm.z, ends[k][0])
+    r = population_residuals(result.problem, result.lm.z[None, :])[0]
+    assert float(r @ r) == pytest.approx(result.lm.loss, rel=1e-6)  # on the objective the fit reports
+    screen = SCREEN_PER_DIM * len(case.names) * problem.shifts_per_evaluation
+    assert result.simulations > single.simulations + screen
 
 
 @pytest.mark.slow

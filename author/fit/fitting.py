@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -138,6 +139,7 @@ def run_fit(
     on_iteration: Callable[[int, float, float], None] | None = None,
     method: str = "exact",
     search: bool | str = True,
+    search_seed: int = 0,
     **options,
 ) -> FitResult:
     """Fit `problem` from its start profile by Levenberg-Marquardt; Ctrl-C returns the best point so far.
@@ -148,8 +150,9 @@ def run_fit(
     (`population.spread_weighted`), the final problem weighted again at its own start; with `search` a
     derivative-free stage comes first: seeded populations around the start (`population.global_search`), or
     with `search="cma"` an evolution strategy (`population.cma_search`), or with `search="multistart"` the
-    whole population fit from several starts (`population.multistart_search`), keeping the run whose end has
-    the lowest loss on its own final (spread-weighted) objective. "exact": forward-mode Jacobians of the whole
+    whole population fit from several starts (`population.multistart_search`), or with `search="basins"` from
+    the start and from the distinct basins of a screened box (`basins.screen_search`, seeded by `search_seed`),
+    keeping the run whose end has the lowest loss on its own final (spread-weighted) objective. "exact": forward-mode Jacobians of the whole
     shift (smooth trajectories only).
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
     stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
@@ -173,6 +176,8 @@ def run_fit(
     t0 = time.perf_counter()
     if method == "population" and search == "multistart":
         problem, lm = _multistart(problem, z0, stages, max_iterations, progress, on_iteration, options)
+    elif method == "population" and search == "basins":
+        problem, lm = _basins(problem, z0, stages, max_iterations, progress, on_iteration, search_seed, options)
     else:
         problem, lm = _fit_from(
             problem, z0, z0, stages, max_iterations, progress, on_iteration, method, search, options
@@ -200,10 +205,13 @@ def _fit_from(
     method: str,
     search: bool | str,
     options: dict,
+    abandon: Callable[[np.ndarray], bool] | None = None,
 ) -> tuple[FitProblem, LMResult]:
     """`run_fit`'s stages from `z_first` (z0: the start profile's point): the global stage where asked, each
     stage, the final problem and the population fit's polish. Returns the final (weighted) problem and the
-    merged record, its parameter sets all the stages' and searches'."""
+    merged record, its parameter sets all the stages' and searches'. `abandon(z)`, asked where the stages
+    before the final problem ended: True ends the run there, its record's loss infinite and its stop reason
+    "abandoned" (a multi-start run far above the best one)."""
     z_start, done = z_first, []
     search_sets = 0
     visited = [("the start", z0), ("this run's start", z_first)]  # where the final stage may start, more below
@@ -226,6 +234,13 @@ def _fit_from(
         visited.append((f"stage {k + 1}'s end", z_start))
         if pre.interrupted:
             break
+    if abandon is not None and done and not done[-1].interrupted and abandon(z_start):
+        sets = search_sets + sum(d.parameter_sets for d in done)
+        iterations = sum(d.iterations for d in done)
+        r = done[-1].residuals
+        return problem, LMResult(
+            z_start, math.inf, math.inf, iterations, 0, 0, "abandoned", False, r, None, parameter_sets=sets
+        )
 
     problem = _weighted(problem, z_start, method)
     labels, points = _distinct([visited[-1], *visited])  # the latest first: it wins a tie
@@ -290,6 +305,68 @@ def _multistart(
         sets += lm.parameter_sets
         ends.append((lm.z, lm.loss))
         if best is None or lm.loss < best[1].loss:
+            best = (final, lm)
+        if lm.interrupted:
+            break
+    assert best is not None
+    final, lm = best
+    lm.parameter_sets = sets
+    lm.run_ends = tuple(ends)
+    return final, lm
+
+
+def _basins(
+    problem: FitProblem,
+    z0: np.ndarray,
+    stages: Sequence[FitProblem],
+    max_iterations: int,
+    progress: bool,
+    on_iteration: Callable[[int, float, float], None] | None,
+    seed: int,
+    options: dict,
+) -> tuple[FitProblem, LMResult]:
+    """The population fit from the start and from distinct basins of a screened box (`basins.screen_search` on
+    the first stage's objective weighted at the start): the start's run first and whole (so the fit never ends
+    above the single fit on that run's objective), then each basin's. A run whose loss where its stages end,
+    on the screen's objective, is `basins.ABANDON_FACTOR` times the lowest so far ends there. Keeps the run
+    whose end has the lowest loss on its own final objective; every run's and the screen's parameter sets are
+    counted, and `lm.run_ends` holds each run's end (an abandoned run's loss infinite)."""
+    from .basins import ABANDON_FACTOR, screen_search
+    from .population import population_residuals
+
+    first = _weighted(stages[0] if stages else problem, z0, "population")
+    starts, points, _ = screen_search(first, z0, seed=seed)
+    sets = len(points)
+    stage_ends: list[float] = []
+
+    def abandon(z: np.ndarray) -> bool:
+        nonlocal sets
+        r = population_residuals(first, z[None, :])[0]
+        sets += 1
+        loss = float(r @ r) if np.all(np.isfinite(r)) else math.inf
+        far = bool(stage_ends) and not loss <= ABANDON_FACTOR * min(stage_ends)
+        stage_ends.append(loss)
+        return far
+
+    best: tuple[FitProblem, LMResult] | None = None
+    ends = []
+    for k, z_first in enumerate([z0, *starts]):
+        final, lm = _fit_from(
+            problem,
+            z0,
+            z_first,
+            stages,
+            max_iterations,
+            progress,
+            on_iteration,
+            "population",
+            True,
+            options,
+            abandon if stages else None,
+        )
+        sets += lm.parameter_sets
+        ends.append((lm.z, lm.loss))
+        if k == 0 or lm.loss < best[1].loss:
             best = (final, lm)
         if lm.interrupted:
             break

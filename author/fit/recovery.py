@@ -75,7 +75,7 @@ class CaseResult:
     seconds: float = 0.0
     loss: float = math.nan
     warnings: list[str] = field(default_factory=list)
-    # `search="multistart"`: each run's loss on its own objective and errors, the library start's run first
+    # `search="multistart"` or "basins": each run's loss on its own objective and errors, the library start's run first
     runs: list[dict] = field(default_factory=list)
 
 
@@ -153,7 +153,14 @@ def case_problem(case: Case, cols: dict[str, np.ndarray], start, phases: np.ndar
 
 
 def _run_case(
-    case: Case, duration_s: float, phases: int, max_iterations: int, z_jitter: float, trace, search: bool | str = True
+    case: Case,
+    duration_s: float,
+    phases: int,
+    max_iterations: int,
+    z_jitter: float,
+    trace,
+    search: bool | str = True,
+    search_seed: int = 0,
 ):
     """`(fit result, true values, trace columns, seconds)` of a case fitted as `fit_case` says."""
     from physics.phases import phase_grid
@@ -170,7 +177,13 @@ def _run_case(
     problem = case_problem(case, cols, start, phase_grid(phases), True)
     t0 = time.perf_counter()
     result = run_fit(
-        problem, stages=[problem], max_iterations=max_iterations, progress=False, method="population", search=search
+        problem,
+        stages=[problem],
+        max_iterations=max_iterations,
+        progress=False,
+        method="population",
+        search=search,
+        search_seed=search_seed,
     )
     return result, truth, cols, time.perf_counter() - t0
 
@@ -227,6 +240,7 @@ def diagnose_case(
     phases: int = PHASES,
     max_iterations: int = 20,
     search: bool | str = True,
+    search_seed: int = 0,
 ):
     """Why a case is or is not recovered: `(CaseResult, losses)`, `losses` the loss (N^2) at the start, at the
     truth and at the fitted point on three objectives: `objective` (the one the fit ended on: the phases' mean
@@ -236,7 +250,7 @@ def diagnose_case(
 
     from .population import population_residuals
 
-    result, truth, cols, seconds = _run_case(case, duration_s, phases, max_iterations, 0.0, None, search)
+    result, truth, cols, seconds = _run_case(case, duration_s, phases, max_iterations, 0.0, None, search, search_seed)
     start = resolve_profile(case.profile)
     tr = result.problem.transform
     z_truth = tr.to_z(start.with_values(truth).all_values())

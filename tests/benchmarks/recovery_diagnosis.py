@@ -21,38 +21,49 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profiles", default="fwd-midsize,rwd-sports")
     ap.add_argument("--cases", type=int, default=8)
     ap.add_argument("--first", type=int, default=0, help="skip this many cases of each profile")
-    ap.add_argument("--only", default=None, help="comma-separated case labels (profile#index) to run alone")
     ap.add_argument(
-        "--search", default="populations", choices=("populations", "cma", "multistart"), help="the global stage"
+        "--only", default=None, help="comma-separated case labels (profile#index) to run alone, in this order"
     )
+    ap.add_argument(
+        "--search",
+        default="populations",
+        choices=("populations", "cma", "multistart", "basins"),
+        help="the global stage",
+    )
+    ap.add_argument("--seed", type=int, default=0, help="the global stage's own seed (basins: the screen's)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
     from author.fit.recovery import diagnose_case, draw_cases
 
-    for profile in args.profiles.split(","):
-        for case in draw_cases(profile, args.cases)[args.first :]:
-            if args.only and case.label not in args.only.split(","):
-                continue
-            r, losses = diagnose_case(case, search=True if args.search == "populations" else args.search)
-            row = {
-                "case": case.label,
-                "maneuver": case.maneuver,
-                "recovered": r.recovered,
-                "errors": r.errors,
-                "stop_reason": r.stop_reason,
-                "simulations": r.simulations,
-                "seconds": round(r.seconds, 1),
-                "losses": losses,
-                "search": args.search,
-                "runs": r.runs,
-                "load": os.getloadavg()[0],
-            }
-            line = json.dumps(row)
-            print(line, flush=True)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(line + "\n")
+    if args.only:  # the named cases, in the order named
+        labels = [(p, int(i)) for p, i in (label.split("#") for label in args.only.split(","))]
+        cases = [draw_cases(p, i + 1)[i] for p, i in labels]
+    else:
+        cases = [c for p in args.profiles.split(",") for c in draw_cases(p, args.cases)[args.first :]]
+    for case in cases:
+        r, losses = diagnose_case(
+            case, search=True if args.search == "populations" else args.search, search_seed=args.seed
+        )
+        row = {
+            "case": case.label,
+            "maneuver": case.maneuver,
+            "recovered": r.recovered,
+            "errors": r.errors,
+            "stop_reason": r.stop_reason,
+            "simulations": r.simulations,
+            "seconds": round(r.seconds, 1),
+            "losses": losses,
+            "search": args.search,
+            "seed": args.seed,
+            "runs": r.runs,
+            "load": os.getloadavg()[0],
+        }
+        line = json.dumps(row)
+        print(line, flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(line + "\n")
     return 0
 
 
