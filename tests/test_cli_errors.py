@@ -105,6 +105,10 @@ def _cases(d) -> list[tuple[list[str], int, str]]:
          2, "--terms sync_time_s: --method population fits the force terms time, travel, impulse only"),
         (["fit", "crisp-sport", "--start", "fwd-midsize", "--multistart", "--out", str(d / "f.json")], 2,
          "--multistart applies to --method population only"),
+        (["fit", "crisp-sport", "--start", "fwd-midsize", "--basins", "--out", str(d / "f.json")], 2,
+         "--basins applies to --method population only"),
+        (["fit", MEASURED, "--start", "fwd-midsize", "--basins", "--multistart", "--out", str(d / "f.json")], 2,
+         "--multistart and --basins are two global stages: give one"),
         # the Zenoh side: bad values are refused before a session opens
         (["push", missing, "--rig", "r1"], 2, "no such file"),
         (["push", "fwd-midsize", "--rig", "r1", "--timeout", "0"], 2, "--timeout 0"),

@@ -103,6 +103,12 @@ def add_parser(sub, name: str) -> None:
         "spread over +-45 %% of each free value, keep the run that ends lowest (2-7x the time; it finds some far "
         "minima the single fit stops in)",
     )
+    p.add_argument(
+        "--basins",
+        action="store_true",
+        help="with --method population: screen 32 seeded points per free value over +-45 %% of each, run the "
+        "whole fit from the start and from up to 4 distinct basins among the best, keep the run that ends lowest",
+    )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -179,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         stages=stages,
         max_step=args.max_step,
         method=method,
-        search="multistart" if args.multistart else True,
+        search="multistart" if args.multistart else "basins" if args.basins else True,
     )
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())
@@ -214,8 +220,11 @@ def _check_pairs(args: argparse.Namespace, start, targets) -> None:
     ):
         raise UsageError("--channels names MF4 channels: it applies to MF4 trace targets only (none given)")
     population = _chosen_method(args, start, targets) == "population"
-    if args.multistart and not population:
-        raise UsageError("--multistart applies to --method population only (the method here is exact)")
+    for flag, given in (("--multistart", args.multistart), ("--basins", args.basins)):
+        if given and not population:
+            raise UsageError(f"{flag} applies to --method population only (the method here is exact)")
+    if args.multistart and args.basins:
+        raise UsageError("--multistart and --basins are two global stages: give one")
     if args.no_align and (population or not any(t.is_profile for t in targets)):
         why = "--method population" if population else "no target is a profile"
         raise UsageError(f"--no-align skips the metric stage of profile targets with --method exact ({why} here)")

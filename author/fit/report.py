@@ -85,7 +85,7 @@ def format_text(result: FitResult, analysis: Analysis) -> str:
             3, f"  the final stage ran from {lm.final_from}: lower on its objective than where the stages ended"
         )
     if lm.run_ends:
-        losses = ", ".join(f"{loss:.4g}" for _, loss in lm.run_ends)
+        losses = ", ".join(f"{loss:.4g}" if math.isfinite(loss) else "abandoned" for _, loss in lm.run_ends)
         lines.insert(3, f"  multi-start: {len(lm.run_ends)} runs ended at loss {losses} N^2; the lowest is kept")
     for p in analysis.params:
         if isinstance(p.fitted, list):
