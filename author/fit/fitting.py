@@ -152,8 +152,8 @@ def run_fit(
     with `search="cma"` an evolution strategy (`population.cma_search`), or with `search="multistart"` the
     whole population fit from several starts (`population.multistart_search`), or with `search="basins"` from
     the start and from the distinct basins of a screened box (`basins.screen_search`, seeded by `search_seed`),
-    keeping the run whose end has the lowest loss on its own final (spread-weighted) objective. "exact": forward-mode Jacobians of the whole
-    shift (smooth trajectories only).
+    keeping the run whose end has the lowest loss on its own final (spread-weighted) objective. "exact":
+    forward-mode Jacobians of the whole shift (smooth trajectories only).
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
     stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
     `stages`: problems on the same free parameters minimised in turn (each from where the one before ended,
