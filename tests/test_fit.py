@@ -518,6 +518,22 @@ def test_transform_keeps_every_value_inside_its_range():
     assert np.allclose((tr.theta(np.full(tr.size, h)) - tr.theta(np.full(tr.size, -h))) / (2 * h), d, rtol=1e-6)
 
 
+def test_a_value_at_its_bound_gets_the_largest_difference_step_without_a_warning():
+    """The logistic's slope is 0 in float64 beyond |z| ~ 37 (a value at its bound): the step is the cap, and the
+    fit prints no RuntimeWarning (a division by zero did, on a recovery case of worn-synchro)."""
+    import warnings
+    from types import SimpleNamespace
+
+    from author.fit.population import difference_steps
+    from author.fit.transforms import Transform, resolve_free
+
+    tr = Transform.of(resolve_free("physical", ["linkage.stiffness", "linkage.efficiency"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        steps = difference_steps(SimpleNamespace(transform=tr), np.array([40.0, -40.0]))
+    assert steps.tolist() == [0.5, 0.5]
+
+
 def test_default_free_sets_are_fittable():
     from author.fit.transforms import DEFAULT_FREE, resolve_free
 

@@ -175,7 +175,8 @@ def difference_steps(problem: FitProblem, z: np.ndarray) -> np.ndarray:
     theta = tr.theta(z)
     span = tr.upper - tr.lower
     h_theta = REL_STEP * np.maximum(np.abs(theta), 0.01 * span)
-    return np.minimum(h_theta / tr.dtheta_dz(z), 0.5)
+    with np.errstate(divide="ignore"):  # a value at its bound (the logistic's slope 0 in float) takes the largest
+        return np.minimum(h_theta / tr.dtheta_dz(z), 0.5)
 
 
 def smoothed_jacobian(problem: FitProblem, z: np.ndarray, r_center: np.ndarray | None = None):
