@@ -228,22 +228,21 @@ print(json.dumps({**report.as_dict(), "held": held}))
 """
 
 
-def test_wakeup_latency_request_is_held_while_the_process_lives_or_refused_with_a_reason():
-    """In a child process: the request is machine-wide and lasts as long as the process that holds it."""
+def _child_report(code: str) -> dict:
+    """The JSON line a child Python process running `code` prints (from the repository root; at most 60 s)."""
     import json
     import subprocess
     import sys
     from pathlib import Path
 
-    out = subprocess.run(
-        [sys.executable, "-c", _LATENCY_CHILD],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=Path(__file__).resolve().parents[1],
-        check=True,
-    ).stdout
-    got = json.loads(out)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1], check=True).stdout  # fmt: skip
+    return json.loads(out)
+
+
+def test_wakeup_latency_request_is_held_while_the_process_lives_or_refused_with_a_reason():
+    """In a child process: the request is machine-wide and lasts as long as the process that holds it."""
+    got = _child_report(_LATENCY_CHILD)
     if "CPU wake-up latency at most 7 us (PM QoS)" in got["applied"]:
         assert got["held"] <= 7  # the kernel's aggregate: the strictest request of all processes
     else:
@@ -280,20 +279,7 @@ def test_memory_is_locked_before_the_loop_takes_sched_fifo():
     address space, 0.2 s and more of kernel time for a loop with JAX loaded; at SCHED_FIFO that is taken from
     every other real-time loop on the CPU (another rig's loop starved past its drive's 0.25 s command watchdog:
     "drive reports FAULT (COMMAND_TIMEOUT)"). So it runs while the process is still at its normal policy."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    out = subprocess.run(
-        [sys.executable, "-c", _LOCK_ORDER_CHILD],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=Path(__file__).resolve().parents[1],
-        check=True,
-    ).stdout
-    got = json.loads(out)
+    got = _child_report(_LOCK_ORDER_CHILD)
     assert got["calls"] == 1, got
     if "SCHED_FIFO priority 1" not in got["applied"]:
         pytest.skip(f"SCHED_FIFO is not permitted here, so the order cannot show: {got['refused']}")

@@ -295,12 +295,31 @@ def _multistart(
 
     first = _weighted(stages[0] if stages else problem, z0, "population")
     starts, points, _ = multistart_search(first, z0)
-    sets = len(points)
+    return _lowest_run(problem, z0, starts, stages, max_iterations, progress, on_iteration, options, len(points))
+
+
+def _lowest_run(
+    problem: FitProblem,
+    z0: np.ndarray,
+    starts: Sequence[np.ndarray],
+    stages: Sequence[FitProblem],
+    max_iterations: int,
+    progress: bool,
+    on_iteration: Callable[[int, float, float], None] | None,
+    options: dict,
+    sets: int,
+    abandon: Callable[[np.ndarray], bool] | None = None,
+    counted: Callable[[], int] = lambda: 0,
+) -> tuple[FitProblem, LMResult]:
+    """The population fit's stages (`_fit_from`) from each of `starts` in turn, keeping the run whose end has the
+    lowest loss on its own final objective (the first on a tie); `sets` parameter sets spent before the runs,
+    `counted()` those an `abandon` check spent, all counted in the kept run's `parameter_sets`; `run_ends` holds
+    each run's end. Stops after a run that was interrupted."""
     best: tuple[FitProblem, LMResult] | None = None
     ends = []
     for z_first in starts:
         final, lm = _fit_from(
-            problem, z0, z_first, stages, max_iterations, progress, on_iteration, "population", True, options
+            problem, z0, z_first, stages, max_iterations, progress, on_iteration, "population", True, options, abandon
         )
         sets += lm.parameter_sets
         ends.append((lm.z, lm.loss))
@@ -310,7 +329,7 @@ def _multistart(
             break
     assert best is not None
     final, lm = best
-    lm.parameter_sets = sets
+    lm.parameter_sets = sets + counted()
     lm.run_ends = tuple(ends)
     return final, lm
 
@@ -336,45 +355,28 @@ def _basins(
 
     first = _weighted(stages[0] if stages else problem, z0, "population")
     starts, points, _ = screen_search(first, z0, seed=seed)
-    sets = len(points)
     stage_ends: list[float] = []
 
     def abandon(z: np.ndarray) -> bool:
-        nonlocal sets
         r = population_residuals(first, z[None, :])[0]
-        sets += 1
         loss = float(r @ r) if np.all(np.isfinite(r)) else math.inf
         far = bool(stage_ends) and not loss <= ABANDON_FACTOR * min(stage_ends)
         stage_ends.append(loss)
         return far
 
-    best: tuple[FitProblem, LMResult] | None = None
-    ends = []
-    for k, z_first in enumerate([z0, *starts]):
-        final, lm = _fit_from(
-            problem,
-            z0,
-            z_first,
-            stages,
-            max_iterations,
-            progress,
-            on_iteration,
-            "population",
-            True,
-            options,
-            abandon if stages else None,
-        )
-        sets += lm.parameter_sets
-        ends.append((lm.z, lm.loss))
-        if k == 0 or lm.loss < best[1].loss:
-            best = (final, lm)
-        if lm.interrupted:
-            break
-    assert best is not None
-    final, lm = best
-    lm.parameter_sets = sets
-    lm.run_ends = tuple(ends)
-    return final, lm
+    return _lowest_run(
+        problem,
+        z0,
+        [z0, *starts],
+        stages,
+        max_iterations,
+        progress,
+        on_iteration,
+        options,
+        len(points),
+        abandon if stages else None,
+        lambda: len(stage_ends),
+    )
 
 
 def _numbered_on(
