@@ -550,17 +550,16 @@ def test_default_free_sets_are_fittable():
 # profile in every CI run.
 BATTERY_CASES = 8
 BATTERY_FLOOR = 0.3
-NOISY_CASES = 2  # per profile, 1 % force noise: the 95 % intervals are counted
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(7200)
 @pytest.mark.skipif(not os.environ.get("SHIFTFEEL_FIT_BATTERY"), reason="the full battery takes 15-60 min")
 def test_recovery_battery_on_the_library_profiles(capsys):
-    from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases, fit_case, table
+    from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases, fit_case, noisy_cases, table
 
     results = [fit_case(c) for p in LIBRARY_PHYSICAL for c in draw_cases(p, BATTERY_CASES)]
-    noisy = [fit_case(c) for p in LIBRARY_PHYSICAL for c in draw_cases(p, NOISY_CASES, seed=1, noise_rel=0.01)]
+    noisy = [fit_case(c) for p in LIBRARY_PHYSICAL for c in noisy_cases(p)]
     rate = sum(r.recovered for r in results) / len(results)
     covered = [v for r in noisy for v in r.covered.values()]
     with capsys.disabled():
@@ -618,6 +617,7 @@ def _synthetic_trace_result(residual_scale: float):
         transform=tr,
         residual_weights=lambda: np.full(t.size, 1.0 / 20.0),
         setups=[setup],
+        layout=SimpleNamespace(targets=[SimpleNamespace(phase_mean=False)]),
         data={"targets": ({"time_target": target[None, :]},)},
         start=SimpleNamespace(id="start"),
     )
@@ -632,6 +632,81 @@ def _synthetic_trace_result(residual_scale: float):
         seconds=1.0,
         simulations=10,
     )
+
+
+def _phase_mean_result(noise, phase: float):
+    """A population fit's result on a linear model (synthetic, the fit exact): the tooth phases' mean force
+    (8 phases) against one trace, which is the model at the truth plus white `noise` (400 windows) plus its own
+    phase's misfit, a 20 N ripple in the windows 100-179 whose phase spread weights them down
+    (`population.spread_weighted`'s weights for a reference of 1 N), as the battery's chaotic profiles do."""
+    from types import SimpleNamespace
+
+    from author.fit.optimizer import LMResult
+    from author.fit.transforms import Transform, resolve_free
+
+    tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "linkage.stiffness"]))
+    truth = np.array([0.1, 4e5])
+    t = np.linspace(0.0, 1.0, 400)
+    spread = np.where((np.arange(t.size) >= 100) & (np.arange(t.size) < 180), 20.0, 0.0)
+    ripple = lambda ph: spread * np.sin(2.0 * np.pi * (6.0 * t + ph))  # noqa: E731
+    jac_theta = np.column_stack([np.sin(5.0 * t) * 100.0, np.cos(7.0 * t) * 1e-5])
+    time_w, wv = 1.0 / math.sqrt(t.size), 1.0 / np.sqrt(1.0 + (spread / (math.sqrt(2.0) * 1.0)) ** 2)
+    c = time_w * wv
+    base = 50.0 * np.sin(3.0 * t)
+    target = base + ripple(phase) + noise
+    theta = truth + np.linalg.lstsq(c[:, None] * jac_theta, c * (target - base), rcond=None)[0]
+    mean = base + jac_theta @ (theta - truth)
+    phases = np.arange(8) / 8.0
+    values = {"sync.cone_mu": theta[0], "linkage.stiffness": theta[1]}
+    z = tr.to_z(values)
+    r = c * (mean - target)
+    setup = SimpleNamespace(target=SimpleNamespace(is_profile=False, label="trace"))
+    td = {"time_target": target[None, :], "time_w": time_w, "time_wv": wv}
+    problem = SimpleNamespace(
+        transform=tr,
+        residual_weights=lambda: c,
+        setups=[setup],
+        layout=SimpleNamespace(targets=[SimpleNamespace(phase_mean=True, stride=1, impulse=False, travel=False)]),
+        data={"targets": (td,)},
+        simulate=lambda z: [({"force": np.stack([mean + ripple(ph) for ph in phases])}, {})],
+        start=SimpleNamespace(id="start"),
+    )
+    result = SimpleNamespace(
+        problem=problem,
+        jacobian=(c[:, None] * jac_theta) * tr.dtheta_dz(z)[None, :],
+        residuals=r,
+        lm=LMResult(z, float(r @ r), 1.0, 5, 5, 5, "test", False, r, None),
+        fitted_values=values,
+        start_values=values,
+        seconds=1.0,
+        simulations=10,
+    )
+    return result, truth
+
+
+def test_phase_mean_intervals_count_the_target_phase_and_the_weighted_noise():
+    """A fit of the phases' mean to one trace (1 % noise on a 25 N curve, a ripple of one tooth phase where the
+    phases disagree): over 400 draws of the noise and of the trace's phase, the 95 % intervals cover the truth
+    91-99 % of the time and the standard errors are the fitted values' spread within 25 %. The covariance's
+    noise, from the weighted residuals less the phases' expected misfit, is the added one within 25 %; from the
+    unweighted force errors it was the ripple's (about 8 N for 0.25 N), the intervals 10-30 times too wide."""
+    from author.fit.analysis import analyse
+
+    rng = np.random.default_rng(0)
+    errors, stderrs, noises = [], [], []
+    for _ in range(400):
+        result, truth = _phase_mean_result(0.25 * rng.standard_normal(400), float(rng.uniform()))
+        analysis = analyse(result)
+        assert not analysis.withheld, analysis.warnings
+        errors.append([float(result.fitted_values[k]) for k in ("sync.cone_mu", "linkage.stiffness")] - truth)
+        stderrs.append([float(p.stderr) for p in analysis.params])
+        noises.append(analysis.noise_N)
+    errors, stderrs = np.asarray(errors), np.asarray(stderrs)
+    covered = np.mean(np.abs(errors) <= 1.96 * stderrs, axis=0)
+    assert np.all(covered >= 0.91) and np.all(covered <= 0.99), covered
+    ratio = np.median(stderrs, axis=0) / np.std(errors, axis=0)
+    assert np.all(np.abs(ratio - 1.0) <= 0.25), ratio
+    assert np.median(noises) == pytest.approx(0.25, rel=0.25)
 
 
 def test_report_withholds_intervals_far_above_the_noise():

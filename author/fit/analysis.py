@@ -1,13 +1,16 @@
 """What a fit found: standard errors, correlations, identifiability, features out of reach (`analyse`).
 
-**Standard errors** come from the Gauss-Newton covariance at the optimum, in the parameters' own units:
-with `J` the Jacobian of the residuals with respect to the values (chain rule through the transform) and
-`c_i` each residual's weight (`FitProblem.residual_weights`), the residuals are `r_i = c_i e_i` for force errors
-`e_i` of a common variance `s^2 = sum (r_i / c_i)^2 / (m - n)`, so
-`Cov = s^2 A^-1 (J^T diag(c^2) J) A^-1` with `A = J^T J` (the sandwich form: exact for weighted least
-squares with mixed weights). It assumes independent errors; a measured trace compared against several tooth
-phases reuses its noise once per phase, which makes the errors optimistic by up to the square root of the
-phase count.
+**Standard errors** come from the objective that was optimised, `sum r_i^2`, at its minimum
+(`estimator_covariance`): with `J` the Jacobian of the residuals with respect to the values (chain rule through
+the transform) and `c_i` each residual's weight (`FitProblem.residual_weights`, the phase-spread weights of a
+population fit included), the residuals are `r_i = c_i e_i` for force errors `e_i`, and the fitted values move
+by `P r`, `P = (J^T J)^-1 J^T`. Two sources of `e` are counted: white force noise of one variance `s^2` (the
+sandwich `s^2 P diag(c^2) P^T`, exact for weighted least squares with mixed weights; `s^2` from the weighted
+residuals), and, for a fit of the tooth phases' mean force to one trace, the misfit of the trace's own phase
+against that mean: the trace is one draw of the phase, so its misfit's covariance is that of the simulated
+phases about their mean at the fitted point, `P D^T D P^T / P_count`. It assumes independent noise; a measured
+trace compared against each tooth phase in turn reuses its noise once per phase, which makes the errors
+optimistic by up to the square root of the phase count.
 
 **Identifiability** does not depend on the noise the fit happened to see: a parameter is flagged when, with
 `IDENT_NOISE_N` of force noise (or the estimated noise if larger), its standard error would exceed `IDENT_REL`
@@ -91,6 +94,9 @@ class Analysis:
     unidentified: list[str] = field(default_factory=list)
     out_of_reach: list[str] = field(default_factory=list)
     metrics: list[dict[str, dict[str, float]]] = field(default_factory=list)  # per target: metric -> target/start/fit
+    rms_N: float = math.nan  # the fit's weighted RMS force error (N)
+    floor_N: float | None = None  # the trace targets' own noise (`target_noise_N`, N); None without a trace
+    withheld: dict[str, str] = field(default_factory=dict)  # element label -> why its interval is not shown
 
 
 def _nanmean(v) -> float:
@@ -115,29 +121,94 @@ def target_noise_N(problem) -> float | None:
     return out
 
 
-def covariance(result: FitResult) -> tuple[np.ndarray, float, np.ndarray]:
-    """`(cov_unit (n, n), noise_N, weak (n,) bool)`: the covariance for 1 N of force noise, the estimated noise,
-    and the elements in directions the target does not see. Multiply `cov_unit` by noise^2."""
+def covariance(result: FitResult) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """`(cov_unit (n, n), noise_N, weak (n,) bool, cov_phase (n, n))` at the fit's end (`estimator_covariance` on
+    the final objective's Jacobian in the values' units and its weights, with `phase_draws`): the covariance is
+    `noise_N^2 cov_unit + cov_phase`."""
     tr = result.problem.transform
-    dtheta = tr.dtheta_dz(result.lm.z)
-    jac = result.jacobian / dtheta[None, :]
+    jac = result.jacobian / tr.dtheta_dz(result.lm.z)[None, :]
     c = result.problem.residual_weights()
-    m, n = jac.shape
+    return estimator_covariance(jac, c, result.residuals, phase_draws(result))
+
+
+def estimator_covariance(
+    jac: np.ndarray, c: np.ndarray, r: np.ndarray, draws: np.ndarray | None = None
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """The covariance of the minimiser of `sum r^2`, residuals `r_i = c_i (model_i - y_i)` (m,), Jacobian `jac`
+    (m, n) with respect to the values, weights `c` (m,), when the target `y` is the model at the truth plus
+    white force noise of one variance `s^2` plus, for a phases' mean fitted to one trace, the misfit of the
+    target's own tooth phase against the mean: `draws` (P, m), each phase's `c_i (mean_i - phase_i)` at the
+    fit (their spread is that misfit's, the target's phase being one draw of it; None: no such term).
+
+    With `P = (J^T J)^+ J^T` (scaled columns, directions below `RANK_RCOND` left out), the error of the fitted
+    values is `P (c e)`: `Cov = s^2 P diag(c^2) P^T + P D^T D P^T / P_count`. The noise comes from the
+    weighted residuals, less the misfit they are expected to hold: `s^2 = (r.r - |D|^2 / P_count) / (sum c^2
+    (m - n) / m)`, m counting nonzero weights (a misfit left in windows of low weight would otherwise count as
+    noise on all of them). Returns `(cov_unit, s, weak, cov_phase)`, `cov_unit` the first term for 1 N."""
+    n = jac.shape[1]
+    proj, weak = projection(jac)
+    cov = (proj * (c**2)[None, :]) @ proj.T
+    misfit = 0.0
+    cov_phase = np.zeros((n, n))
+    if draws is not None and draws.shape[0] > 0:
+        pd = proj @ draws.T  # (n, P)
+        cov_phase = pd @ pd.T / draws.shape[0]
+        misfit = float(np.sum(draws**2)) / draws.shape[0]
+    used = np.count_nonzero(c)
+    dof = max(used - n, 1) / max(used, 1)
+    noise = math.sqrt(max(float(r @ r) - misfit, 0.0) / max(float(c @ c) * dof, 1e-300))
+    return cov, noise, weak, cov_phase
+
+
+def projection(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(P (n, m), weak (n,) bool)`: `(J^T J)^+ J^T` of a Jacobian `jac` (m, n) with its columns scaled, the
+    directions below `RANK_RCOND` of the largest singular value left out, and the values in those directions."""
     norms = np.linalg.norm(jac, axis=0)
     scale = np.where(norms > 0, norms, 1.0)
     js = jac / scale
-    u, s, vt = np.linalg.svd(js, full_matrices=False)
-    keep = s > RANK_RCOND * (s[0] if s.size else 1.0)
+    _, sv, vt = np.linalg.svd(js, full_matrices=False)
+    keep = sv > RANK_RCOND * (sv[0] if sv.size else 1.0)
     weak = (norms == 0) | np.any((np.abs(vt[~keep]) > 0.3), axis=0)
-    inv_s = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
-    a_inv_s = (vt.T * inv_s**2) @ vt  # (Js^T Js)^+
-    b = (js * (c**2)[:, None]).T @ js
-    cov_s = a_inv_s @ b @ a_inv_s
-    cov = cov_s / scale[:, None] / scale[None, :]
-    e = result.residuals / np.where(c > 0, c, 1.0)
-    dof = max(int(np.count_nonzero(c)) - n, 1)
-    noise = math.sqrt(float(np.sum(e[c > 0] ** 2)) / dof)
-    return cov, noise, weak
+    inv_s = np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)
+    return ((vt.T * inv_s**2) @ vt) @ js.T / scale[:, None], weak
+
+
+def gauss_newton_step(result: FitResult) -> np.ndarray:
+    """`(n,)`: the Gauss-Newton step from the fit's end in the values' units, `-P r` with the final objective's
+    (smoothed) Jacobian: how far the minimum of the objective's local linear model lies from where the fit
+    stopped (about 0 where the fit ended at a minimum of a smooth loss)."""
+    tr = result.problem.transform
+    proj, _ = projection(result.jacobian / tr.dtheta_dz(result.lm.z)[None, :])
+    return -(proj @ result.residuals)
+
+
+def phase_draws(result: FitResult) -> np.ndarray | None:
+    """`(P, m)`: for a fit of the phases' mean force (every target `phase_mean`), each simulated tooth phase's
+    misfit against the mean at the fitted point in residual units (`c_i (mean_i - phase_i)`, in the order of
+    `FitProblem.residuals`); None for a fit of each phase against the target."""
+    problem = result.problem
+    layouts, datas = problem.layout.targets, problem.data["targets"]
+    if not layouts or not all(tl.phase_mean for tl in layouts):
+        return None
+    from physics.smooth_metrics import force_at_travel
+
+    from .sampling import window_mean
+
+    parts = []
+    for tl, td, (cols, _) in zip(layouts, datas, problem.simulate(result.lm.z), strict=True):
+        force = np.asarray(cols["force"], np.float64)
+        wv = np.asarray(td["time_wv"])
+        t = wv.size
+        means = window_mean(force, tl.stride)[:, :t]
+        parts.append((means.mean(axis=0) - means) * float(td["time_w"]) * wv)
+        if tl.impulse:
+            cum = np.cumsum(force, axis=-1)[:, :: tl.stride][:, : tl.n_steps // tl.stride] * float(td["dt"])
+            parts.append((cum.mean(axis=0) - cum) * float(td["impulse_w"]) * wv)
+        if tl.travel:
+            x = np.asarray(cols["x"], np.float64)
+            at = np.stack([np.asarray(force_at_travel(x[k], force[k], td["grid"])) for k in range(x.shape[0])])
+            parts.append((at.mean(axis=0) - at) * float(td["travel_w"]))
+    return np.concatenate(parts, axis=1)
 
 
 def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
@@ -145,11 +216,13 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     problem = result.problem
     tr = problem.transform
     labels = tr.labels()
-    cov, noise, weak = covariance(result)
-    diag = np.clip(np.diag(cov), 0.0, None)
-    stderr = noise * np.sqrt(diag)
+    cov_unit, noise, weak, cov_phase = covariance(result)
+    diag = np.clip(np.diag(cov_unit), 0.0, None)
+    total = noise**2 * cov_unit + cov_phase
+    total_diag = np.clip(np.diag(total), 0.0, None)
+    stderr = np.sqrt(total_diag)
     stderr = np.where(weak, np.inf, stderr)
-    corr = _correlation(cov, diag)
+    corr = _correlation(total, total_diag)
     theta = tr.flatten(result.fitted_values)
     warnings: list[str] = []
     unidentified: list[str] = []
@@ -171,6 +244,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
             f"standard errors are not shown, as they would not hold"
         )
         stderr = np.full_like(stderr, np.nan)
+    withheld_why = {label: "far above the noise" for label in labels} if withheld else {}
     noise_id = max(noise, IDENT_NOISE_N)
     ref = np.maximum(np.abs(theta), 0.01 * (tr.upper - tr.lower))
     for i, label in enumerate(labels):
@@ -181,6 +255,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
                 f"{stderr[i] / ref[i]:.0%} of its value): not shown"
             )
             stderr[i] = np.nan
+            withheld_why[label] = "meaningless"
         if weak[i]:
             unidentified.append(label)
             warnings.append(f"{label}: the target cannot identify it (the fit does not change in its direction)")
@@ -197,6 +272,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     warnings.extend(_correlation_warnings(labels, corr))
     params = _param_reports(tr, tr.flatten(result.start_values), theta, stderr)
     analysis = Analysis(labels, params, stderr, corr, noise, warnings, unidentified)
+    analysis.rms_N, analysis.floor_N, analysis.withheld = fit_rms, floor, withheld_why
     if fit_sims is not None:
         _reach(result, analysis, fit_sims, start_sims)
     return analysis

@@ -33,6 +33,9 @@ RECOVERY_PARAMS = (
     "sync.blocker_travel",
 )
 EXCLUSIVE = (frozenset({"sync.cone_mu", "gearbox.drag_torque"}),)
+NOISY_CASES = 2  # per profile, the battery's noisy cases: drawn with NOISY_SEED, NOISY_REL force noise
+NOISY_SEED = 1
+NOISY_REL = 0.01
 TOLERANCE = 0.02  # a case is recovered when every free value is within this share of the truth
 DURATION_S = 0.6
 PHASES = 8
@@ -69,7 +72,8 @@ class CaseResult:
     stderr: dict[str, float]
     errors: dict[str, float] = field(default_factory=dict)  # relative error per free value
     recovered: bool = False
-    covered: dict[str, bool] = field(default_factory=dict)  # 95 % interval contains the truth
+    covered: dict[str, bool] = field(default_factory=dict)  # a shown, finite 95 % interval contains the truth
+    withheld: dict[str, str] = field(default_factory=dict)  # free value -> why the report shows no interval
     stop_reason: str = ""
     simulations: int = 0
     seconds: float = 0.0
@@ -77,6 +81,14 @@ class CaseResult:
     warnings: list[str] = field(default_factory=list)
     # `search="multistart"` or "basins": each run's loss on its own objective and errors, the library start's run first
     runs: list[dict] = field(default_factory=list)
+    rms_N: float = math.nan  # the fit's weighted RMS force error (N), as `analysis.analyse` compares it
+    floor_N: float | None = None  # the trace's own noise as the report estimates it (N)
+    noise_N: float = math.nan  # the noise the covariance assumes (N, from the residuals)
+
+
+def noisy_cases(profile: str) -> list[Case]:
+    """The battery's noisy cases of `profile`: `NOISY_CASES` drawn with `NOISY_SEED` and `NOISY_REL` noise."""
+    return draw_cases(profile, NOISY_CASES, seed=NOISY_SEED, noise_rel=NOISY_REL)
 
 
 def _valid_geometry(values: dict[str, float]) -> bool:
@@ -212,24 +224,31 @@ def _case_result(case: Case, result, truth: dict[str, float], seconds: float) ->
     fitted = {n: float(result.fitted_values[n]) for n in case.names}
     stderr = {p.name: float(p.stderr) for p in analysis.params}
     errors = {n: fitted[n] / truth[n] - 1.0 for n in case.names}
-    covered = {n: bool(abs(fitted[n] - truth[n]) <= 1.96 * stderr[n]) for n in case.names}
+    # A withheld interval (NaN: far above the noise, or meaningless) or an unidentified value's infinite one does
+    # not contain the truth as a reported interval: it counts as not covered.
+    covered = {n: bool(math.isfinite(stderr[n]) and abs(fitted[n] - truth[n]) <= 1.96 * stderr[n]) for n in case.names}
+    withheld = {n: analysis.withheld.get(n, "unidentified") for n in case.names if not math.isfinite(stderr[n])}
     return CaseResult(
         case,
         truth,
         fitted,
         stderr,
         errors,
-        all(abs(e) <= TOLERANCE for e in errors.values()),
-        covered,
-        result.lm.stop_reason,
-        result.simulations,
-        seconds,
-        result.lm.loss,
-        list(analysis.warnings),
-        [
+        recovered=all(abs(e) <= TOLERANCE for e in errors.values()),
+        covered=covered,
+        withheld=withheld,
+        stop_reason=result.lm.stop_reason,
+        simulations=result.simulations,
+        seconds=seconds,
+        loss=result.lm.loss,
+        warnings=list(analysis.warnings),
+        runs=[
             {"loss": loss, "errors": {n: float(result.problem.values(z)[n]) / truth[n] - 1.0 for n in case.names}}
             for z, loss in result.lm.run_ends
         ],
+        rms_N=analysis.rms_N,
+        floor_N=analysis.floor_N,
+        noise_N=analysis.noise_N,
     )
 
 
@@ -260,7 +279,78 @@ def diagnose_case(
     for name, p in (("objective", result.problem), ("phase_mean", _unweighted(result.problem)), ("single", single)):
         rs = population_residuals(p, points)
         losses[name] = dict(zip(("start", "truth", "fitted"), np.einsum("ij,ij->i", rs, rs).tolist(), strict=True))
+    if case.noise_rel > 0:
+        losses["intervals"] = interval_diagnosis(case, result, truth, cols)
     return _case_result(case, result, truth, seconds), losses
+
+
+def interval_diagnosis(case: Case, result, truth: dict[str, float], cols: dict[str, np.ndarray]) -> dict:
+    """Where a noisy case's interval errors come from, linearised at the fitted point (`P`, the fitted values'
+    change per residual of `analysis.estimator_covariance`): the final objective's residuals at the truth `r*`
+    split into the added noise's part (the trace's noise, windowed as the target is) and the rest (the phases'
+    mean against the one tooth phase the target was simulated at: the misfit), and per free value the error
+    each part predicts (`-P r`, relative to the truth) beside the fit's own, with the standard errors
+    (relative): `se` as reported (`analysis.covariance`: its noise term `se_noise` and phase term `se_phase`),
+    `se_added` (the noise term at the added noise's own level) and `se_unweighted` (the noise term alone with the
+    noise taken from the unweighted force errors, `sum (r / c)^2 / (m - n)`, as before the phase term)."""
+    from profiles import resolve_profile
+
+    from .analysis import covariance, gauss_newton_step, phase_draws
+    from .population import population_residuals
+    from .sampling import window_mean
+
+    problem = result.problem
+    tr = problem.transform
+    setup, tl = problem.setups[0], problem.layout.targets[0]
+    clean, _ = case_trace(Case(case.profile, case.index, case.maneuver, case.factors, 0.0, case.seed))
+    t_model = setup.sim.dt * np.arange(setup.n_steps)
+    added = window_mean(np.interp(t_model, cols["time_s"], cols["knob_force_N"] - clean["knob_force_N"]), tl.stride)
+    c = problem.residual_weights()
+    t = int(np.asarray(problem.data["targets"][0]["time_wv"]).size)
+    r_noise = np.zeros_like(c)
+    r_noise[:t] = -c[:t] * added[:t]
+    z_truth = tr.to_z(resolve_profile(case.profile).with_values(truth).all_values())
+    r_truth = population_residuals(problem, z_truth[None, :])[0]
+    r_misfit = r_truth - r_noise
+    jac = result.jacobian / tr.dtheta_dz(result.lm.z)[None, :]
+    proj = np.linalg.pinv(jac)
+    theta = tr.flatten(result.fitted_values)
+    labels = tr.labels()
+    cov, noise, _, cov_phase = covariance(result)
+    sigma = float(np.std(added[:t]))
+    used = c > 0
+    unweighted = math.sqrt(
+        float(np.sum((result.residuals[used] / c[used]) ** 2)) / max(int(used.sum()) - theta.size, 1)
+    )
+    draws = phase_draws(result)
+    step = gauss_newton_step(result)
+    out = {
+        "added_noise_N": sigma,
+        "residual_noise_N": noise,
+        "unweighted_noise_N": unweighted,
+        "misfit_rms_N": float(np.sqrt(np.sum(r_misfit**2) / np.sum(c**2))),
+        "phase_misfit_expected": float(np.sum(draws**2) / draws.shape[0]) if draws is not None else 0.0,
+        "loss_truth": float(r_truth @ r_truth),
+        "loss_truth_noise": float(r_noise @ r_noise),
+        "loss_truth_misfit": float(r_misfit @ r_misfit),
+        "params": {},
+    }
+    for n in case.names:
+        i, true = labels.index(n), truth[n]
+        unit = math.sqrt(max(float(cov[i, i]), 0.0))
+        out["params"][n] = {
+            "error": float(theta[i] / true - 1.0),
+            "predicted": float(-(proj[i] @ r_truth) / true),
+            "from_noise": float(-(proj[i] @ r_noise) / true),
+            "from_misfit": float(-(proj[i] @ r_misfit) / true),
+            "se": float(math.sqrt(noise**2 * unit**2 + max(float(cov_phase[i, i]), 0.0)) / true),
+            "se_noise": float(noise * unit / true),
+            "se_phase": float(math.sqrt(max(float(cov_phase[i, i]), 0.0)) / true),
+            "se_added": float(sigma * unit / true),
+            "gn_step": float(step[i] / true),
+            "se_unweighted": float(unweighted * unit / true),
+        }
+    return out
 
 
 def _unweighted(problem):

@@ -5,7 +5,10 @@ per-parameter error, the stop reason, simulations, seconds, and the loss at the 
 point on the fit's own objective (the phases' mean force, spread-weighted), the same unweighted, and the single
 tooth phase the target was simulated at (`recovery.diagnose_case`). A case whose loss at the truth is above its
 fitted loss on the fit's objective fails by the objective (its minimum is not the truth); one whose fitted loss
-is above the truth's fails by the search. `--out FILE` appends the lines to FILE as well.
+is above the truth's fails by the search. `--noisy`: the battery's noisy cases instead (`recovery.noisy_cases`,
+1 % force noise), each line with the reported standard errors, which free values' intervals cover the truth or
+are withheld (and why), the residual RMS against the trace's estimated noise and the noise added, and where the
+interval errors come from (`recovery.interval_diagnosis`). `--out FILE` appends the lines to FILE as well.
 """
 
 from __future__ import annotations
@@ -31,16 +34,22 @@ def main(argv: list[str] | None = None) -> int:
         help="the global stage",
     )
     ap.add_argument("--seed", type=int, default=0, help="the global stage's own seed (basins: the screen's)")
+    ap.add_argument("--noisy", action="store_true", help="the battery's noisy cases (1 % force noise)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
-    from author.fit.recovery import diagnose_case, draw_cases
+    from author.fit.recovery import NOISY_SEED, diagnose_case, draw_cases, noisy_cases
+
+    def drawn(profile: str, count: int):
+        if args.noisy:
+            return noisy_cases(profile)[:count]
+        return draw_cases(profile, count)
 
     if args.only:  # the named cases, in the order named
         labels = [(p, int(i)) for p, i in (label.split("#") for label in args.only.split(","))]
-        cases = [draw_cases(p, i + 1)[i] for p, i in labels]
+        cases = [drawn(p, i + 1)[i] for p, i in labels]
     else:
-        cases = [c for p in args.profiles.split(",") for c in draw_cases(p, args.cases)[args.first :]]
+        cases = [c for p in args.profiles.split(",") for c in drawn(p, args.cases)[args.first :]]
     for case in cases:
         r, losses = diagnose_case(
             case, search=True if args.search == "populations" else args.search, search_seed=args.seed
@@ -57,6 +66,16 @@ def main(argv: list[str] | None = None) -> int:
             "search": args.search,
             "seed": args.seed,
             "runs": r.runs,
+            "noisy": args.noisy,
+            "case_seed": NOISY_SEED if args.noisy else 0,
+            "stderr": r.stderr,
+            "covered": r.covered,
+            "withheld": r.withheld,
+            "rms_N": r.rms_N,
+            "floor_N": r.floor_N,
+            "noise_N": r.noise_N,
+            "loss": r.loss,
+            "warnings": r.warnings,
             "load": os.getloadavg()[0],
         }
         line = json.dumps(row)
