@@ -634,11 +634,13 @@ def _synthetic_trace_result(residual_scale: float):
     )
 
 
-def _phase_mean_result(noise, phase: float):
+def _phase_mean_result(noise, phase: float, offset_N: float = 0.0, ripple_N: float = 20.0):
     """A population fit's result on a linear model (synthetic, the fit exact): the tooth phases' mean force
     (8 phases) against one trace, which is the model at the truth plus white `noise` (400 windows) plus its own
-    phase's misfit, a 20 N ripple in the windows 100-179 whose phase spread weights them down
-    (`population.spread_weighted`'s weights for a reference of 1 N), as the battery's chaotic profiles do."""
+    phase's misfit, a `ripple_N` ripple in the windows 100-179 whose phase spread weights them down
+    (`population.spread_weighted`'s weights for a reference of 1 N), as the battery's chaotic profiles do;
+    `offset_N`: the amplitude of a smooth wave in the other windows that the model cannot follow (a fit that
+    ended away from the optimum)."""
     from types import SimpleNamespace
 
     from author.fit.optimizer import LMResult
@@ -647,13 +649,14 @@ def _phase_mean_result(noise, phase: float):
     tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "linkage.stiffness"]))
     truth = np.array([0.1, 4e5])
     t = np.linspace(0.0, 1.0, 400)
-    spread = np.where((np.arange(t.size) >= 100) & (np.arange(t.size) < 180), 20.0, 0.0)
+    spread = np.where((np.arange(t.size) >= 100) & (np.arange(t.size) < 180), ripple_N, 0.0)
     ripple = lambda ph: spread * np.sin(2.0 * np.pi * (6.0 * t + ph))  # noqa: E731
     jac_theta = np.column_stack([np.sin(5.0 * t) * 100.0, np.cos(7.0 * t) * 1e-5])
     time_w, wv = 1.0 / math.sqrt(t.size), 1.0 / np.sqrt(1.0 + (spread / (math.sqrt(2.0) * 1.0)) ** 2)
     c = time_w * wv
     base = 50.0 * np.sin(3.0 * t)
-    target = base + ripple(phase) + noise
+    wave = np.where(spread > 0, 0.0, offset_N * np.sin(2.0 * np.pi * 13.0 * t))  # outside the ripple
+    target = base + ripple(phase) + noise + wave
     theta = truth + np.linalg.lstsq(c[:, None] * jac_theta, c * (target - base), rcond=None)[0]
     mean = base + jac_theta @ (theta - truth)
     phases = np.arange(8) / 8.0
@@ -707,6 +710,22 @@ def test_phase_mean_intervals_count_the_target_phase_and_the_weighted_noise():
     ratio = np.median(stderrs, axis=0) / np.std(errors, axis=0)
     assert np.all(np.abs(ratio - 1.0) <= 0.25), ratio
     assert np.median(noises) == pytest.approx(0.25, rel=0.25)
+
+
+def test_phase_mean_fit_at_twice_the_noise_withholds_its_intervals():
+    """A phase-mean fit whose residuals are 0.6 N RMS on a trace whose own noise is 0.25 N (2.4 times: the
+    battery's fwd-midsize#0~ local minimum ended at 2.3 times, its fits at the optimum at 0.7-1.0 times; under
+    the 3 times before): the report says it ended far above the noise and shows no interval."""
+    from author.fit.analysis import analyse
+
+    rng = np.random.default_rng(1)
+    result, _ = _phase_mean_result(0.25 * rng.standard_normal(400), 0.3, offset_N=0.86, ripple_N=0.0)
+    analysis = analyse(result)
+    assert analysis.floor_N == pytest.approx(0.25, rel=0.2)
+    assert analysis.noise_N > 2.0 * analysis.floor_N
+    assert any("far above the target's noise" in w for w in analysis.warnings)
+    assert all(math.isnan(p.stderr) for p in analysis.params)
+    assert set(analysis.withheld) == {"sync.cone_mu", "linkage.stiffness"}
 
 
 def test_report_withholds_intervals_far_above_the_noise():

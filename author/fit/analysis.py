@@ -44,7 +44,8 @@ CORRELATION_WARN = 0.95
 CHAOTIC_DERIVATIVE = 1.0e8  # |d residual / d z| beyond this: the trajectory's derivatives explode
 RANK_RCOND = 1.0e-9
 REACH_REL = 0.1
-REACH_NOISE = 3.0  # a fit whose weighted RMS force error exceeds this many times the trace's noise is no optimum
+REACH_NOISE = 2.0  # a fit whose residual noise (beyond the phases' expected misfit) exceeds this many times the
+# trace's own noise is no optimum
 MIN_NOISE_N = 0.05  # N: the noise floor below which a noiseless trace counts as this noisy
 MEANINGLESS_REL = 1.0  # a standard error above this share of its value is not an interval
 REACH_PHASE_N = 2.0
@@ -236,12 +237,13 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     floor = target_noise_N(result.problem)
     c = result.problem.residual_weights()
     fit_rms = math.sqrt(float(result.residuals @ result.residuals) / max(float(c @ c), 1e-300))
-    withheld = floor is not None and fit_rms > REACH_NOISE * max(floor, MIN_NOISE_N)
+    withheld = floor is not None and noise > REACH_NOISE * max(floor, MIN_NOISE_N)
     if withheld:
         warnings.append(
-            f"the fit ended far above the target's noise (weighted RMS force error {fit_rms:.3g} N, the trace's "
-            f"own noise about {floor:.2g} N): a local minimum, or the model cannot reach the target; the "
-            f"standard errors are not shown, as they would not hold"
+            f"the fit ended far above the target's noise (residual noise {noise:.3g} N beyond the tooth phases' "
+            f"expected misfit, weighted RMS force error {fit_rms:.3g} N, the trace's own noise about "
+            f"{floor:.2g} N): a local minimum, or the model cannot reach the target; the standard errors are not "
+            f"shown, as they would not hold"
         )
         stderr = np.full_like(stderr, np.nan)
     withheld_why = {label: "far above the noise" for label in labels} if withheld else {}
