@@ -201,7 +201,9 @@ def test_report_flags_correlated_and_unidentifiable_parameters():
     dtheta = tr.dtheta_dz(z)
     # d r / d theta: mu and R enter as mu * R (columns proportional), the wheel inertia not at all.
     jac_theta = np.column_stack([base * 0.035, base * 0.1 * (1 + 1e-4 * rng.standard_normal(200)), np.zeros(200)])
-    problem = SimpleNamespace(transform=tr, residual_weights=lambda: np.full(200, 0.1), setups=[])
+    problem = SimpleNamespace(
+        transform=tr, residual_weights=lambda: np.full(200, 0.1), setups=[], layout=SimpleNamespace(targets=[])
+    )
     r = 0.01 * rng.standard_normal(200)
     result = SimpleNamespace(
         problem=problem,

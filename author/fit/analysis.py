@@ -188,9 +188,10 @@ def phase_draws(result: FitResult) -> np.ndarray | None:
     misfit against the mean at the fitted point in residual units (`c_i (mean_i - phase_i)`, in the order of
     `FitProblem.residuals`); None for a fit of each phase against the target."""
     problem = result.problem
-    layouts, datas = problem.layout.targets, problem.data["targets"]
+    layouts = problem.layout.targets
     if not layouts or not all(tl.phase_mean for tl in layouts):
         return None
+    datas = problem.data["targets"]
     from physics.smooth_metrics import force_at_travel
 
     from .sampling import window_mean
