@@ -719,6 +719,7 @@ def test_phase_mean_fit_at_twice_the_noise_withholds_its_intervals():
     battery's fwd-midsize#0~ local minimum ended at 2.3 times, its fits at the optimum at 0.7-1.0 times; under
     the 3 times before): the report says it ended far above the noise and shows no interval."""
     from author.fit.analysis import analyse
+    from author.fit.report import summary
 
     rng = np.random.default_rng(1)
     result, _ = _phase_mean_result(0.25 * rng.standard_normal(400), 0.3, offset_N=0.86, ripple_N=0.0)
@@ -728,6 +729,9 @@ def test_phase_mean_fit_at_twice_the_noise_withholds_its_intervals():
     assert any("far above the target's noise" in w for w in analysis.warnings)
     assert all(math.isnan(p.stderr) for p in analysis.params)
     assert set(analysis.withheld) == {"sync.cone_mu", "linkage.stiffness"}
+    out = json.loads(json.dumps(summary(result, analysis), allow_nan=False))
+    assert out["withheld"] == {"sync.cone_mu": "far above the noise", "linkage.stiffness": "far above the noise"}
+    assert out["noise_floor_N"] == pytest.approx(analysis.floor_N)
 
 
 def test_report_withholds_intervals_far_above_the_noise():

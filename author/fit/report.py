@@ -50,6 +50,8 @@ def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
             "jacobian_evaluations": lm.jacobian_evaluations,
             "secant_updates": lm.secant_updates,
             "noise_N": analysis.noise_N,
+            "noise_floor_N": analysis.floor_N,
+            "withheld": analysis.withheld or None,
             "warnings": analysis.warnings,
             "unidentified": analysis.unidentified,
             "out_of_reach": analysis.out_of_reach,
@@ -76,7 +78,8 @@ def format_text(result: FitResult, analysis: Analysis) -> str:
         f"{math.sqrt(lm.loss):.4g} N)",
         f"  {lm.iterations} iterations, {result.simulations} simulated shifts, {result.seconds:.1f} s; stopped: "
         f"{lm.stop_reason}",
-        f"  estimated force noise {analysis.noise_N:.3g} N",
+        f"  estimated force noise {analysis.noise_N:.3g} N"
+        + ("" if analysis.floor_N is None else f" (the trace's own: {analysis.floor_N:.3g} N)"),
         "",
         f"  {'parameter':<34} {'start':>12} {'fitted':>12} {'stderr':>10} {'lower':>10} {'upper':>10}  unit",
     ]
