@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         help="the global stage",
     )
     ap.add_argument("--seed", type=int, default=0, help="the global stage's own seed (basins: the screen's)")
-    ap.add_argument("--noisy", action="store_true", help="the battery's noisy cases (1 % force noise)")
+    ap.add_argument("--noisy", action="store_true", help="the battery's noisy cases (1 %% force noise)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
