@@ -944,7 +944,8 @@ def test_cli_fits_a_trace_on_a_library_profile_with_the_population_method(tmp_pa
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert data["final_loss"] < data["initial_loss"]
-    assert 1 <= data["iterations"] <= 3 * 4  # two stages and at most two polish runs of 3 steps
+    # two stages, the coarse-to-fine runs (two coarse, one fine) and at most two polish runs, each of 3 steps
+    assert 1 <= data["iterations"] <= 3 * 7
     assert data["simulations"] > 0
     load_profile(out)
     for name, p in data["params"].items():

@@ -441,12 +441,22 @@ def _residuals_and_jacobian(p: FitProblem, at: np.ndarray, method: str) -> tuple
 def _polish(
     problem: FitProblem, lm: LMResult, done: list[LMResult], max_iterations: int, options: dict
 ) -> tuple[LMResult, int]:
-    """After a population fit: populations around its end look for a lower loss the smoothed steps missed, and
-    the LM runs again from a better point, up to `POLISH_ROUNDS` times. Each run that a later one follows goes
-    to `done`. Returns the last run and the parameter sets the populations simulated."""
-    from .population import POLISH_ROUNDS, POLISH_SEARCH, global_search, population_lm
+    """After a population fit: the LM from its end with coarser difference steps, then the fine ones again
+    (`population.coarse_to_fine`: the way down the 1 % differences lose in the chaos), then populations around
+    the end look for a lower loss the smoothed steps missed, and the LM runs again from a better point, up to
+    `POLISH_ROUNDS` times. Each run that a later one follows goes to `done`. Returns the last run and the
+    parameter sets simulated outside the runs kept in `done` and the last run."""
+    from .population import POLISH_ROUNDS, POLISH_SEARCH, coarse_to_fine, global_search, population_lm
 
     search_sets = 0
+    runs = coarse_to_fine(problem, lm.z, max_iterations=max_iterations, **options)
+    if runs[-1].loss < lm.loss:
+        done.extend([lm, *runs[:-1]])
+        lm = runs[-1]
+    else:
+        search_sets += sum(r.parameter_sets for r in runs)
+    if lm.interrupted:
+        return lm, search_sets
     for round_ in range(POLISH_ROUNDS):
         z_s, sets = global_search(problem, lm.z, rounds=POLISH_SEARCH, seed=1 + round_)
         search_sets += sets

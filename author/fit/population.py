@@ -168,21 +168,24 @@ def feasible(problem: FitProblem, zs: np.ndarray) -> np.ndarray:
     return np.array([not sync_geometry_problems({**base, **problem.transform.values(z)}) for z in zs])
 
 
-def difference_steps(problem: FitProblem, z: np.ndarray) -> np.ndarray:
-    """Central-difference step (n,) in z: `REL_STEP` of each value (of 1 % of its range where the value is
+def difference_steps(problem: FitProblem, z: np.ndarray, rel_step: float = REL_STEP) -> np.ndarray:
+    """Central-difference step (n,) in z: `rel_step` of each value (of 1 % of its range where the value is
     near 0), mapped through the transform; at most 0.5 in z."""
     tr = problem.transform
     theta = tr.theta(z)
     span = tr.upper - tr.lower
-    h_theta = REL_STEP * np.maximum(np.abs(theta), 0.01 * span)
+    h_theta = rel_step * np.maximum(np.abs(theta), 0.01 * span)
     with np.errstate(divide="ignore"):  # a value at its bound (the logistic's slope 0 in float) takes the largest
         return np.minimum(h_theta / tr.dtheta_dz(z), 0.5)
 
 
-def smoothed_jacobian(problem: FitProblem, z: np.ndarray, r_center: np.ndarray | None = None):
-    """`(r (m,), J (m, n))`: residuals at z and their central differences over `difference_steps`."""
+def smoothed_jacobian(
+    problem: FitProblem, z: np.ndarray, r_center: np.ndarray | None = None, rel_step: float = REL_STEP
+):
+    """`(r (m,), J (m, n))`: residuals at z and their central differences over `difference_steps` (`rel_step`
+    of each value)."""
     n = z.size
-    h = difference_steps(problem, z)
+    h = difference_steps(problem, z, rel_step)
     pts = [z] if r_center is None else []
     for i in range(n):
         for s in (1.0, -1.0):
@@ -229,13 +232,16 @@ def population_lm(
     damping: float = 1.0e-2,
     ftol: float = 1.0e-4,
     on_iteration: Callable[[int, float, float], None] | None = None,
+    rel_step: float = REL_STEP,
 ) -> LMResult:
     """Levenberg-Marquardt with smoothed Jacobians (`smoothed_jacobian`) and a population of candidate steps.
 
     Each iteration (counted in `iterations`, at most `max_iterations`) computes the Jacobian at the current
-    point and tries the steps of every damping of `STEP_DAMPINGS` times the current one at once; the best
-    candidate that lowers the loss is taken and its damping kept. `ftol`: stop when a taken step lowers the loss
-    by less than this share of it. `max_step`: box trust region in z. Ctrl-C returns the best point so far.
+    point (central differences over `rel_step` of each value) and tries the steps of every damping of
+    `STEP_DAMPINGS` times the current one at once; the best candidate that lowers the loss is taken and its
+    damping kept. `ftol`: stop when a taken step lowers the loss by less than this share of it. `max_step`: box
+    trust region in z. The Jacobian returned (the report's covariance) is always over `REL_STEP`. Ctrl-C
+    returns the best point so far.
     """
     z = np.asarray(z0, np.float64).copy()
     r = population_residuals(problem, z[None, :])[0]
@@ -252,7 +258,7 @@ def population_lm(
             if loss == 0.0:
                 reason = "zero loss"
                 break
-            _, jac = smoothed_jacobian(problem, z, r)
+            _, jac = smoothed_jacobian(problem, z, r, rel_step)
             n_jac += 1
             sets += 2 * z.size
             it += 1
@@ -290,6 +296,36 @@ def population_lm(
         interrupted = True
         reason = "interrupted"
     return LMResult(z, loss, initial, it, n_res, n_jac, reason, interrupted, r, jac, history, parameter_sets=sets)
+
+
+# After the LM at REL_STEP stops, the LM again with central differences over these shares of each value, each
+# from the last one's end, then at REL_STEP from there (`coarse_to_fine`). Measured on the basin stage's failing
+# battery cases (docs/performance.md): on the way from such an end to the truth the loss falls by 0.3-20 N^2 over
+# 15-35 difference steps of 1 % in the backlash or the cone friction, while the chaos the 8 phases' mean keeps
+# moves it by as much within one step, so a 1 % difference sees the roughness and a 4-16 % one the way down.
+COARSE_STEPS = (0.16, 0.04)
+
+
+def coarse_to_fine(
+    problem: FitProblem, z0: np.ndarray, *, steps: tuple[float, ...] = COARSE_STEPS, **options
+) -> list[LMResult]:
+    """`population_lm` from z0 with difference steps of each share of `steps` in turn, each run from the last
+    one's end, then with `REL_STEP` from there where any of them lowered the loss: the runs, in order (the
+    last the one at `REL_STEP` when it ran). Every run takes only steps that lower the user's loss, so the
+    last run's end is never above z0's; `options` go to each `population_lm`."""
+    runs: list[LMResult] = []
+    z = np.asarray(z0, np.float64)
+    moved = False
+    for rel_step in steps:
+        lm = population_lm(problem, z, rel_step=rel_step, **options)
+        runs.append(lm)
+        moved |= not np.array_equal(lm.z, z)
+        z = lm.z
+        if lm.interrupted:
+            return runs
+    if moved:
+        runs.append(population_lm(problem, z, **options))
+    return runs
 
 
 SPREAD_WIDEN_S = 0.01  # a window's phase spread is the largest within this time of it (features move in a fit)

@@ -241,11 +241,14 @@ def diagnose_case(
     max_iterations: int = 20,
     search: bool | str = True,
     search_seed: int = 0,
+    segment_points: int = 0,
 ):
     """Why a case is or is not recovered: `(CaseResult, losses)`, `losses` the loss (N^2) at the start, at the
     truth and at the fitted point on three objectives: `objective` (the one the fit ended on: the phases' mean
     force, its windows weighted by the phase spread), `phase_mean` (the same unweighted) and `single` (the
-    force of the profile's own tooth phase, as the target was simulated, against the trace)."""
+    force of the profile's own tooth phase, as the target was simulated, against the trace). With
+    `segment_points` K > 1, `losses["segment"]` is the objective's loss (K,) on the straight segment in z from
+    the fitted point (first) to the truth (last), one population: smooth, rough or a barrier on the way down."""
     from profiles import resolve_profile
 
     from .population import population_residuals
@@ -260,6 +263,14 @@ def diagnose_case(
     for name, p in (("objective", result.problem), ("phase_mean", _unweighted(result.problem)), ("single", single)):
         rs = population_residuals(p, points)
         losses[name] = dict(zip(("start", "truth", "fitted"), np.einsum("ij,ij->i", rs, rs).tolist(), strict=True))
+    if segment_points > 1:
+        t = np.linspace(0.0, 1.0, segment_points)[:, None]
+        rs = population_residuals(result.problem, result.lm.z[None, :] + t * (z_truth - result.lm.z)[None, :])
+        losses["segment"] = np.einsum("ij,ij->i", rs, rs).tolist()
+        from .population import difference_steps
+
+        h = difference_steps(result.problem, result.lm.z)
+        losses["truth_in_steps"] = ((z_truth - result.lm.z) / h).tolist()  # per free value, in difference steps
     return _case_result(case, result, truth, seconds), losses
 
 

@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
         help="the global stage",
     )
     ap.add_argument("--seed", type=int, default=0, help="the global stage's own seed (basins: the screen's)")
+    ap.add_argument(
+        "--segment", type=int, default=0, help="points of the objective's profile from the fitted point to the truth"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -43,7 +46,10 @@ def main(argv: list[str] | None = None) -> int:
         cases = [c for p in args.profiles.split(",") for c in draw_cases(p, args.cases)[args.first :]]
     for case in cases:
         r, losses = diagnose_case(
-            case, search=True if args.search == "populations" else args.search, search_seed=args.seed
+            case,
+            search=True if args.search == "populations" else args.search,
+            search_seed=args.seed,
+            segment_points=args.segment,
         )
         row = {
             "case": case.label,
