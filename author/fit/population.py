@@ -299,10 +299,10 @@ def population_lm(
 
 
 # After the LM at REL_STEP stops, the LM again with central differences over these shares of each value, each
-# from the last one's end, then at REL_STEP from there (`coarse_to_fine`). Measured on the basin stage's failing
-# battery cases (docs/performance.md): on the way from such an end to the truth the loss falls by 0.3-20 N^2 over
-# 15-35 difference steps of 1 % in the backlash or the cone friction, while the chaos the 8 phases' mean keeps
-# moves it by as much within one step, so a 1 % difference sees the roughness and a 4-16 % one the way down.
+# from the last one's end, then at REL_STEP from there (`coarse_to_fine`): where the way down to a lower point is
+# long and the chaos the phases' mean keeps moves the loss within one 1 % difference as much as the slope does,
+# a 1 % difference measures the roughness and a 4-16 % one the way down (docs/performance.md, "The local stage's
+# last percent").
 COARSE_STEPS = (0.16, 0.04)
 
 
