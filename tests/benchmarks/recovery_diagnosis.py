@@ -35,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--seed", type=int, default=0, help="the global stage's own seed (basins: the screen's)")
     ap.add_argument("--noisy", action="store_true", help="the battery's noisy cases (1 %% force noise)")
+    ap.add_argument(
+        "--segment", type=int, default=0, help="points of the objective's profile from the fitted point to the truth"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -52,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
         cases = [c for p in args.profiles.split(",") for c in drawn(p, args.cases)[args.first :]]
     for case in cases:
         r, losses = diagnose_case(
-            case, search=True if args.search == "populations" else args.search, search_seed=args.seed
+            case,
+            search=True if args.search == "populations" else args.search,
+            search_seed=args.seed,
+            segment_points=args.segment,
         )
         row = {
             "case": case.label,
