@@ -838,7 +838,7 @@ def test_a_fit_never_ends_worse_on_its_final_objective_than_its_start():
         return case_problem(c, case_trace(c)[0], start, phase_grid(PHASES), True)
 
     away, final = problem(case), problem(unchanged)
-    result = run_fit(final, stages=[away], max_iterations=1, progress=False, method="population", search=False)
+    result = run_fit(final, stages=[away], max_iterations=1, progress=False, method="population", search="none")
     r0 = population_residuals(result.problem, result.z0[None, :])[0]
     assert result.lm.initial_loss == pytest.approx(float(r0 @ r0), rel=1e-9)  # the final objective at the start
     assert result.lm.loss <= result.lm.initial_loss
@@ -876,26 +876,38 @@ def test_multistart_fit_keeps_the_run_of_lowest_loss():
     assert result.simulations > MULTISTART_RUNS * problem.shifts_per_evaluation
 
 
-@pytest.mark.slow
-def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end():
-    """`run_fit(search="basins")` on a fwd-midsize battery case (the battery's compiled simulation, one step a
-    stage): the library start's run first and whole (its end is the fit without a global stage to the last
-    digit), then runs from distinct screened basins; the fit returns the end of lowest loss on its own final
-    objective, abandoned runs (infinite loss) never, and counts the screen's simulations."""
+BASIN_KW = dict(max_iterations=1, progress=False, method="population")
+
+
+@pytest.fixture(scope="session")
+def basin_case():
+    """`(problem, single)`: a fwd-midsize battery case's problem (the battery's compiled simulation) and its fit by
+    one run from the start (`search="single"`, one step a stage)."""
     from author.fit import run_fit
-    from author.fit.basins import BASIN_RUNS, SCREEN_PER_DIM
-    from author.fit.population import population_residuals
     from author.fit.recovery import DURATION_S, PHASES, case_problem, case_trace, draw_cases
     from physics.phases import phase_grid
 
     case = draw_cases("fwd-midsize", 6)[5]
     cols, _ = case_trace(case, DURATION_S)
     problem = case_problem(case, cols, resolve_profile(case.profile), phase_grid(PHASES), True)
-    kw = dict(stages=[problem], max_iterations=1, progress=False, method="population")
-    single = run_fit(problem, **kw)
-    result = run_fit(problem, search="basins", **kw)
+    return problem, run_fit(problem, search="single", **BASIN_KW, stages=[problem])
+
+
+@pytest.mark.slow
+def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end(basin_case):
+    """The population fit's default global stage, the basins (`run_fit` without `search`), on a fwd-midsize
+    battery case (one step a stage): the library start's run first and whole (its end is the single fit's to the
+    last digit), then runs from distinct screened basins; the fit returns the end of lowest loss on its own final
+    objective, abandoned runs (infinite loss) never, and counts the screen's simulations."""
+    from author.fit import run_fit
+    from author.fit.basins import BASIN_RUNS, SCREEN_PER_DIM
+    from author.fit.population import population_residuals
+
+    problem, single = basin_case
+    result = run_fit(problem, stages=[problem], **BASIN_KW)
+    assert result.search == "basins" and single.search == "single" and single.runs == 1
     ends = result.lm.run_ends
-    assert 2 <= len(ends) <= 1 + BASIN_RUNS
+    assert 2 <= len(ends) == result.runs <= 1 + BASIN_RUNS
     assert np.array_equal(ends[0][0], single.lm.z) and ends[0][1] == single.lm.loss
     finite = [loss for _, loss in ends if math.isfinite(loss)]
     assert result.lm.loss == min(finite) <= single.lm.loss
@@ -903,14 +915,79 @@ def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end():
     assert np.array_equal(result.lm.z, ends[k][0])
     r = population_residuals(result.problem, result.lm.z[None, :])[0]
     assert float(r @ r) == pytest.approx(result.lm.loss, rel=1e-6)  # on the objective the fit reports
-    screen = SCREEN_PER_DIM * len(case.names) * problem.shifts_per_evaluation
+    screen = SCREEN_PER_DIM * len(problem.transform.free) * problem.shifts_per_evaluation
     assert result.simulations > single.simulations + screen
 
 
 @pytest.mark.slow
+def test_ctrl_c_in_the_basin_stage_keeps_the_lowest_end_of_the_runs_so_far(basin_case, monkeypatch):
+    """Ctrl-C in the basin stage (one step a stage): in the second run's optimiser, the fit ends interrupted at
+    the lower of the first run's end and the second's best point; before the second run has a point (in its
+    search), at the first run's end; in the screen, before any run, at the start. Before, a Ctrl-C outside an
+    optimiser ended the fit without a result."""
+    from author.fit import basins, fitting, run_fit
+
+    problem, single = basin_case
+    first_run = single.lm.iterations
+
+    def stop_in_run_2(it: int, loss: float, damping: float) -> None:
+        if it > first_run:  # iterations are numbered on across the runs
+            raise KeyboardInterrupt
+
+    result = run_fit(problem, stages=[problem], on_iteration=stop_in_run_2, **BASIN_KW)
+    assert result.lm.interrupted and result.lm.stop_reason == "interrupted" and result.runs == 2
+    ends = result.lm.run_ends
+    assert np.array_equal(ends[0][0], single.lm.z)
+    assert result.lm.loss == min(loss for _, loss in ends) <= single.lm.loss
+
+    calls = []
+    real = fitting._fit_from
+
+    def stop_before_run_2(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fitting, "_fit_from", stop_before_run_2)
+    result = run_fit(problem, stages=[problem], **BASIN_KW)
+    assert result.lm.interrupted and result.runs == 1
+    assert np.array_equal(result.lm.z, single.lm.z) and result.lm.loss == single.lm.loss
+
+    def stop_in_screen(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(basins, "screen_search", stop_in_screen)
+    result = run_fit(problem, stages=[problem], **BASIN_KW)
+    assert result.lm.interrupted and result.lm.iterations == 0
+    assert np.array_equal(result.lm.z, result.z0) and math.isfinite(result.lm.loss)
+
+
+def test_the_basins_are_the_default_search_of_physical_trace_fits_only():
+    """`defaults`: a physical start fitted to traces takes the population fit with the basin stage; a profile
+    target or a behavioural start the exact fit, one run, where a global stage is refused naming it; the CLI's
+    `--search` offers the stages a user chooses from."""
+    from types import SimpleNamespace
+
+    from author.commands import fit as fit_command
+    from author.fit.defaults import SEARCHES, default_method, default_search, resolve_search
+    from physics.errors import UsageError
+
+    trace, profile = SimpleNamespace(is_profile=False), SimpleNamespace(is_profile=True)
+    assert default_method("physical", [trace]) == "population"
+    assert default_method("physical", [trace, profile]) == "exact"
+    assert default_method("behavioural", [trace]) == "exact"
+    assert default_search("population") == "basins" and resolve_search("population", None) == "basins"
+    assert resolve_search("exact", None) == "single" and resolve_search("population", "single") == "single"
+    with pytest.raises(UsageError, match="--search basins applies to --method population only"):
+        resolve_search("exact", "basins")
+    assert fit_command.SEARCHES == SEARCHES
+
+
+@pytest.mark.slow
 def test_cli_multistart_reports_every_run_and_keeps_the_lowest(tmp_path, capsys):
-    """`shiftfeel fit run.csv --start fwd-midsize --multistart`: the runs' final losses in the JSON and the text,
-    the lowest of them the fit's."""
+    """`shiftfeel fit run.csv --start fwd-midsize --search multistart`: the search and the runs' final losses in
+    the JSON, the lowest of them the fit's."""
     from author.fit.population import MULTISTART_RUNS
     from author.fit.recovery import case_trace, draw_cases
 
@@ -918,12 +995,14 @@ def test_cli_multistart_reports_every_run_and_keeps_the_lowest(tmp_path, capsys)
     cols, _ = case_trace(case)
     rows = "\n".join(f"{t:.6f},{x:.9g},{f:.9g}" for t, x, f in zip(*cols.values(), strict=True))
     (tmp_path / "run.csv").write_text("time_s,x_m,load_x_N\n" + rows + "\n")
-    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names), "--multistart"]
+    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names)]
+    argv += ["--search", "multistart"]
     argv += ["--max-iterations", "1", "--no-progress", "--out", str(tmp_path / "fitted.json")]
     assert _cli([*argv, "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
-    losses = data["multistart_losses"]
-    assert len(losses) == MULTISTART_RUNS and data["final_loss"] == min(losses)
+    losses = data["run_losses"]
+    assert data["search"] == "multistart" and data["runs"] == MULTISTART_RUNS == len(losses)
+    assert data["final_loss"] == min(losses)
 
 
 @pytest.mark.slow

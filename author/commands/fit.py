@@ -13,9 +13,10 @@ import json
 import sys
 from pathlib import Path
 
-from physics import REGISTRY
 from physics.errors import UsageError, UserError
 
+# `author.fit.defaults.SEARCHES`, spelt out here: the fit package imports JAX, which `fit --help` does not need
+SEARCHES = ("basins", "single", "multistart")
 FIT_MANEUVER_HELP = (
     "robot (default for profile targets), force, position:FILE.csv, or replay (the trace's own knob "
     "motion; default for trace targets)"
@@ -97,17 +98,13 @@ def add_parser(sub, name: str) -> None:
         "forward-mode Jacobians of the whole shift (smooth trajectories; default otherwise)",
     )
     p.add_argument(
-        "--multistart",
-        action="store_true",
-        help="with --method population: run the whole fit from the start and from the 2 best of 14 seeded points "
-        "spread over +-45 %% of each free value, keep the run that ends lowest (2-7x the time; it finds some far "
-        "minima the single fit stops in)",
-    )
-    p.add_argument(
-        "--basins",
-        action="store_true",
-        help="with --method population: screen 32 seeded points per free value over +-45 %% of each, run the "
-        "whole fit from the start and from up to 4 distinct basins among the best, keep the run that ends lowest",
+        "--search",
+        choices=SEARCHES,
+        help="the global stage of --method population (default basins there; exact has one run): basins screens "
+        "32 seeded points per free value over +-45 %% of each and runs the whole fit from the start and from up "
+        "to 4 distinct basins among the best, keeping the run that ends lowest (4-8x the simulations of one run; "
+        "recovers 29 of the battery's 40 cases where one run recovers 17); single runs it once from the start "
+        "(seeded populations first); multistart from the start and the 2 best of 14 seeded points",
     )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
@@ -185,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         stages=stages,
         max_step=args.max_step,
         method=method,
-        search="multistart" if args.multistart else "basins" if args.basins else True,
+        search=args.search,
     )
     with open(args.out, "w") as f:
         f.write(result.profile.to_json())
@@ -204,11 +201,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _chosen_method(args: argparse.Namespace, start, targets) -> str:
-    """`--method`, or its default: the population fit for a physical start fitted to traces only, else exact."""
-    if args.method is not None:
-        return args.method
-    physical_design = REGISTRY[start.kind].physical_design
-    return "population" if physical_design and not any(t.is_profile for t in targets) else "exact"
+    """`--method`, or its default (`defaults.default_method`: the population fit for a physical start fitted
+    to traces only, else exact)."""
+    from author.fit.defaults import default_method
+
+    return args.method if args.method is not None else default_method(start.kind, targets)
 
 
 def _check_pairs(args: argparse.Namespace, start, targets) -> None:
@@ -219,12 +216,11 @@ def _check_pairs(args: argparse.Namespace, start, targets) -> None:
         Path(t.label.split("@")[0]).suffix.lower() in MDF_SUFFIXES for t in targets
     ):
         raise UsageError("--channels names MF4 channels: it applies to MF4 trace targets only (none given)")
-    population = _chosen_method(args, start, targets) == "population"
-    for flag, given in (("--multistart", args.multistart), ("--basins", args.basins)):
-        if given and not population:
-            raise UsageError(f"{flag} applies to --method population only (the method here is exact)")
-    if args.multistart and args.basins:
-        raise UsageError("--multistart and --basins are two global stages: give one")
+    method = _chosen_method(args, start, targets)
+    population = method == "population"
+    from author.fit.defaults import resolve_search
+
+    resolve_search(method, args.search)  # a global stage the method has not is refused before anything runs
     if args.no_align and (population or not any(t.is_profile for t in targets)):
         why = "--method population" if population else "no target is a profile"
         raise UsageError(f"--no-align skips the metric stage of profile targets with --method exact ({why} here)")

@@ -29,6 +29,12 @@ class FitResult:
     seconds: float
     jacobian: np.ndarray  # (m, n) with respect to z at the fitted point
     residuals: np.ndarray  # (m,)
+    search: str = "single"  # the global stage that ran (`defaults.LIBRARY_SEARCHES`)
+
+    @property
+    def runs(self) -> int:
+        """Runs of the fit's stages made (the start's and the global stage's others, abandoned ones included)."""
+        return len(self.lm.run_ends) or 1
 
     @property
     def simulations(self) -> int:
@@ -138,7 +144,7 @@ def run_fit(
     stages: Sequence[FitProblem] = (),
     on_iteration: Callable[[int, float, float], None] | None = None,
     method: str = "exact",
-    search: bool | str = True,
+    search: str | None = None,
     search_seed: int = 0,
     **options,
 ) -> FitResult:
@@ -147,15 +153,19 @@ def run_fit(
     `options` go to `optimizer.levenberg_marquardt` (`max_step`, `damping`, tolerances), or with `method`
     "population" to `population.population_lm`: smoothed Jacobians and batched candidate steps, each stage's
     time windows weighted by the fitted force's spread over the tooth phases where it starts
-    (`population.spread_weighted`), the final problem weighted again at its own start; with `search` a
-    derivative-free stage comes first: seeded populations around the start (`population.global_search`), or
-    with `search="cma"` an evolution strategy (`population.cma_search`), or with `search="multistart"` the
-    whole population fit from several starts (`population.multistart_search`), or with `search="basins"` from
-    the start and from the distinct basins of a screened box (`basins.screen_search`, seeded by `search_seed`),
-    keeping the run whose end has the lowest loss on its own final (spread-weighted) objective. "exact":
-    forward-mode Jacobians of the whole shift (smooth trajectories only).
+    (`population.spread_weighted`), the final problem weighted again at its own start. `search`, the global
+    stage of the population method (None: `defaults.default_search`, "basins" there, "single" for "exact"):
+    "basins" runs the whole fit from the start and from the distinct basins of a screened box
+    (`basins.screen_search`, seeded by `search_seed`), "multistart" from several starts
+    (`population.multistart_search`), both keeping the run whose end has the lowest loss on its own final
+    (spread-weighted) objective; "single" one run, seeded populations around the start first
+    (`population.global_search`); "cma" one run, an evolution strategy first (`population.cma_search`); "none"
+    one run without a derivative-free stage. "exact": forward-mode Jacobians of the whole shift (smooth
+    trajectories only), one run.
     `on_iteration(iteration, loss, damping)`: called after every tried step, iterations numbered on across the
-    stages (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C).
+    stages and the runs (a UI's progress; a KeyboardInterrupt raised there stops the fit like Ctrl-C). Ctrl-C in
+    a run keeps the lowest end of the runs so far (the interrupted run's best point among them when it stopped
+    in its optimiser), or the start when it comes before the first run has a point.
     `stages`: problems on the same free parameters minimised in turn (each from where the one before ended,
     up to `max_iterations` steps each) before `problem` itself: a continuation from a loss with a wide basin
     to the one that is wanted. The final problem (weighted where the stages ended) then runs from the lowest
@@ -172,16 +182,23 @@ def run_fit(
       first (the force over travel does not care when a feature comes, only where), then time alone, which is
       smooth at the optimum and gives the best-founded standard errors.
     """
+    from .defaults import resolve_search
+
+    search = resolve_search(method, search)
     z0 = problem.transform.to_z(problem.start.all_values())
     t0 = time.perf_counter()
-    if method == "population" and search == "multistart":
-        problem, lm = _multistart(problem, z0, stages, max_iterations, progress, on_iteration, options)
-    elif method == "population" and search == "basins":
-        problem, lm = _basins(problem, z0, stages, max_iterations, progress, on_iteration, search_seed, options)
-    else:
-        problem, lm = _fit_from(
-            problem, z0, z0, stages, max_iterations, progress, on_iteration, method, search, options
-        )
+    try:
+        if search == "multistart":
+            problem, lm = _multistart(problem, z0, stages, max_iterations, progress, on_iteration, options)
+        elif search == "basins":
+            problem, lm = _basins(problem, z0, stages, max_iterations, progress, on_iteration, search_seed, options)
+        else:
+            first = {"single": True, "none": False}.get(search, search)
+            problem, lm = _fit_from(
+                problem, z0, z0, stages, max_iterations, progress, on_iteration, method, first, options
+            )
+    except KeyboardInterrupt:  # before any run had a point (in a screen or a search): the start is the best
+        lm = _stopped_at(problem, z0, method)
     seconds = time.perf_counter() - t0
     if lm.jacobian is None:  # interrupted before the Jacobian at the best point was in
         r, jac = _residuals_and_jacobian(problem, lm.z, method)
@@ -191,7 +208,14 @@ def run_fit(
     fitted = problem.values(lm.z)
     labels = ", ".join(s.target.label for s in problem.setups)
     profile = fitted_profile(problem.start, problem, fitted, labels)
-    return FitResult(problem, lm, z0, start_values, fitted, profile, seconds, jac, r)
+    return FitResult(problem, lm, z0, start_values, fitted, profile, seconds, jac, r, search)
+
+
+def _stopped_at(problem: FitProblem, z: np.ndarray, method: str) -> LMResult:
+    """The record of a fit interrupted at `z` before its optimiser ran: the loss there, no step taken."""
+    r = _residuals(problem, z, method)
+    loss = float(r @ r)
+    return LMResult(z, loss, loss, 0, 1, 0, "interrupted", True, r, None)
 
 
 def _fit_from(
@@ -260,7 +284,12 @@ def _fit_from(
         report = _numbered_on(on_iteration, before)
         lm = _optimise(problem, z_final, max_iterations, progress, "fit", report, method, **options)
     if method == "population" and search and not lm.interrupted:
-        lm, sets = _polish(problem, lm, done, max_iterations, options)
+        kept = len(done)
+        try:
+            lm, sets = _polish(problem, lm, done, max_iterations, options)
+        except KeyboardInterrupt:  # in a polish search: the latest optimiser's end that is in hand stands
+            lm = done.pop() if len(done) > kept else lm
+            lm.interrupted, lm.stop_reason, sets = True, "interrupted", 0
         search_sets += sets
     if done:
         lm = _merge(done, lm, initial)
@@ -314,18 +343,30 @@ def _lowest_run(
     """The population fit's stages (`_fit_from`) from each of `starts` in turn, keeping the run whose end has the
     lowest loss on its own final objective (the first on a tie); `sets` parameter sets spent before the runs,
     `counted()` those an `abandon` check spent, all counted in the kept run's `parameter_sets`; `run_ends` holds
-    each run's end. Stops after a run that was interrupted."""
+    each run's end; `on_iteration` numbers the iterations on across the runs. Stops after a run that was
+    interrupted: in its optimiser, its best point is that run's end; before it had one (in its search), the run
+    is left out and the lowest end before it kept (KeyboardInterrupt again when it was the first run)."""
     best: tuple[FitProblem, LMResult] | None = None
     ends = []
+    done_iterations = 0
     for z_first in starts:
-        final, lm = _fit_from(
-            problem, z0, z_first, stages, max_iterations, progress, on_iteration, "population", True, options, abandon
-        )
+        report = _numbered_on(on_iteration, done_iterations)
+        try:
+            final, lm = _fit_from(
+                problem, z0, z_first, stages, max_iterations, progress, report, "population", True, options, abandon
+            )
+        except KeyboardInterrupt:
+            if best is None:
+                raise
+            best[1].interrupted, best[1].stop_reason = True, "interrupted"
+            break
+        done_iterations += lm.iterations
         sets += lm.parameter_sets
         ends.append((lm.z, lm.loss))
         if best is None or lm.loss < best[1].loss:
             best = (final, lm)
         if lm.interrupted:
+            best[1].interrupted, best[1].stop_reason = True, "interrupted"
             break
     assert best is not None
     final, lm = best

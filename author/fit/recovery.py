@@ -75,7 +75,7 @@ class CaseResult:
     seconds: float = 0.0
     loss: float = math.nan
     warnings: list[str] = field(default_factory=list)
-    # `search="multistart"` or "basins": each run's loss on its own objective and errors, the library start's run first
+    # `search` "multistart" or "basins": each run's loss on its own objective and errors, the library start's run first
     runs: list[dict] = field(default_factory=list)
 
 
@@ -159,7 +159,7 @@ def _run_case(
     max_iterations: int,
     z_jitter: float,
     trace,
-    search: bool | str = True,
+    search: str | None = None,
     search_seed: int = 0,
 ):
     """`(fit result, true values, trace columns, seconds)` of a case fitted as `fit_case` says."""
@@ -196,11 +196,12 @@ def fit_case(
     max_iterations: int = 20,
     z_jitter: float = 0.0,
     trace: dict[str, np.ndarray] | None = None,
-    search: bool | str = True,
+    search: str | None = None,
 ) -> CaseResult:
     """Fit the unchanged library profile to the case's trace with the population fit (`population`), as
-    `shiftfeel fit TRACE.csv --start PROFILE --free ...` does. `z_jitter`: relative change of the start
-    values (a robustness check: the result must not depend on the last bits); `search`: `run_fit`'s."""
+    `shiftfeel fit TRACE.csv --start PROFILE --free ...` does (its global stage the default, the basins, unless
+    `search`, `run_fit`'s, says otherwise). `z_jitter`: relative change of the start values (a robustness check:
+    the result must not depend on the last bits)."""
     result, truth, _, seconds = _run_case(case, duration_s, phases, max_iterations, z_jitter, trace, search)
     return _case_result(case, result, truth, seconds)
 
@@ -239,7 +240,7 @@ def diagnose_case(
     duration_s: float = DURATION_S,
     phases: int = PHASES,
     max_iterations: int = 20,
-    search: bool | str = True,
+    search: str | None = None,
     search_seed: int = 0,
 ):
     """Why a case is or is not recovered: `(CaseResult, losses)`, `losses` the loss (N^2) at the start, at the

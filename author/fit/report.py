@@ -19,7 +19,9 @@ from .fitting import FitResult
 
 def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
     """The `--json` object: initial_loss, final_loss, iterations, simulations, seconds, params, plus details
-    (non-finite numbers, such as the standard error of an unidentifiable parameter, as null)."""
+    (non-finite numbers, such as the standard error of an unidentifiable parameter, as null): `search` the global
+    stage that ran, `runs` how many runs of the stages it made, `run_losses` each run's final loss (null for an
+    abandoned run; null for a single run)."""
     lm = result.lm
 
     def num(v):
@@ -53,7 +55,9 @@ def summary(result: FitResult, analysis: Analysis) -> dict[str, object]:
             "warnings": analysis.warnings,
             "unidentified": analysis.unidentified,
             "out_of_reach": analysis.out_of_reach,
-            "multistart_losses": [loss for _, loss in lm.run_ends] or None,
+            "search": result.search,
+            "runs": result.runs,
+            "run_losses": [loss if math.isfinite(loss) else None for _, loss in lm.run_ends] or None,
             "final_stage_from": lm.final_from or None,
         }
     )
@@ -65,6 +69,17 @@ def _fmt(v, unit: str) -> str:
     if math.isnan(v):
         return "not shown"
     return f"{v:.6g}" if math.isfinite(v) else "inf"
+
+
+def _runs_text(result: FitResult) -> str:
+    """The runs of the fit's stages in words: one run, or each run's final loss and which is kept."""
+    ends = result.lm.run_ends
+    if not ends:
+        return "one run from the start"
+    losses = ", ".join(f"{loss:.4g}" if math.isfinite(loss) else "abandoned" for _, loss in ends)
+    k = min(range(len(ends)), key=lambda i: ends[i][1])
+    which = "the start's" if k == 0 else f"run {k + 1}"
+    return f"{len(ends)} runs (the start's first) ended at loss {losses} N^2; kept: {which}"
 
 
 def format_text(result: FitResult, analysis: Analysis) -> str:
@@ -84,9 +99,7 @@ def format_text(result: FitResult, analysis: Analysis) -> str:
         lines.insert(
             3, f"  the final stage ran from {lm.final_from}: lower on its objective than where the stages ended"
         )
-    if lm.run_ends:
-        losses = ", ".join(f"{loss:.4g}" if math.isfinite(loss) else "abandoned" for _, loss in lm.run_ends)
-        lines.insert(3, f"  multi-start: {len(lm.run_ends)} runs ended at loss {losses} N^2; the lowest is kept")
+    lines.insert(3, f"  search {result.search}: {_runs_text(result)}")
     for p in analysis.params:
         if isinstance(p.fitted, list):
             lines.append(f"  {p.name:<34} {'':>12} {'':>12} {'':>10} {p.lower:>10.4g} {p.upper:>10.4g}  {p.unit}")

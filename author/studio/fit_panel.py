@@ -3,8 +3,9 @@
 A target is a library profile (its simulated shift under the same manoeuvre) or an uploaded trace (CSV
 with `time_s, knob_position_m, knob_force_N`, or MF4 with the channels named here). The fit is
 `author.fit.run_fit` as `shiftfeel fit` runs it (`fit_worker`; a profile target's smooth metrics first, then the force
-curves; Levenberg-Marquardt with forward-mode Jacobians), on its own thread: progress and the
-loss history show as it goes, Stop keeps the best point so far, and the fitted profile is drawn as the
+curves, Levenberg-Marquardt with forward-mode Jacobians; a trace target on a physical profile the population fit
+with its screened basins), on its own thread: progress and the loss history show as it goes, Stop keeps the best
+point of the runs so far, and the fitted profile is drawn as the
 comparison until it is accepted (it becomes the working profile) or discarded. The sensitivity study gives
 the elasticity of every smooth metric with respect to every fittable parameter; it runs on the same thread
 slot (one long job per client), shows its progress, and Stop ends it between parameter chunks.
@@ -288,7 +289,8 @@ class FitPanel:
             self._result_values = outcome.values
         self._set_status(
             f"{'stopped' if lm.interrupted else 'done'} ({lm.stop_reason}): loss {lm.initial_loss:.4g} -> "
-            f"{lm.loss:.4g} N^2 in {lm.iterations} iterations, {result.simulations} shifts, {result.seconds:.1f} s"
+            f"{lm.loss:.4g} N^2 in {lm.iterations} iterations, {result.simulations} shifts, {result.seconds:.1f} s "
+            f"(search {result.search}: {result.runs} run{'s' if result.runs > 1 else ''})"
         )
         self.result.content = _result_html(outcome.analysis, job.start.kind, lm.initial_loss, lm.loss)
         self.accept.disabled = False

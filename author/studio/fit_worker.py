@@ -8,7 +8,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physics import REGISTRY
 from profiles import Profile
 
 from .simulation import SimSettings
@@ -44,12 +43,12 @@ class FitOutcome:
 def fit_problem(job: FitJob) -> tuple[object, bool]:
     """The job's `author.fit.FitProblem` as `shiftfeel fit` builds it, and whether it is a population fit."""
     from author.fit import build_problem, resolve_free
+    from author.fit.defaults import default_method
     from author.fit.recovery import PHASES, POPULATION_TERMS
     from physics.phases import phase_grid
 
     s = job.settings
-    # as `shiftfeel fit` chooses: the population fit for a physical start fitted to a trace
-    population = REGISTRY[job.start.kind].physical_design and not job.target.is_profile
+    population = default_method(job.start.kind, [job.target]) == "population"  # as `shiftfeel fit` chooses
     problem = build_problem(
         job.start,
         [job.target],
@@ -78,21 +77,24 @@ def target_trace(problem) -> dict[str, np.ndarray]:
 def run_fit_job(
     job: FitJob, problem, population: bool, on_iteration: Callable[[int, int, float, float], None]
 ) -> FitOutcome:
-    """Run the fit; `on_iteration(iteration, total iterations, loss N^2, damping)` after each step may raise
-    `StopFit` (the fit then ends with its best point)."""
+    """Run the fit with the default global stage (`defaults.default_search`: the basins for a population fit);
+    `on_iteration(iteration, total iterations, loss N^2, damping)` after each step may raise `StopFit` (the fit
+    then ends with the best point of its runs so far). The total is the most iterations the runs may take."""
     from author.fit import alignment_problem, analyse, run_fit
+    from author.fit.defaults import default_search, max_runs
 
     # as `shiftfeel fit` does: a profile target's smooth metrics first, then the force curves
     align = alignment_problem(problem) if job.target.is_profile else None
     stages = [align] if align is not None else [problem] if population else []
-    total = job.max_iterations * (len(stages) + 1)
+    method = "population" if population else "exact"
+    total = job.max_iterations * (len(stages) + 1) * max_runs(default_search(method))
     result = run_fit(
         problem,
         max_iterations=job.max_iterations,
         progress=False,
         stages=stages,
         on_iteration=lambda it, loss, damping: on_iteration(it, total, loss, damping),
-        method="population" if population else "exact",
+        method=method,
     )
     values = {
         name: (np.asarray(v).tolist() if np.asarray(v).shape else float(v)) for name, v in result.fitted_values.items()

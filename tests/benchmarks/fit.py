@@ -9,9 +9,9 @@ Both optimisers minimise the same residuals (the force over time of the tooth-ph
 windows weighted by the phase spread at the start: author/fit/population.py) from the same start over the same
 unbounded variables (every value stays inside its range through the transform, so both have the same bounds):
 
-- `ours`: `run_fit(method="population")`, as `shiftfeel fit TRACE.csv --start P --free ...` runs it (the
-  seeded search, then the smoothed Levenberg-Marquardt in two stages, the second weighted again where the first
-  ended);
+- `ours`: `run_fit(method="population")`, as `shiftfeel fit TRACE.csv --start P --free ...` runs it (its
+  default global stage, the screened basins, unless `--search single|multistart`: each run the seeded search,
+  then the smoothed Levenberg-Marquardt in two stages, the second weighted again where the first ended);
 - `scipy`: `least_squares(method="trf", jac="2-point")` (its default finite-difference step, its default
   tolerances, at most `--max-nfev` evaluations), each evaluation one simulation of every phase.
 
@@ -43,7 +43,7 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
+def run(cases: int, seed: int, max_nfev: int, search: str | None = None) -> dict[str, object]:
     """Every case's row (printed as it is done) and the summary of both optimisers over them."""
     from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases
 
@@ -52,7 +52,7 @@ def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
     chosen = [drawn[i % len(drawn)][i // len(drawn)] for i in range(cases)]
     rows = []
     for case in chosen:
-        rows.append(_case_row(case, max_nfev))
+        rows.append(_case_row(case, max_nfev, search))
         print(json.dumps(rows[-1]), flush=True)
 
     def side(name: str) -> dict[str, object]:
@@ -71,6 +71,7 @@ def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
         "cases": len(rows),
         "seed": seed,
         "cpu_model": _cpu_model(),
+        "search": rows[0]["ours"]["search"] if rows else search,
         "ours": side("ours"),
         "scipy": side("scipy"),
         "ratio": ratio,
@@ -79,7 +80,7 @@ def run(cases: int, seed: int, max_nfev: int) -> dict[str, object]:
     }
 
 
-def _case_row(case, max_nfev: int) -> dict[str, object]:
+def _case_row(case, max_nfev: int, search: str | None = None) -> dict[str, object]:
     """One recovery case fitted by both optimisers from the same start: their success, time, simulations, errors."""
     from scipy.optimize import least_squares
 
@@ -106,7 +107,7 @@ def _case_row(case, max_nfev: int) -> dict[str, object]:
     weighted = spread_weighted(problem, z0, spread_reference(problem))
     weighted.residuals(z0)  # compile scipy's single evaluation before timing
     t0 = time.perf_counter()
-    ours = run_fit(problem, stages=[problem], max_iterations=20, progress=False, method="population")
+    ours = run_fit(problem, stages=[problem], max_iterations=20, progress=False, method="population", search=search)
     ours_s = time.perf_counter() - t0
     ours_err = {n: float(ours.fitted_values[n]) / truth[n] - 1.0 for n in case.names}
 
@@ -130,6 +131,8 @@ def _case_row(case, max_nfev: int) -> dict[str, object]:
             "success": all(abs(e) <= TOLERANCE for e in ours_err.values()),
             "seconds": ours_s,
             "sims": ours.simulations,
+            "search": ours.search,
+            "runs": ours.runs,
             "errors": ours_err,
             "loss": ours.lm.loss,
         },
@@ -149,11 +152,14 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-nfev", type=int, default=200)
+    ap.add_argument(
+        "--search", choices=("basins", "single", "multistart"), help="our global stage (default: the fit's)"
+    )
     args = ap.parse_args()
     import physics.jaxconfig  # noqa: F401  (float64 before any JAX computation)
 
     np.set_printoptions(precision=4)
-    print(json.dumps(run(args.cases, args.seed, args.max_nfev)))
+    print(json.dumps(run(args.cases, args.seed, args.max_nfev, args.search)))
 
 
 if __name__ == "__main__":

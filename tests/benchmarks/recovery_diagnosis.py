@@ -26,9 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--search",
-        default="populations",
-        choices=("populations", "cma", "multistart", "basins"),
-        help="the global stage",
+        default="basins",
+        choices=("basins", "single", "multistart", "cma"),
+        help="the global stage (default basins, the population fit's; single: one run, seeded populations first)",
     )
     ap.add_argument("--seed", type=int, default=0, help="the global stage's own seed (basins: the screen's)")
     ap.add_argument("--out", default=None)
@@ -42,9 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         cases = [c for p in args.profiles.split(",") for c in draw_cases(p, args.cases)[args.first :]]
     for case in cases:
-        r, losses = diagnose_case(
-            case, search=True if args.search == "populations" else args.search, search_seed=args.seed
-        )
+        r, losses = diagnose_case(case, search=args.search, search_seed=args.seed)
         row = {
             "case": case.label,
             "maneuver": case.maneuver,
