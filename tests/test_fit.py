@@ -578,14 +578,17 @@ def test_recovery_battery_on_the_library_profiles(capsys):
 @pytest.mark.timeout(1800)
 def test_population_fit_on_each_library_profile(capsys):
     """The first battery case of every physical library profile (one compiled simulation shared by all): the
-    loss falls, the fitted design is valid (its synchronizer can shift) and simulates to finite metrics."""
+    loss falls, the fitted design is valid (its synchronizer can shift) and simulates to finite metrics. One run
+    from the start (`search="single"`): the subject is the fitted design, not the global stage, and five basin
+    fits would cost the suite 4-8 times this test's minutes (docs/performance.md, "The basin stage as the
+    default: what the suite pays")."""
     from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases, fit_case, table
     from physics.simulate import default_maneuver, sim_input, simulate
 
     results = []
     for name in LIBRARY_PHYSICAL:
         case = draw_cases(name, 1)[0]
-        r = fit_case(case)
+        r = fit_case(case, search="single")
         results.append(r)
         fitted = resolve_profile(name).with_values(r.fitted)  # raises for an impossible design
         sim = sim_input(fitted)
@@ -803,9 +806,10 @@ def test_shiftfeel_record_files_are_cut_to_their_last_shift(tmp_path, suffix):
 
 @pytest.mark.slow
 def test_population_fit_does_not_depend_on_the_last_bits():
-    """The first battery case of fwd-midsize fitted from the library start and from a start moved by 1e-12 of
-    each free value: every fitted value agrees within 0.5 % (exact forward-mode tangents of this shift reach
-    1e20 and more, and a 1e-8 change moves the force by several N after release)."""
+    """The first battery case of fwd-midsize fitted as the user's fit runs (the default basin stage) from the
+    library start and from a start moved by 1e-12 of each free value: every fitted value agrees within 0.5 % (exact
+    forward-mode tangents of this shift reach 1e20 and more, and a 1e-8 change moves the force by several N after
+    release); both runs of the stage make as many runs."""
     from author.fit.recovery import draw_cases, fit_case
 
     case = draw_cases("fwd-midsize", 1)[0]
@@ -813,6 +817,7 @@ def test_population_fit_does_not_depend_on_the_last_bits():
     b = fit_case(case, z_jitter=1e-12)
     for name in case.names:
         assert b.fitted[name] == pytest.approx(a.fitted[name], rel=0.005), name
+    assert len(a.runs) >= 2 and len(b.runs) == len(a.runs)  # the basin stage ran, with as many runs
     assert a.simulations > 0 and math.isfinite(a.loss)
 
 
@@ -961,6 +966,31 @@ def test_ctrl_c_in_the_basin_stage_keeps_the_lowest_end_of_the_runs_so_far(basin
     result = run_fit(problem, stages=[problem], **BASIN_KW)
     assert result.lm.interrupted and result.lm.iterations == 0
     assert np.array_equal(result.lm.z, result.z0) and math.isfinite(result.lm.loss)
+
+
+@pytest.mark.slow
+def test_the_studios_trace_fit_runs_the_basin_stage_within_the_iterations_it_announces(basin_case):
+    """The studio's Fit tab on an uploaded trace (`fit_worker` as the panel runs it, one step a stage): the
+    population fit with the default basin stage, the same runs as `run_fit` without `search`, and every iteration
+    it reports within the total it announces for its progress bar (the runs' iterations numbered on)."""
+    from author.fit.recovery import DURATION_S, case_trace, draw_cases
+    from author.fit.targets import Target
+    from author.studio.fit_worker import FitJob, fit_problem, run_fit_job
+    from author.studio.simulation import SimSettings
+
+    case = draw_cases("fwd-midsize", 6)[5]
+    cols, _ = case_trace(case, DURATION_S)
+    settings = SimSettings(duration_s=DURATION_S)
+    job = FitJob(resolve_profile(case.profile), Target(case.label, trace=cols), tuple(case.names), settings, 1)
+    problem, population = fit_problem(job)
+    assert population
+    seen: list[tuple[int, int]] = []
+    outcome = run_fit_job(job, problem, population, lambda it, total, loss, damping: seen.append((it, total)))
+    result = outcome.result
+    assert result.search == "basins" and result.runs >= 2 and not result.lm.interrupted
+    assert seen and all(0 < it <= total for it, total in seen)
+    assert max(it for it, _ in seen) > basin_case[1].lm.iterations  # a later run's iterations numbered on
+    assert result.lm.loss == min(loss for _, loss in result.lm.run_ends)
 
 
 def test_the_basins_are_the_default_search_of_physical_trace_fits_only():
