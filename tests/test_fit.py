@@ -809,7 +809,7 @@ def test_population_fit_does_not_depend_on_the_last_bits():
     """The first battery case of fwd-midsize fitted as the user's fit runs (the default basin stage) from the
     library start and from a start moved by 1e-12 of each free value: every fitted value agrees within 0.5 % (exact
     forward-mode tangents of this shift reach 1e20 and more, and a 1e-8 change moves the force by several N after
-    release); both runs of the stage make as many runs."""
+    release); both fits make as many runs of the basin stage."""
     from author.fit.recovery import draw_cases, fit_case
 
     case = draw_cases("fwd-midsize", 1)[0]
