@@ -2,8 +2,10 @@
 
 The fitted profile is the start profile with the free parameters changed; everything else stays. The fit
 minimises the knob force error over time and over travel (and optional metric terms), averaged over tooth
-phases with `--phases`, by Levenberg-Marquardt with forward-mode Jacobians of the whole shift. Ctrl-C stops
-it and writes the best parameters found so far.
+phases with `--phases`, by Levenberg-Marquardt with forward-mode Jacobians of the whole shift; a physical start
+fitted to traces takes the population fit (smoothed Jacobians over batched simulations) from the start and from
+the distinct basins of a screened box, keeping the run that ends lowest (`--search`). Ctrl-C stops it and
+writes the best parameters of its runs so far.
 """
 
 from __future__ import annotations
