@@ -634,6 +634,8 @@ def _synthetic_trace_result(residual_scale: float):
         start_values=values,
         seconds=1.0,
         simulations=10,
+        search="single",
+        runs=1,
     )
 
 
