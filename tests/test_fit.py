@@ -906,9 +906,10 @@ def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end(basin_cas
     battery case (one step a stage): the library start's run first and whole (its end is the single fit's to the
     last digit), then runs from distinct screened basins; the fit returns the end of lowest loss on its own final
     objective, abandoned runs (infinite loss) never, and counts the screen's simulations."""
-    from author.fit import run_fit
+    from author.fit import analyse, run_fit, summary
     from author.fit.basins import BASIN_RUNS, SCREEN_PER_DIM
     from author.fit.population import population_residuals
+    from author.fit.report import format_text
 
     problem, single = basin_case
     result = run_fit(problem, stages=[problem], **BASIN_KW)
@@ -924,6 +925,11 @@ def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end(basin_cas
     assert float(r @ r) == pytest.approx(result.lm.loss, rel=1e-6)  # on the objective the fit reports
     screen = SCREEN_PER_DIM * len(problem.transform.free) * problem.shifts_per_evaluation
     assert result.simulations > single.simulations + screen
+    analysis = analyse(result)
+    assert f"search basins: {result.runs} runs (the start's first) ended at loss" in format_text(result, analysis)
+    data = summary(result, analysis)
+    assert data["search"] == "basins" and data["runs"] == result.runs == len(data["run_losses"])
+    assert "search single: one run from the start" in format_text(single, analyse(single))
 
 
 @pytest.mark.slow
@@ -932,7 +938,8 @@ def test_ctrl_c_in_the_basin_stage_keeps_the_lowest_end_of_the_runs_so_far(basin
     the lower of the first run's end and the second's best point; before the second run has a point (in its
     search), at the first run's end; in the screen, before any run, at the start. Before, a Ctrl-C outside an
     optimiser ended the fit without a result."""
-    from author.fit import basins, fitting, run_fit
+    from author.fit import analyse, basins, fitting, run_fit
+    from author.fit.report import format_text
 
     problem, single = basin_case
     first_run = single.lm.iterations
@@ -960,6 +967,7 @@ def test_ctrl_c_in_the_basin_stage_keeps_the_lowest_end_of_the_runs_so_far(basin
     result = run_fit(problem, stages=[problem], **BASIN_KW)
     assert result.lm.interrupted and result.runs == 1
     assert np.array_equal(result.lm.z, single.lm.z) and result.lm.loss == single.lm.loss
+    assert "search basins: 1 run (the start's) ended at loss" in format_text(result, analyse(result))
 
     def stop_in_screen(*args, **kwargs):
         raise KeyboardInterrupt

@@ -79,7 +79,8 @@ def _runs_text(result: FitResult) -> str:
     losses = ", ".join(f"{loss:.4g}" if math.isfinite(loss) else "abandoned" for _, loss in ends)
     k = min(range(len(ends)), key=lambda i: ends[i][1])
     which = "the start's" if k == 0 else f"run {k + 1}"
-    return f"{len(ends)} runs (the start's first) ended at loss {losses} N^2; kept: {which}"
+    runs = f"{len(ends)} runs (the start's first)" if len(ends) > 1 else "1 run (the start's)"
+    return f"{runs} ended at loss {losses} N^2; kept: {which}"
 
 
 def format_text(result: FitResult, analysis: Analysis) -> str:
