@@ -579,14 +579,17 @@ def test_recovery_battery_on_the_library_profiles(capsys):
 @pytest.mark.timeout(1800)
 def test_population_fit_on_each_library_profile(capsys):
     """The first battery case of every physical library profile (one compiled simulation shared by all): the
-    loss falls, the fitted design is valid (its synchronizer can shift) and simulates to finite metrics."""
+    loss falls, the fitted design is valid (its synchronizer can shift) and simulates to finite metrics. One run
+    from the start (`search="single"`): the subject is the fitted design, not the global stage, and five basin
+    fits would cost the suite 4-8 times this test's minutes (docs/performance.md, "The basin stage as the
+    default: what the suite pays")."""
     from author.fit.recovery import LIBRARY_PHYSICAL, draw_cases, fit_case, table
     from physics.simulate import default_maneuver, sim_input, simulate
 
     results = []
     for name in LIBRARY_PHYSICAL:
         case = draw_cases(name, 1)[0]
-        r = fit_case(case)
+        r = fit_case(case, search="single")
         results.append(r)
         fitted = resolve_profile(name).with_values(r.fitted)  # raises for an impossible design
         sim = sim_input(fitted)
@@ -633,6 +636,8 @@ def _synthetic_trace_result(residual_scale: float):
         start_values=values,
         seconds=1.0,
         simulations=10,
+        search="single",
+        runs=1,
     )
 
 
@@ -685,6 +690,8 @@ def _phase_mean_result(noise, phase: float, offset_N: float = 0.0, ripple_N: flo
         start_values=values,
         seconds=1.0,
         simulations=10,
+        search="single",
+        runs=1,
     )
     return result, truth
 
@@ -903,9 +910,10 @@ def test_shiftfeel_record_files_are_cut_to_their_last_shift(tmp_path, suffix):
 
 @pytest.mark.slow
 def test_population_fit_does_not_depend_on_the_last_bits():
-    """The first battery case of fwd-midsize fitted from the library start and from a start moved by 1e-12 of
-    each free value: every fitted value agrees within 0.5 % (exact forward-mode tangents of this shift reach
-    1e20 and more, and a 1e-8 change moves the force by several N after release)."""
+    """The first battery case of fwd-midsize fitted as the user's fit runs (the default basin stage) from the
+    library start and from a start moved by 1e-12 of each free value: every fitted value agrees within 0.5 % (exact
+    forward-mode tangents of this shift reach 1e20 and more, and a 1e-8 change moves the force by several N after
+    release); both fits make as many runs of the basin stage."""
     from author.fit.recovery import draw_cases, fit_case
 
     case = draw_cases("fwd-midsize", 1)[0]
@@ -913,6 +921,7 @@ def test_population_fit_does_not_depend_on_the_last_bits():
     b = fit_case(case, z_jitter=1e-12)
     for name in case.names:
         assert b.fitted[name] == pytest.approx(a.fitted[name], rel=0.005), name
+    assert len(a.runs) >= 2 and len(b.runs) == len(a.runs)  # the basin stage ran, with as many runs
     assert a.simulations > 0 and math.isfinite(a.loss)
 
 
@@ -938,7 +947,7 @@ def test_a_fit_never_ends_worse_on_its_final_objective_than_its_start():
         return case_problem(c, case_trace(c)[0], start, phase_grid(PHASES), True)
 
     away, final = problem(case), problem(unchanged)
-    result = run_fit(final, stages=[away], max_iterations=1, progress=False, method="population", search=False)
+    result = run_fit(final, stages=[away], max_iterations=1, progress=False, method="population", search="none")
     r0 = population_residuals(result.problem, result.z0[None, :])[0]
     assert result.lm.initial_loss == pytest.approx(float(r0 @ r0), rel=1e-9)  # the final objective at the start
     assert result.lm.loss <= result.lm.initial_loss
@@ -976,26 +985,39 @@ def test_multistart_fit_keeps_the_run_of_lowest_loss():
     assert result.simulations > MULTISTART_RUNS * problem.shifts_per_evaluation
 
 
-@pytest.mark.slow
-def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end():
-    """`run_fit(search="basins")` on a fwd-midsize battery case (the battery's compiled simulation, one step a
-    stage): the library start's run first and whole (its end is the fit without a global stage to the last
-    digit), then runs from distinct screened basins; the fit returns the end of lowest loss on its own final
-    objective, abandoned runs (infinite loss) never, and counts the screen's simulations."""
+BASIN_KW = dict(max_iterations=1, progress=False, method="population")
+
+
+@pytest.fixture(scope="session")
+def basin_case():
+    """`(problem, single)`: a fwd-midsize battery case's problem (the battery's compiled simulation) and its fit by
+    one run from the start (`search="single"`, one step a stage)."""
     from author.fit import run_fit
-    from author.fit.basins import BASIN_RUNS, SCREEN_PER_DIM
-    from author.fit.population import population_residuals
     from author.fit.recovery import DURATION_S, PHASES, case_problem, case_trace, draw_cases
     from physics.phases import phase_grid
 
     case = draw_cases("fwd-midsize", 6)[5]
     cols, _ = case_trace(case, DURATION_S)
     problem = case_problem(case, cols, resolve_profile(case.profile), phase_grid(PHASES), True)
-    kw = dict(stages=[problem], max_iterations=1, progress=False, method="population")
-    single = run_fit(problem, **kw)
-    result = run_fit(problem, search="basins", **kw)
+    return problem, run_fit(problem, search="single", **BASIN_KW, stages=[problem])
+
+
+@pytest.mark.slow
+def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end(basin_case):
+    """The population fit's default global stage, the basins (`run_fit` without `search`), on a fwd-midsize
+    battery case (one step a stage): the library start's run first and whole (its end is the single fit's to the
+    last digit), then runs from distinct screened basins; the fit returns the end of lowest loss on its own final
+    objective, abandoned runs (infinite loss) never, and counts the screen's simulations."""
+    from author.fit import analyse, run_fit, summary
+    from author.fit.basins import BASIN_RUNS, SCREEN_PER_DIM
+    from author.fit.population import population_residuals
+    from author.fit.report import format_text
+
+    problem, single = basin_case
+    result = run_fit(problem, stages=[problem], **BASIN_KW)
+    assert result.search == "basins" and single.search == "single" and single.runs == 1
     ends = result.lm.run_ends
-    assert 2 <= len(ends) <= 1 + BASIN_RUNS
+    assert 2 <= len(ends) == result.runs <= 1 + BASIN_RUNS
     assert np.array_equal(ends[0][0], single.lm.z) and ends[0][1] == single.lm.loss
     finite = [loss for _, loss in ends if math.isfinite(loss)]
     assert result.lm.loss == min(finite) <= single.lm.loss
@@ -1003,14 +1025,111 @@ def test_basins_fit_runs_from_the_start_first_and_keeps_the_lowest_end():
     assert np.array_equal(result.lm.z, ends[k][0])
     r = population_residuals(result.problem, result.lm.z[None, :])[0]
     assert float(r @ r) == pytest.approx(result.lm.loss, rel=1e-6)  # on the objective the fit reports
-    screen = SCREEN_PER_DIM * len(case.names) * problem.shifts_per_evaluation
+    screen = SCREEN_PER_DIM * len(problem.transform.free) * problem.shifts_per_evaluation
     assert result.simulations > single.simulations + screen
+    analysis = analyse(result)
+    assert f"search basins: {result.runs} runs (the start's first) ended at loss" in format_text(result, analysis)
+    data = summary(result, analysis)
+    assert data["search"] == "basins" and data["runs"] == result.runs == len(data["run_losses"])
+    assert "search single: one run from the start" in format_text(single, analyse(single))
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_the_basin_stage_keeps_the_lowest_end_of_the_runs_so_far(basin_case, monkeypatch):
+    """Ctrl-C in the basin stage (one step a stage): in the second run's optimiser, the fit ends interrupted at
+    the lower of the first run's end and the second's best point; before the second run has a point (in its
+    search), at the first run's end; in the screen, before any run, at the start. Before, a Ctrl-C outside an
+    optimiser ended the fit without a result."""
+    from author.fit import analyse, basins, fitting, run_fit
+    from author.fit.report import format_text
+
+    problem, single = basin_case
+    first_run = single.lm.iterations
+
+    def stop_in_run_2(it: int, loss: float, damping: float) -> None:
+        if it > first_run:  # iterations are numbered on across the runs
+            raise KeyboardInterrupt
+
+    result = run_fit(problem, stages=[problem], on_iteration=stop_in_run_2, **BASIN_KW)
+    assert result.lm.interrupted and result.lm.stop_reason == "interrupted" and result.runs == 2
+    ends = result.lm.run_ends
+    assert np.array_equal(ends[0][0], single.lm.z)
+    assert result.lm.loss == min(loss for _, loss in ends) <= single.lm.loss
+
+    calls = []
+    real = fitting._fit_from
+
+    def stop_before_run_2(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fitting, "_fit_from", stop_before_run_2)
+    result = run_fit(problem, stages=[problem], **BASIN_KW)
+    assert result.lm.interrupted and result.runs == 1
+    assert np.array_equal(result.lm.z, single.lm.z) and result.lm.loss == single.lm.loss
+    assert "search basins: 1 run (the start's) ended at loss" in format_text(result, analyse(result))
+
+    def stop_in_screen(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(basins, "screen_search", stop_in_screen)
+    result = run_fit(problem, stages=[problem], **BASIN_KW)
+    assert result.lm.interrupted and result.lm.iterations == 0
+    assert np.array_equal(result.lm.z, result.z0) and math.isfinite(result.lm.loss)
+
+
+@pytest.mark.slow
+def test_the_studios_trace_fit_runs_the_basin_stage_within_the_iterations_it_announces(basin_case):
+    """The studio's Fit tab on an uploaded trace (`fit_worker` as the panel runs it, one step a stage): the
+    population fit with the default basin stage, the same runs as `run_fit` without `search`, and every iteration
+    it reports within the total it announces for its progress bar (the runs' iterations numbered on)."""
+    from author.fit.recovery import DURATION_S, case_trace, draw_cases
+    from author.fit.targets import Target
+    from author.studio.fit_worker import FitJob, fit_problem, run_fit_job
+    from author.studio.simulation import SimSettings
+
+    case = draw_cases("fwd-midsize", 6)[5]
+    cols, _ = case_trace(case, DURATION_S)
+    settings = SimSettings(duration_s=DURATION_S)
+    job = FitJob(resolve_profile(case.profile), Target(case.label, trace=cols), tuple(case.names), settings, 1)
+    problem, population = fit_problem(job)
+    assert population
+    seen: list[tuple[int, int]] = []
+    outcome = run_fit_job(job, problem, population, lambda it, total, loss, damping: seen.append((it, total)))
+    result = outcome.result
+    assert result.search == "basins" and result.runs >= 2 and not result.lm.interrupted
+    assert seen and all(0 < it <= total for it, total in seen)
+    assert max(it for it, _ in seen) > basin_case[1].lm.iterations  # a later run's iterations numbered on
+    assert result.lm.loss == min(loss for _, loss in result.lm.run_ends)
+
+
+def test_the_basins_are_the_default_search_of_physical_trace_fits_only():
+    """`defaults`: a physical start fitted to traces takes the population fit with the basin stage; a profile
+    target or a behavioural start the exact fit, one run, where a global stage is refused naming it; the CLI's
+    `--search` offers the stages a user chooses from."""
+    from types import SimpleNamespace
+
+    from author.commands import fit as fit_command
+    from author.fit.defaults import SEARCHES, default_method, default_search, resolve_search
+    from physics.errors import UsageError
+
+    trace, profile = SimpleNamespace(is_profile=False), SimpleNamespace(is_profile=True)
+    assert default_method("physical", [trace]) == "population"
+    assert default_method("physical", [trace, profile]) == "exact"
+    assert default_method("behavioural", [trace]) == "exact"
+    assert default_search("population") == "basins" and resolve_search("population", None) == "basins"
+    assert resolve_search("exact", None) == "single" and resolve_search("population", "single") == "single"
+    with pytest.raises(UsageError, match="--search basins applies to --method population only"):
+        resolve_search("exact", "basins")
+    assert fit_command.SEARCHES == SEARCHES
 
 
 @pytest.mark.slow
 def test_cli_multistart_reports_every_run_and_keeps_the_lowest(tmp_path, capsys):
-    """`shiftfeel fit run.csv --start fwd-midsize --multistart`: the runs' final losses in the JSON and the text,
-    the lowest of them the fit's."""
+    """`shiftfeel fit run.csv --start fwd-midsize --search multistart`: the search and the runs' final losses in
+    the JSON, the lowest of them the fit's."""
     from author.fit.population import MULTISTART_RUNS
     from author.fit.recovery import case_trace, draw_cases
 
@@ -1018,12 +1137,14 @@ def test_cli_multistart_reports_every_run_and_keeps_the_lowest(tmp_path, capsys)
     cols, _ = case_trace(case)
     rows = "\n".join(f"{t:.6f},{x:.9g},{f:.9g}" for t, x, f in zip(*cols.values(), strict=True))
     (tmp_path / "run.csv").write_text("time_s,x_m,load_x_N\n" + rows + "\n")
-    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names), "--multistart"]
+    argv = [str(tmp_path / "run.csv"), "--start", "fwd-midsize", "--free", ",".join(case.names)]
+    argv += ["--search", "multistart"]
     argv += ["--max-iterations", "1", "--no-progress", "--out", str(tmp_path / "fitted.json")]
     assert _cli([*argv, "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
-    losses = data["multistart_losses"]
-    assert len(losses) == MULTISTART_RUNS and data["final_loss"] == min(losses)
+    losses = data["run_losses"]
+    assert data["search"] == "multistart" and data["runs"] == MULTISTART_RUNS == len(losses)
+    assert data["final_loss"] == min(losses)
 
 
 @pytest.mark.slow
