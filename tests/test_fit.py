@@ -721,6 +721,25 @@ def test_phase_mean_intervals_count_the_target_phase_and_the_weighted_noise():
     assert np.median(noises) == pytest.approx(0.25, rel=0.25)
 
 
+def test_phase_mean_intervals_never_narrower_than_the_traces_own_noise_allows():
+    """The noise estimated from the residuals less the phases' expected misfit is a difference of two random
+    sums: where the trace's phase happens to lie near the mean it falls below the noise the trace itself shows
+    (to 0 where the misfit dominates, seen on the README's example). The intervals then take the trace's own
+    noise: over 50 draws no standard error is below that noise's share (the formula before fails on most)."""
+    from author.fit.analysis import analyse, covariance
+
+    rng = np.random.default_rng(2)
+    below = 0
+    for _ in range(50):
+        result, _ = _phase_mean_result(0.25 * rng.standard_normal(400), float(rng.uniform()), ripple_N=40.0)
+        analysis = analyse(result)
+        cov_unit, noise, _, _ = covariance(result)
+        below += noise < analysis.floor_N
+        noise_part = analysis.floor_N * np.sqrt(np.diag(cov_unit))
+        assert np.all(np.array([p.stderr for p in analysis.params]) >= noise_part * (1 - 1e-12))
+    assert below >= 10  # the case the test is about occurs
+
+
 def test_phase_mean_fit_at_twice_the_noise_withholds_its_intervals():
     """A phase-mean fit whose residuals are 0.6 N RMS on a trace whose own noise is 0.25 N (2.4 times: the
     battery's fwd-midsize#0~ local minimum ended at 2.3 times, its fits at the optimum at 0.7-1.0 times; under

@@ -219,8 +219,13 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
     tr = problem.transform
     labels = tr.labels()
     cov_unit, noise, weak, cov_phase = covariance(result)
+    floor = target_noise_N(result.problem)
+    # The residuals less the phases' expected misfit estimate the noise as a difference of two random sums, which
+    # can fall to 0 where the misfit dominates; the trace's own noise is measured apart from the fit, so the
+    # intervals take the larger of the two (the trace's reads high where the force curves: wider, never narrower).
+    noise_cov = max(noise, floor or 0.0)
     diag = np.clip(np.diag(cov_unit), 0.0, None)
-    total = noise**2 * cov_unit + cov_phase
+    total = noise_cov**2 * cov_unit + cov_phase
     total_diag = np.clip(np.diag(total), 0.0, None)
     stderr = np.sqrt(total_diag)
     stderr = np.where(weak, np.inf, stderr)
@@ -235,7 +240,6 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
             "as the blocker ring's chatter make this trajectory chaotic for gradients, so the fit cannot move; "
             "fit with more damping of the ring (e.g. --set sync.ring_damping=0.05) or over a shorter --duration"
         )
-    floor = target_noise_N(result.problem)
     c = result.problem.residual_weights()
     fit_rms = math.sqrt(float(result.residuals @ result.residuals) / max(float(c @ c), 1e-300))
     withheld = floor is not None and noise > REACH_NOISE * max(floor, MIN_NOISE_N)
@@ -248,7 +252,7 @@ def analyse(result: FitResult, fit_sims=None, start_sims=None) -> Analysis:
         )
         stderr = np.full_like(stderr, np.nan)
     withheld_why = {label: "far above the noise" for label in labels} if withheld else {}
-    noise_id = max(noise, IDENT_NOISE_N)
+    noise_id = max(noise_cov, IDENT_NOISE_N)
     ref = np.maximum(np.abs(theta), 0.01 * (tr.upper - tr.lower))
     for i, label in enumerate(labels):
         rel = noise_id * math.sqrt(diag[i]) / ref[i]

@@ -85,6 +85,14 @@ def _runs_text(result: FitResult) -> str:
     return f"{runs} ended at loss {losses} N^2; kept: {which}"
 
 
+def _noise_floor_note(analysis: Analysis) -> str:
+    """The trace's own noise beside the estimated one, and which of them the intervals take."""
+    if analysis.floor_N is None:
+        return ""
+    larger = "; the intervals take it, the larger" if analysis.floor_N > analysis.noise_N else ""
+    return f" (the trace's own: {analysis.floor_N:.3g} N{larger})"
+
+
 def format_text(result: FitResult, analysis: Analysis) -> str:
     """The human-readable report: loss, parameters with errors, warnings, what stays out of reach."""
     lm = result.lm
@@ -94,8 +102,7 @@ def format_text(result: FitResult, analysis: Analysis) -> str:
         f"{math.sqrt(lm.loss):.4g} N)",
         f"  {lm.iterations} iterations, {result.simulations} simulated shifts, {result.seconds:.1f} s; stopped: "
         f"{lm.stop_reason}",
-        f"  estimated force noise {analysis.noise_N:.3g} N"
-        + ("" if analysis.floor_N is None else f" (the trace's own: {analysis.floor_N:.3g} N)"),
+        f"  estimated force noise {analysis.noise_N:.3g} N" + _noise_floor_note(analysis),
         "",
         f"  {'parameter':<34} {'start':>12} {'fitted':>12} {'stderr':>10} {'lower':>10} {'upper':>10}  unit",
     ]
