@@ -1099,6 +1099,43 @@ def test_ctrl_c_in_the_basin_stage_keeps_the_lowest_end_of_the_runs_so_far(basin
     assert np.array_equal(result.lm.z, result.z0) and math.isfinite(result.lm.loss)
 
 
+def test_a_stop_in_the_polish_ends_the_fit_there_with_its_best_point(basin_case, monkeypatch):
+    """The polish's optimisers (`coarse_to_fine` and the runs after its searches) report their steps to
+    `on_iteration` under the fit's own iteration count, so a UI shows the loss and its Stop (a KeyboardInterrupt
+    raised there) ends the fit in the first coarse run, interrupted, at the lower of that run's start and its
+    best point. Before, the polish ran without `on_iteration` and a Stop waited for all of it."""
+    from author.fit import population, run_fit
+
+    problem, _ = basin_case
+    real = population.population_lm
+    coarse: list[bool] = []  # per optimiser run started: its differences coarser than REL_STEP
+    coarse_runs = []
+
+    def recording(*args, rel_step: float = population.REL_STEP, **kwargs):
+        coarse.append(rel_step != population.REL_STEP)
+        out = real(*args, rel_step=rel_step, **kwargs)
+        if coarse[-1]:
+            coarse_runs.append(out)
+        return out
+
+    heard: list[int] = []
+
+    def stop_in_polish(it: int, loss: float, damping: float) -> None:
+        if coarse and coarse[-1]:
+            heard.append(it)
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(population, "population_lm", recording)
+    result = run_fit(problem, search="single", on_iteration=stop_in_polish, stages=[problem], **BASIN_KW)
+    assert result.lm.interrupted and result.lm.stop_reason == "interrupted"
+    assert coarse.count(True) == 1 and coarse[-1] and len(heard) == 1  # nothing ran after the Stop
+    (run,) = coarse_runs
+    assert result.lm.loss == min(run.initial_loss, run.loss)
+    # the polish reports under the count the fit had when it began (the interrupted run's one step counted when
+    # that run is kept)
+    assert heard[0] <= result.lm.iterations <= heard[0] + 1
+
+
 @pytest.mark.slow
 def test_the_studios_trace_fit_runs_the_basin_stage_within_the_iterations_it_announces(basin_case):
     """The studio's Fit tab on an uploaded trace (`fit_worker` as the panel runs it, one step a stage): the

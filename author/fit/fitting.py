@@ -284,12 +284,8 @@ def _fit_from(
         report = _numbered_on(on_iteration, before)
         lm = _optimise(problem, z_final, max_iterations, progress, "fit", report, method, **options)
     if method == "population" and search and not lm.interrupted:
-        kept = len(done)
-        try:
-            lm, sets = _polish(problem, lm, done, max_iterations, options)
-        except KeyboardInterrupt:  # in a polish search: the latest optimiser's end that is in hand stands
-            lm = done.pop() if len(done) > kept else lm
-            lm.interrupted, lm.stop_reason, sets = True, "interrupted", 0
+        before = sum(d.iterations for d in done)
+        lm, sets = _polish(problem, lm, done, max_iterations, options, _numbered_on(on_iteration, before))
         search_sets += sets
     if done:
         lm = _merge(done, lm, initial)
@@ -480,31 +476,43 @@ def _residuals_and_jacobian(p: FitProblem, at: np.ndarray, method: str) -> tuple
 
 
 def _polish(
-    problem: FitProblem, lm: LMResult, done: list[LMResult], max_iterations: int, options: dict
+    problem: FitProblem,
+    lm: LMResult,
+    done: list[LMResult],
+    max_iterations: int,
+    options: dict,
+    on_iteration: Callable[[int, float, float], None] | None = None,
 ) -> tuple[LMResult, int]:
     """After a population fit: the LM from its end with coarser difference steps, then the fine ones again
     (`population.coarse_to_fine`: the way down the 1 % differences lose in the chaos), then populations around
     the end look for a lower loss the smoothed steps missed, and the LM runs again from a better point, up to
     `POLISH_ROUNDS` times. Each run that a later one follows goes to `done`. Returns the last run and the
-    parameter sets simulated outside the runs kept in `done` and the last run."""
+    parameter sets simulated outside the runs kept in `done` and the last run. `on_iteration(iteration, loss,
+    damping)` hears every tried step with the fit's own iteration count (the polish adds none to it), so a UI
+    shows the loss and can stop it; Ctrl-C ends the polish with the lowest end in hand, marked interrupted."""
     from .population import POLISH_ROUNDS, POLISH_SEARCH, coarse_to_fine, global_search, population_lm
 
+    count = lm.iterations
+    hold = None if on_iteration is None else (lambda _it, loss, lam: on_iteration(count, loss, lam))
     search_sets = 0
-    runs = coarse_to_fine(problem, lm.z, max_iterations=max_iterations, **options)
-    if runs[-1].loss < lm.loss:
-        done.extend([lm, *runs[:-1]])
-        lm = runs[-1]
-    else:
-        search_sets += sum(r.parameter_sets for r in runs)
-    if lm.interrupted:
-        return lm, search_sets
-    for round_ in range(POLISH_ROUNDS):
-        z_s, sets = global_search(problem, lm.z, rounds=POLISH_SEARCH, seed=1 + round_)
-        search_sets += sets
-        if np.array_equal(z_s, lm.z):
-            break
-        done.append(lm)
-        lm = population_lm(problem, z_s, max_iterations=max_iterations, **options)
-        if lm.interrupted:
-            break
+    try:
+        runs = coarse_to_fine(problem, lm.z, max_iterations=max_iterations, on_iteration=hold, **options)
+        if runs[-1].loss < lm.loss:
+            done.extend([lm, *runs[:-1]])
+            lm = runs[-1]
+        else:
+            search_sets += sum(r.parameter_sets for r in runs)
+        if any(r.interrupted for r in runs):
+            raise KeyboardInterrupt
+        for round_ in range(POLISH_ROUNDS):
+            z_s, sets = global_search(problem, lm.z, rounds=POLISH_SEARCH, seed=1 + round_)
+            search_sets += sets
+            if np.array_equal(z_s, lm.z):
+                break
+            done.append(lm)
+            lm = population_lm(problem, z_s, max_iterations=max_iterations, on_iteration=hold, **options)
+            if lm.interrupted:
+                break
+    except KeyboardInterrupt:
+        lm.interrupted, lm.stop_reason = True, "interrupted"
     return lm, search_sets

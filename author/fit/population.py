@@ -295,6 +295,7 @@ def population_lm(
     except KeyboardInterrupt:
         interrupted = True
         reason = "interrupted"
+        jac = None  # the last one was taken before the step to z, if any: the caller's at z is the report's
     return LMResult(z, loss, initial, it, n_res, n_jac, reason, interrupted, r, jac, history, parameter_sets=sets)
 
 
@@ -375,6 +376,7 @@ SEARCH_ROUNDS = ((20, 0.35), (10, 0.12))  # (candidates, spread): a derivative-f
 # has local minima 2-8 % from the truth at the 1 % scale of the differences (0.16, 0.15 N^2, the truth 0.015).
 POLISH_SEARCH = ((12, 0.08), (12, 0.03))
 POLISH_ROUNDS = 2
+POLISH_RUNS = len(COARSE_STEPS) + 1 + POLISH_ROUNDS  # the most optimiser runs a polish makes (`fitting._polish`)
 
 
 def global_search(problem: FitProblem, z0: np.ndarray, rounds=SEARCH_ROUNDS, seed: int = 0) -> tuple[np.ndarray, int]:

@@ -82,12 +82,14 @@ def run_fit_job(
     then ends with the best point of its runs so far). The total is the most iterations the runs may take."""
     from author.fit import alignment_problem, analyse, run_fit
     from author.fit.defaults import default_search, max_runs
+    from author.fit.population import POLISH_RUNS
 
     # as `shiftfeel fit` does: a profile target's smooth metrics first, then the force curves
     align = alignment_problem(problem) if job.target.is_profile else None
     stages = [align] if align is not None else [problem] if population else []
     method = "population" if population else "exact"
-    total = job.max_iterations * (len(stages) + 1) * max_runs(default_search(method))
+    per_run = len(stages) + 1 + (POLISH_RUNS if population else 0)  # the stages, the final fit, its polish's runs
+    total = job.max_iterations * per_run * max_runs(default_search(method))
     result = run_fit(
         problem,
         max_iterations=job.max_iterations,
