@@ -3,7 +3,8 @@
 For the first `--cases` cases of each `--profiles` profile (every one counted), one JSON line each: the
 per-parameter error, the stop reason, simulations, seconds, and the loss at the start, the truth and the fitted
 point on the fit's own objective (the phases' mean force, spread-weighted), the same unweighted, and the single
-tooth phase the target was simulated at (`recovery.diagnose_case`). A case whose loss at the truth is above its
+tooth phase the target was simulated at (`recovery.diagnose_case`); `--phases N` puts N tooth phases in the fit's
+mean instead of `recovery.PHASES`. A case whose loss at the truth is above its
 fitted loss on the fit's objective fails by the objective (its minimum is not the truth); one whose fitted loss
 is above the truth's fails by the search. `--noisy`: the battery's noisy cases instead (`recovery.noisy_cases`,
 1 % force noise), each line with the reported standard errors, which free values' intervals cover the truth or
@@ -38,10 +39,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--segment", type=int, default=0, help="points of the objective's profile from the fitted point to the truth"
     )
+    ap.add_argument(
+        "--phases", type=int, default=None, help="tooth phases in the fit's mean (default recovery.PHASES, 8)"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
-    from author.fit.recovery import NOISY_SEED, diagnose_case, draw_cases, noisy_cases
+    from author.fit.recovery import NOISY_SEED, PHASES, diagnose_case, draw_cases, noisy_cases
+
+    phases = PHASES if args.phases is None else args.phases
+    if phases < 1:
+        print(f"error: --phases must be at least 1 (got {phases})", file=sys.stderr)
+        return 2
 
     def drawn(profile: str, count: int):
         if args.noisy:
@@ -54,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         cases = [c for p in args.profiles.split(",") for c in drawn(p, args.cases)[args.first :]]
     for case in cases:
-        r, losses = diagnose_case(case, search=args.search, search_seed=args.seed, segment_points=args.segment)
+        r, losses = diagnose_case(
+            case, phases=phases, search=args.search, search_seed=args.seed, segment_points=args.segment
+        )
         row = {
             "case": case.label,
             "maneuver": case.maneuver,
@@ -66,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             "losses": losses,
             "search": args.search,
             "seed": args.seed,
+            "phases": phases,
             "runs": r.runs,
             "noisy": args.noisy,
             "case_seed": NOISY_SEED if args.noisy else 0,
