@@ -1175,10 +1175,15 @@ def test_the_basins_are_the_default_search_of_physical_trace_fits_only():
     assert default_method("physical", [trace]) == "population"
     assert default_method("physical", [trace, profile]) == "exact"
     assert default_method("behavioural", [trace]) == "exact"
-    assert default_search("population") == "basins" and resolve_search("population", None) == "basins"
-    assert resolve_search("exact", None) == "single" and resolve_search("population", "single") == "single"
+    assert default_search("population", "physical", [trace]) == "basins"
+    assert resolve_search("population", None, "physical", [trace]) == "basins"
+    # a population fit asked for where it is not the default (feel to design, a behavioural start): one run
+    assert resolve_search("population", None, "physical", [profile]) == "single"
+    assert resolve_search("population", None, "behavioural", [trace]) == "single"
+    assert resolve_search("exact", None, "physical", [profile]) == "single"
+    assert resolve_search("population", "single", "physical", [trace]) == "single"
     with pytest.raises(UsageError, match="--search basins applies to --method population only"):
-        resolve_search("exact", "basins")
+        resolve_search("exact", "basins", "physical", [profile])
     assert fit_command.SEARCHES == SEARCHES
 
 

@@ -102,11 +102,11 @@ def add_parser(sub, name: str) -> None:
     p.add_argument(
         "--search",
         choices=SEARCHES,
-        help="the global stage of --method population (default basins there; exact has one run): basins screens "
-        "32 seeded points per free value over +-45 %% of each and runs the whole fit from the start and from up "
-        "to 4 distinct basins among the best, keeping the run that ends lowest (4-8x the simulations of one run; "
-        "recovers 29 of the battery's 40 cases where one run recovers 17); single runs it once from the start "
-        "(seeded populations first); multistart from the start and the 2 best of 14 seeded points",
+        help="the global stage of --method population (default basins for a physical start fitted to traces, "
+        "single otherwise; exact has one run): basins screens 32 seeded points per free value over +-45 %% of each "
+        "and runs the whole fit from the start and from up to 4 distinct basins among the best, keeping the run "
+        "that ends lowest (4-8x the simulations of one run); single runs it once from the start (seeded "
+        "populations first); multistart from the start and the 2 best of 14 seeded points",
     )
     p.add_argument("--out", required=True, metavar="FITTED.json", help="write the fitted profile")
     p.add_argument("--report", metavar="DIR", help="write report.txt, report.json, loss_history.csv, overlay.png")
@@ -222,7 +222,7 @@ def _check_pairs(args: argparse.Namespace, start, targets) -> None:
     population = method == "population"
     from author.fit.defaults import resolve_search
 
-    resolve_search(method, args.search)  # a global stage the method has not is refused before anything runs
+    resolve_search(method, args.search, start.kind, targets)  # a stage the method has not: refused before a run
     if args.no_align and (population or not any(t.is_profile for t in targets)):
         why = "--method population" if population else "no target is a profile"
         raise UsageError(f"--no-align skips the metric stage of profile targets with --method exact ({why} here)")

@@ -2,9 +2,11 @@
 
 The one home of the choice that `shiftfeel fit`, the studio's Fit tab, the recovery battery and the fit benchmark
 share. A physical start fitted to traces only takes the population fit (its chattering ring makes exact tangents
-explode) with the screened basin stage (`basins.py`: of the battery's 40 noiseless cases it recovers 29 where one
-run from the start recovers 17; docs/decisions.md, "A screened basin stage, the default"). Everything else takes
-the exact forward-mode fit, which has one run from the start and no global stage.
+explode) with the screened basin stage (`basins.py`; what it recovers of the battery: docs/performance.md, "The
+local stage's last percent"; the choice: docs/decisions.md, "A screened basin stage, the default"). Everything
+else takes the exact forward-mode fit, which has one run from the start and no global stage; a population fit the
+user asks for elsewhere (a profile target, a behavioural start) has one run unless told: the basin stage is
+measured on trace fits of physical starts only.
 """
 
 from __future__ import annotations
@@ -29,16 +31,17 @@ def default_method(kind: str, targets: Sequence) -> str:
     return "population" if physical and not any(t.is_profile for t in targets) else "exact"
 
 
-def default_search(method: str) -> str:
-    """The global stage a fit by `method` runs unless told: "basins" for "population", "single" otherwise."""
-    return "basins" if method == "population" else "single"
+def default_search(method: str, kind: str, targets: Sequence) -> str:
+    """The global stage a fit by `method` of a start of `kind` to `targets` runs unless told: "basins" where the
+    population fit is the default (`default_method`: a physical start, traces only), "single" otherwise."""
+    return "basins" if method == "population" and default_method(kind, targets) == "population" else "single"
 
 
-def resolve_search(method: str, search: str | None) -> str:
-    """`search`, or `default_search(method)` for None; a global stage other than "single" needs the population
-    method (UsageError naming it otherwise, or naming an unknown stage)."""
+def resolve_search(method: str, search: str | None, kind: str, targets: Sequence) -> str:
+    """`search`, or `default_search` for None; a global stage other than "single" needs the population method
+    (UsageError naming it otherwise, or naming an unknown stage)."""
     if search is None:
-        return default_search(method)
+        return default_search(method, kind, targets)
     if search not in LIBRARY_SEARCHES:
         raise UsageError(f"--search {search}: unknown global stage (one of {', '.join(SEARCHES)})")
     if method != "population" and search != "single":

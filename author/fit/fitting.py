@@ -154,7 +154,8 @@ def run_fit(
     "population" to `population.population_lm`: smoothed Jacobians and batched candidate steps, each stage's
     time windows weighted by the fitted force's spread over the tooth phases where it starts
     (`population.spread_weighted`), the final problem weighted again at its own start. `search`, the global
-    stage of the population method (None: `defaults.default_search`, "basins" there, "single" for "exact"):
+    stage of the population method (None: `defaults.default_search`, "basins" for a physical start fitted to
+    traces only, "single" otherwise):
     "basins" runs the whole fit from the start and from the distinct basins of a screened box
     (`basins.screen_search`, seeded by `search_seed`), "multistart" from several starts
     (`population.multistart_search`), both keeping the run whose end has the lowest loss on its own final
@@ -184,7 +185,7 @@ def run_fit(
     """
     from .defaults import resolve_search
 
-    search = resolve_search(method, search)
+    search = resolve_search(method, search, problem.start.kind, [s.target for s in problem.setups])
     z0 = problem.transform.to_z(problem.start.all_values())
     t0 = time.perf_counter()
     try:

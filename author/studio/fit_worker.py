@@ -77,7 +77,7 @@ def target_trace(problem) -> dict[str, np.ndarray]:
 def run_fit_job(
     job: FitJob, problem, population: bool, on_iteration: Callable[[int, int, float, float], None]
 ) -> FitOutcome:
-    """Run the fit with the default global stage (`defaults.default_search`: the basins for a population fit);
+    """Run the fit with the default global stage (`defaults.default_search`: the basins for a trace's population fit);
     `on_iteration(iteration, total iterations, loss N^2, damping)` after each step may raise `StopFit` (the fit
     then ends with the best point of its runs so far). The total is the most iterations the runs may take."""
     from author.fit import alignment_problem, analyse, run_fit
@@ -89,7 +89,7 @@ def run_fit_job(
     stages = [align] if align is not None else [problem] if population else []
     method = "population" if population else "exact"
     per_run = len(stages) + 1 + (POLISH_RUNS if population else 0)  # the stages, the final fit, its polish's runs
-    total = job.max_iterations * per_run * max_runs(default_search(method))
+    total = job.max_iterations * per_run * max_runs(default_search(method, problem.start.kind, [job.target]))
     result = run_fit(
         problem,
         max_iterations=job.max_iterations,
