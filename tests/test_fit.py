@@ -607,7 +607,6 @@ def _synthetic_trace_result(residual_scale: float):
     """A fit result of two well-identified parameters on a trace target whose noise is 0.01 N (synthetic)."""
     from types import SimpleNamespace
 
-    from author.fit.optimizer import LMResult
     from author.fit.transforms import Transform, resolve_free
 
     tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "linkage.stiffness"]))
@@ -627,9 +626,18 @@ def _synthetic_trace_result(residual_scale: float):
         start=SimpleNamespace(id="start"),
     )
     r = residual_scale * rng.standard_normal(t.size) / 20.0
+    return _synthetic_result(problem, jac_theta * tr.dtheta_dz(z)[None, :], r, z, values)
+
+
+def _synthetic_result(problem, jacobian: np.ndarray, r: np.ndarray, z: np.ndarray, values: dict):
+    """A stand-in `FitResult` of one run ended at z (a fit's fields the analysis and the report read)."""
+    from types import SimpleNamespace
+
+    from author.fit.optimizer import LMResult
+
     return SimpleNamespace(
         problem=problem,
-        jacobian=jac_theta * tr.dtheta_dz(z)[None, :],
+        jacobian=jacobian,
         residuals=r,
         lm=LMResult(z, float(r @ r), 1.0, 5, 5, 5, "test", False, r, None),
         fitted_values=values,
@@ -650,7 +658,6 @@ def _phase_mean_result(noise, phase: float, offset_N: float = 0.0, ripple_N: flo
     ended away from the optimum)."""
     from types import SimpleNamespace
 
-    from author.fit.optimizer import LMResult
     from author.fit.transforms import Transform, resolve_free
 
     tr = Transform.of(resolve_free("physical", ["sync.cone_mu", "linkage.stiffness"]))
@@ -681,19 +688,7 @@ def _phase_mean_result(noise, phase: float, offset_N: float = 0.0, ripple_N: flo
         simulate=lambda z: [({"force": np.stack([mean + ripple(ph) for ph in phases])}, {})],
         start=SimpleNamespace(id="start"),
     )
-    result = SimpleNamespace(
-        problem=problem,
-        jacobian=(c[:, None] * jac_theta) * tr.dtheta_dz(z)[None, :],
-        residuals=r,
-        lm=LMResult(z, float(r @ r), 1.0, 5, 5, 5, "test", False, r, None),
-        fitted_values=values,
-        start_values=values,
-        seconds=1.0,
-        simulations=10,
-        search="single",
-        runs=1,
-    )
-    return result, truth
+    return _synthetic_result(problem, (c[:, None] * jac_theta) * tr.dtheta_dz(z)[None, :], r, z, values), truth
 
 
 def test_phase_mean_intervals_count_the_target_phase_and_the_weighted_noise():
